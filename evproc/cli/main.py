@@ -1,0 +1,91 @@
+"""`evproc` entry point: a click group that imports each command's module only when it runs.
+
+Errors: `EvprocError` subclasses become one line `evproc: error: <path>: <what>` on stderr and
+their exit code (2 usage, 3 bad input or output, 1 other); Ctrl-C exits 130; anything unexpected
+exits 1 with one line (set `EVPROC_DEBUG=1` for the traceback).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import sys
+
+import click
+
+from evproc import __version__
+from evproc.errors import EvprocError
+
+# command name -> (module, attribute, one-line help shown by `evproc --help`)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "info": ("evproc.cli.info", "info", "Show a log's topics and the streams evproc found."),
+    "export": ("evproc.cli.export", "export", "Write a log's decoded events to .npz or .txt."),
+    "simulate": ("evproc.cli.simulate", "simulate", "Generate a warehouse flight log with ground truth."),
+    "compensate": ("evproc.cli.compensate", "compensate", "Ego-motion compensation and density tables."),
+    "plan": ("evproc.cli.plan", "plan", "APF planner: open-loop replay or closed-loop benchmark."),
+}
+
+
+class LazyGroup(click.Group):
+    """A group whose commands are imported on first use, so `evproc --help` starts fast."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [name for name, (module, _, _) in COMMANDS.items() if _module_exists(module)]
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in COMMANDS or not _module_exists(COMMANDS[cmd_name][0]):
+            return None
+        module, attr, _ = COMMANDS[cmd_name]
+        return getattr(importlib.import_module(module), attr)
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = [(name, COMMANDS[name][2]) for name in self.list_commands(ctx)]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+def _module_exists(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="evproc")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+def cli(verbose: int) -> None:
+    """evproc: event-camera obstacle perception on recorded UAV logs."""
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="evproc: %(levelname)s: %(message)s", stream=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the CLI and map errors to exit codes."""
+    try:
+        cli.main(args=argv, prog_name="evproc", standalone_mode=False)
+    except EvprocError as exc:
+        click.echo(f"evproc: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except click.exceptions.Abort:
+        click.echo("evproc: interrupted", err=True)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        click.echo("evproc: interrupted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except BrokenPipeError:
+        sys.exit(1)
+    except Exception as exc:  # the last line of defence: one line, no traceback
+        if os.environ.get("EVPROC_DEBUG"):
+            raise
+        click.echo(f"evproc: internal error: {type(exc).__name__}: {exc} (EVPROC_DEBUG=1 shows the traceback)", err=True)
+        sys.exit(1)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+"""Plain data types shared by every stage. Conventions: ../SPEC §1.
+
+Times are int64 nanoseconds (`t_ns`). Pixels: x = column, y = row, origin top-left. Camera optical
+frame C: x right, y down, z forward. `R_AB` maps vectors of frame B into frame A.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+EVENT_DTYPES = {"t_ns": np.int64, "x": np.uint16, "y": np.uint16, "p": np.int8}
+
+
+@dataclass(frozen=True, slots=True)
+class Events:
+    """Events as a structure of arrays, sorted by time. `p`: +1 brighter, -1 darker."""
+
+    t_ns: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    p: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @staticmethod
+    def empty() -> Events:
+        return Events(*(np.empty(0, dtype=d) for d in EVENT_DTYPES.values()))
+
+    @staticmethod
+    def concat(parts: list[Events]) -> Events:
+        if not parts:
+            return Events.empty()
+        if len(parts) == 1:
+            return parts[0]
+        return Events(
+            np.concatenate([e.t_ns for e in parts]),
+            np.concatenate([e.x for e in parts]),
+            np.concatenate([e.y for e in parts]),
+            np.concatenate([e.p for e in parts]),
+        )
+
+    def select(self, index: np.ndarray | slice) -> Events:
+        return Events(self.t_ns[index], self.x[index], self.y[index], self.p[index])
+
+
+@dataclass(frozen=True, slots=True)
+class EventChunk:
+    """Events of one message with the message's metadata (size may be 0 where unknown)."""
+
+    stamp_ns: int
+    frame_id: str
+    width: int
+    height: int
+    events: Events
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One IMU sample in the IMU frame: `omega_imu` rad/s, `accel_imu` m/s² (+9.81 up at rest)."""
+
+    t_ns: int
+    frame_id: str
+    omega_imu: np.ndarray
+    accel_imu: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class DepthFrame:
+    """A depth image in metres (float32, NaN where invalid), in the depth camera's optical frame."""
+
+    t_ns: int
+    frame_id: str
+    depth_m: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModel:
+    """Pinhole camera with plumb_bob (k1, k2, p1, p2, k3) distortion, from `sensor_msgs/CameraInfo`."""
+
+    width: int
+    height: int
+    K: np.ndarray
+    D: np.ndarray
+    distortion_model: str = "plumb_bob"
+    frame_id: str = ""
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+
+@dataclass(frozen=True, slots=True)
+class Transform:
+    """Rigid transform `T_parent_child`: p_parent = R_parent_child @ p_child + t_parent_child."""
+
+    parent: str
+    child: str
+    R: np.ndarray
+    t: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry:
+    """UAV pose and twist at `t_ns`: `R_world_body`, `p_world_m`; velocity in W, rate in B."""
+
+    t_ns: int
+    p_world_m: np.ndarray
+    R_world_body: np.ndarray
+    v_world_m_s: np.ndarray | None = None
+    omega_body: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Obstacle:
+    """A ground-truth sphere: marker `id`, centre in W (m), radius (m), velocity in W if known."""
+
+    id: int
+    centre_world_m: np.ndarray
+    radius_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class ObstacleSet:
+    """All ground-truth obstacles at `t_ns` (one `MarkerArray`)."""
+
+    t_ns: int
+    obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True, slots=True)
+class EventLabels:
+    """Per-event labels of one events message: obstacle id, 0 static scene, 65535 noise."""
+
+    t_ns: int
+    labels: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    """A motion segment that starts at `t_ns`."""
+
+    t_ns: int
+    name: str
+
+
+LABEL_STATIC = 0
+LABEL_NOISE = 65535
