@@ -37,6 +37,9 @@ class IoConfig:
 # --- section: compensation ---
 # --- end section: compensation ---
 
+# --- section: detection ---
+# --- end section: detection ---
+
 # --- section: planning ---
 # --- end section: planning ---
 
