@@ -1,7 +1,7 @@
 """Type stores for decoding and encoding ROS messages: rosbags' stores plus evproc's bundled types.
 
 The bundled definitions (`msgdefs/pkg__Type.msg`) cover the event and ground-truth messages that
-rosbags does not ship. Definitions embedded in a log are registered on top by the readers.
+rosbags does not ship (and `tf2_msgs/TFMessage`, missing from its ROS 1 store). Definitions embedded in a log are registered on top by the readers.
 """
 
 from __future__ import annotations
@@ -32,8 +32,13 @@ def bundled_types() -> dict[str, object]:
 
 def _build(store: Stores) -> Typestore:
     typestore = get_typestore(store)
-    typestore.register(bundled_types())  # type: ignore[arg-type]
+    add_missing(typestore, bundled_types())
     return typestore
+
+
+def add_missing(typestore: Typestore, types: dict[str, object]) -> None:
+    """Register the `types` the store does not know yet (known ones keep the store's definition)."""
+    typestore.register({k: v for k, v in types.items() if k not in typestore.fielddefs})  # type: ignore[arg-type]
 
 
 def ros2_typestore() -> Typestore:
@@ -81,7 +86,7 @@ def register_embedded(typestore: Typestore, defs: dict[str, tuple[str, str]]) ->
             continue
         try:
             types = parse_embedded(msgtype, text, encoding)
-            typestore.register({k: v for k, v in types.items() if k not in typestore.fielddefs})  # type: ignore[arg-type]
+            add_missing(typestore, types)
         except Exception as exc:  # rosbags raises several unrelated classes on bad definitions
             logger.warning("cannot parse the embedded definition of %s: %s", msgtype, exc)
             failed.append(msgtype)

@@ -1,0 +1,217 @@
+"""Numpy codecs for event messages: `dvs_msgs/EventArray` and `evproc_msgs/EventLabels`.
+
+Layouts (verified against rosbags' own serialisers in tests/io/test_event_codecs.py):
+- ROS 1: `Header` = seq u32, stamp (sec u32, nsec u32), frame_id (u32 length + bytes); then
+  height u32, width u32, count u32 and `count` packed 13-byte events `x u16, y u16, sec u32,
+  nsec u32, polarity u8`.
+- ROS 2 CDR: 4-byte encapsulation header (byte 1: 1 little endian, 0 big endian); `Header` = sec i32,
+  nanosec u32, frame_id (u32 length incl. NUL + bytes + NUL); height, width, count (u32, 4-aligned);
+  events 4-aligned. Each field is aligned to its size relative to the payload, so event 0 is
+  `x@0 y@2 sec@4 nsec@8 pol@12` and every later event starts 14 + 16·(k−1) bytes after it with
+  `x@0 y@2 sec@6 nsec@10 pol@14` (a 16-byte period once aligned).
+Times become int64 nanoseconds, polarity +1 (bool true: brighter) / −1.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+from evproc.io.errors import DecodeError
+from evproc.types import Events
+
+NS = 1_000_000_000
+
+# (field, offset within the record, dtype char) for the fields of one event
+_ROS1_EVENT = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "u4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
+_CDR_EVENT0 = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "i4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
+_CDR_EVENTK = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 6, "i4"), ("nsec", 10, "u4"), ("p", 14, "u1"))
+ROS1_EVENT_SIZE = 13
+CDR_EVENT_PERIOD = 16
+
+
+class EventArrayHeader:
+    """The fixed part of an EventArray: stamp, frame id, size and the byte offset of the events."""
+
+    __slots__ = ("count", "frame_id", "height", "offset", "stamp_ns", "width")
+
+    def __init__(self, stamp_ns: int, frame_id: str, height: int, width: int, count: int, offset: int) -> None:
+        self.stamp_ns = stamp_ns
+        self.frame_id = frame_id
+        self.height = height
+        self.width = width
+        self.count = count
+        self.offset = offset
+
+
+def _need(raw: memoryview | bytes, end: int, what: str) -> None:
+    if end > len(raw):
+        raise DecodeError(f"message truncated: {what} needs {end} bytes, has {len(raw)}")
+
+
+def _string(raw: memoryview | bytes, pos: int, endian: str, cdr: bool) -> tuple[str, int]:
+    _need(raw, pos + 4, "string length")
+    (length,) = struct.unpack_from(endian + "I", raw, pos)
+    pos += 4
+    _need(raw, pos + length, "string")
+    data = bytes(raw[pos : pos + length])
+    if cdr:
+        if length == 0 or data[-1:] != b"\x00":
+            raise DecodeError("corrupt CDR string (no terminating NUL)")
+        data = data[:-1]
+    try:
+        text = data.decode()
+    except UnicodeDecodeError:
+        raise DecodeError("frame_id is not valid UTF-8") from None
+    return text, pos + length
+
+
+def cdr_endian(raw: memoryview | bytes) -> str:
+    """'<' or '>' from a CDR encapsulation header."""
+    _need(raw, 4, "CDR encapsulation header")
+    kind = raw[1]
+    if raw[0] != 0 or kind not in (0, 1):
+        raise DecodeError(f"unsupported CDR encapsulation {bytes(raw[:2]).hex()}")
+    return "<" if kind == 1 else ">"
+
+
+def _cdr_align(pos: int, size: int) -> int:
+    rel = pos - 4
+    return 4 + ((rel + size - 1) // size) * size
+
+
+def parse_header_cdr(raw: memoryview | bytes) -> tuple[str, int, str, int]:
+    """CDR `std_msgs/Header`: (endian, stamp_ns, frame_id, position after it)."""
+    endian = cdr_endian(raw)
+    _need(raw, 12, "header stamp")
+    sec, nsec = struct.unpack_from(endian + "iI", raw, 4)
+    frame_id, pos = _string(raw, 12, endian, cdr=True)
+    return endian, sec * NS + nsec, frame_id, pos
+
+
+def parse_header_ros1(raw: memoryview | bytes) -> tuple[int, str, int]:
+    """ROS 1 `std_msgs/Header`: (stamp_ns, frame_id, position after it)."""
+    _need(raw, 12, "header stamp")
+    _seq, sec, nsec = struct.unpack_from("<III", raw, 0)
+    frame_id, pos = _string(raw, 12, "<", cdr=False)
+    return sec * NS + nsec, frame_id, pos
+
+
+def event_array_header(raw: memoryview | bytes, cdr: bool) -> tuple[str, EventArrayHeader]:
+    """Parse the fixed part of a `dvs_msgs/EventArray` and check the buffer holds all events."""
+    if cdr:
+        endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
+        pos = _cdr_align(pos, 4)
+    else:
+        endian = "<"
+        stamp_ns, frame_id, pos = parse_header_ros1(raw)
+    _need(raw, pos + 12, "height, width and event count")
+    height, width, count = struct.unpack_from(endian + "III", raw, pos)
+    pos += 12
+    if count:
+        size = ROS1_EVENT_SIZE * count if not cdr else 13 + CDR_EVENT_PERIOD * (count - 1)
+        _need(raw, pos + size, f"{count} events")
+    return endian, EventArrayHeader(stamp_ns, frame_id, height, width, count, pos)
+
+
+def _field(raw: memoryview | bytes, endian: str, dtype: str, offset: int, count: int, stride: int) -> np.ndarray:
+    dt = np.dtype(dtype).newbyteorder(endian) if dtype != "u1" else np.dtype("u1")
+    return np.ndarray(shape=(count,), dtype=dt, buffer=raw, offset=offset, strides=(stride,))
+
+
+def _assemble(x: np.ndarray, y: np.ndarray, sec: np.ndarray, nsec: np.ndarray, pol: np.ndarray) -> Events:
+    t_ns = sec.astype(np.int64)
+    t_ns *= NS
+    t_ns += nsec
+    p = np.where(pol != 0, np.int8(1), np.int8(-1))
+    return Events(t_ns, x.astype(np.uint16, copy=False), y.astype(np.uint16, copy=False), p)
+
+
+def decode_event_array(raw: memoryview | bytes, cdr: bool) -> tuple[EventArrayHeader, Events]:
+    """Decode a serialised `dvs_msgs/EventArray` (ROS 1 or CDR) into its header and `Events`.
+
+    The events keep message order (sorting is the reader's job). Raises `DecodeError`.
+    """
+    endian, head = event_array_header(raw, cdr)
+    n, pos = head.count, head.offset
+    if n == 0:
+        return head, Events.empty()
+    if not cdr:
+        cols = [_field(raw, "<", dt, pos + off, n, ROS1_EVENT_SIZE) for _, off, dt in _ROS1_EVENT]
+        return head, _assemble(*cols)
+    cols = []
+    for (_, off0, dt), (_, offk, _) in zip(_CDR_EVENT0, _CDR_EVENTK, strict=True):
+        out = np.empty(n, dtype=np.dtype(dt).newbyteorder("=") if dt != "u1" else np.uint8)
+        out[0] = _field(raw, endian, dt, pos + off0, 1, 1)[0]
+        if n > 1:
+            out[1:] = _field(raw, endian, dt, pos + 14 + offk, n - 1, CDR_EVENT_PERIOD)
+        cols.append(out)
+    return head, _assemble(*cols)
+
+
+def _split_time(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    sec, nsec = np.divmod(np.asarray(t_ns, dtype=np.int64), NS)
+    return sec, nsec
+
+
+def _header_cdr(stamp_ns: int, frame_id: str) -> bytearray:
+    sec, nsec = divmod(int(stamp_ns), NS)
+    name = frame_id.encode() + b"\x00"
+    buf = bytearray(b"\x00\x01\x00\x00")
+    buf += struct.pack("<iII", sec, nsec, len(name)) + name
+    buf += b"\x00" * ((-(len(buf) - 4)) % 4)
+    return buf
+
+
+def _header_ros1(stamp_ns: int, frame_id: str, seq: int) -> bytearray:
+    sec, nsec = divmod(int(stamp_ns), NS)
+    name = frame_id.encode()
+    return bytearray(struct.pack("<IIII", seq & 0xFFFFFFFF, sec, nsec, len(name)) + name)
+
+
+def encode_event_array(
+    stamp_ns: int, frame_id: str, height: int, width: int, events: Events, cdr: bool, seq: int = 0
+) -> bytes:
+    """Serialise `dvs_msgs/EventArray` (CDR little endian, or ROS 1); inverse of `decode_event_array`."""
+    n = len(events)
+    head = _header_cdr(stamp_ns, frame_id) if cdr else _header_ros1(stamp_ns, frame_id, seq)
+    head += struct.pack("<III", height, width, n)
+    if n == 0:
+        return bytes(head)
+    sec, nsec = _split_time(events.t_ns)
+    pol = (events.p > 0).astype(np.uint8)
+    if not cdr:
+        body = np.zeros(n * ROS1_EVENT_SIZE, dtype=np.uint8)
+        for (_, off, dt), col in zip(_ROS1_EVENT, (events.x, events.y, sec, nsec, pol), strict=True):
+            _field(body, "<", dt, off, n, ROS1_EVENT_SIZE)[:] = col
+        return bytes(head) + body.tobytes()
+    body = np.zeros(13 + CDR_EVENT_PERIOD * (n - 1), dtype=np.uint8)
+    for (_, off0, dt), (_, offk, _), col in zip(_CDR_EVENT0, _CDR_EVENTK, (events.x, events.y, sec, nsec, pol), strict=True):
+        _field(body, "<", dt, off0, 1, 1)[:] = col[:1]
+        if n > 1:
+            _field(body, "<", dt, 14 + offk, n - 1, CDR_EVENT_PERIOD)[:] = col[1:]
+    return bytes(head) + body.tobytes()
+
+
+def decode_labels(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, np.ndarray]:
+    """Decode `evproc_msgs/EventLabels`: (stamp_ns, frame_id, labels uint16)."""
+    if cdr:
+        endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
+        pos = _cdr_align(pos, 4)
+    else:
+        endian = "<"
+        stamp_ns, frame_id, pos = parse_header_ros1(raw)
+    _need(raw, pos + 4, "label count")
+    (count,) = struct.unpack_from(endian + "I", raw, pos)
+    pos += 4
+    _need(raw, pos + 2 * count, f"{count} labels")
+    labels = np.frombuffer(raw, dtype=np.dtype("u2").newbyteorder(endian), count=count, offset=pos)
+    return stamp_ns, frame_id, labels.astype(np.uint16)
+
+
+def encode_labels(stamp_ns: int, frame_id: str, labels: np.ndarray, cdr: bool, seq: int = 0) -> bytes:
+    """Serialise `evproc_msgs/EventLabels` (CDR little endian, or ROS 1)."""
+    head = _header_cdr(stamp_ns, frame_id) if cdr else _header_ros1(stamp_ns, frame_id, seq)
+    arr = np.ascontiguousarray(labels, dtype="<u2")
+    return bytes(head) + struct.pack("<I", arr.shape[0]) + arr.tobytes()

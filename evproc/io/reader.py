@@ -1,0 +1,383 @@
+"""Open a log, find its streams by message type, and iterate them as evproc types in time order.
+
+`open_log(path)` accepts a ROS 1 `.bag`, a ROS 2 bag folder (sqlite3 or MCAP storage) or a bare
+`.mcap` file. Streams (SPEC §2) are found by message type; `IoConfig` topics override. Events are
+decoded with numpy (`event_codecs`) when the log's definition has the known layout, else through
+rosbags' generic deserialiser. Iteration is a stream: memory does not grow with log length.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evproc.config import IoConfig
+from evproc.errors import InputError, StreamMissingError
+from evproc.io import event_codecs, messages
+from evproc.io.backends import Backend, TopicInfo, open_backend
+from evproc.io.errors import DecodeError, LogFormatError
+from evproc.io.typestore import ROS1_STORE, ROS2_STORE, add_missing, bundled_types, register_embedded
+from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
+
+logger = logging.getLogger(__name__)
+
+EVENT_TYPES = ("dvs_msgs/msg/EventArray", "prophesee_event_msgs/msg/EventArray")
+"""Event message types with the dvs layout (x u16, y u16, time, bool polarity)."""
+STREAM_KINDS = (
+    "events", "imu", "depth", "camera_info", "depth_camera_info",
+    "odometry", "obstacles", "event_labels", "segments",
+)  # fmt: skip
+DEPTH_ENCODINGS = ("32FC1", "16UC1", "MONO16")
+
+
+class TfTree:
+    """Static transforms from `/tf_static`; `lookup(target, source)` composes along the tree."""
+
+    def __init__(self, transforms: Iterable[Transform] = ()) -> None:
+        self._edges: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}
+        self.transforms: list[Transform] = []
+        for tf in transforms:
+            self.add(tf)
+
+    def add(self, tf: Transform) -> None:
+        self.transforms.append(tf)
+        R, t = np.asarray(tf.R), np.asarray(tf.t)
+        # parent <- child: p_parent = R p_child + t ; child <- parent: p_child = Rᵀ (p_parent - t)
+        self._edges.setdefault(tf.child, []).append((tf.parent, R, t))
+        self._edges.setdefault(tf.parent, []).append((tf.child, R.T, -R.T @ t))
+
+    @property
+    def frames(self) -> set[str]:
+        return set(self._edges)
+
+    def lookup(self, target: str, source: str) -> Transform:
+        """`T_target_source` (p_target = R p_source + t). Raises `InputError` if not connected."""
+        target, source = target.lstrip("/"), source.lstrip("/")
+        if target == source:
+            return Transform(target, source, np.eye(3), np.zeros(3))
+        queue: deque[tuple[str, np.ndarray, np.ndarray]] = deque([(source, np.eye(3), np.zeros(3))])
+        seen = {source}
+        while queue:
+            frame, R, t = queue.popleft()  # p_frame = R p_source + t
+            for nxt, R_e, t_e in self._edges.get(frame, []):
+                if nxt in seen:
+                    continue
+                R_n, t_n = R_e @ R, R_e @ t + t_e
+                if nxt == target:
+                    return Transform(target, source, R_n, t_n)
+                seen.add(nxt)
+                queue.append((nxt, R_n, t_n))
+        raise InputError(f"no transform from {source!r} to {target!r} in /tf_static (frames: {sorted(self.frames)})")
+
+
+@dataclass
+class ReadStats:
+    """What the reader dropped or repaired while iterating (reported by the commands)."""
+
+    event_messages: int = 0
+    events: int = 0
+    events_unsorted_messages: int = 0
+    undecodable_messages: dict[str, int] = field(default_factory=dict)
+
+
+class Log:
+    """An opened log. Use `open_log`; close it (or use it as a context manager)."""
+
+    def __init__(self, path: Path, backend: Backend, io_config: IoConfig) -> None:
+        self.path = path
+        self._backend = backend
+        self.io_config = io_config
+        self.format: str = backend.format
+        self.cdr: bool = backend.cdr
+        self.topics: dict[str, TopicInfo] = backend.topics
+        self.start_ns: int = backend.start_ns
+        self.end_ns: int = backend.end_ns
+        self.stats = ReadStats()
+        self.typestore = self._build_typestore()
+        self._event_fast = self._event_layout_is_known()
+        self.streams: dict[str, str | None] = dict.fromkeys(STREAM_KINDS)
+        self.events_frame: str | None = None
+        self.events_size: tuple[int, int] | None = None  # (width, height) from the event messages
+        self.imu_frame: str | None = None
+        self.camera: CameraModel | None = None
+        self.depth_camera: CameraModel | None = None
+        self.tf = TfTree()
+        self._find_streams()
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def _build_typestore(self) -> Any:
+        from rosbags.typesys import get_typestore
+
+        store = get_typestore(ROS2_STORE if self.cdr else ROS1_STORE)
+        embedded = {
+            t.msgtype: (t.definition, t.definition_encoding) for t in self.topics.values() if t.definition
+        }
+        self._undefined = register_embedded(store, embedded)
+        add_missing(store, bundled_types())
+        return store
+
+    def _event_layout_is_known(self) -> dict[str, bool]:
+        """Per event type: does the log's definition equal the bundled dvs layout (fast path)?"""
+        bundled = bundled_types()
+        result = {}
+        for msgtype in EVENT_TYPES:
+            pkg = msgtype.split("/")[0]
+            ok = True
+            for name in (msgtype, f"{pkg}/msg/Event"):
+                mine = bundled.get(name)
+                theirs = self.typestore.fielddefs.get(name)
+                if theirs is None or mine is None or _fieldnames(theirs) != _fieldnames(mine):
+                    ok = False
+            result[msgtype] = ok
+        return result
+
+    def _topics_of(self, *msgtypes: str) -> list[str]:
+        return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]
+
+    def _first(self, topic: str) -> Any | None:
+        for _topic, _t, raw in self._backend.messages([topic]):
+            return self.deserialize(topic, raw)
+        return None
+
+    def _choose(self, kind: str, override: str | None, candidates: list[str], prefer: tuple[str, ...] = ()) -> str | None:
+        if override is not None:
+            if override not in self.topics:
+                raise StreamMissingError(f"{kind} topic {override} is not in the log", self.path)
+            return override
+        for word in prefer:
+            for name in candidates:
+                if word in name.lower():
+                    return name
+        return candidates[0] if candidates else None
+
+    def _find_streams(self) -> None:
+        cfg, s = self.io_config, self.streams
+        s["events"] = self._choose("events", cfg.events_topic, self._topics_of(*EVENT_TYPES), ("event",))
+        if s["events"] is not None:
+            self._peek_events(s["events"])
+        s["imu"] = self._choose("IMU", cfg.imu_topic, self._topics_of("sensor_msgs/msg/Imu"), ("dvs", "event", "imu"))
+        if s["imu"] is not None:
+            first = self._first(s["imu"])
+            self.imu_frame = first.header.frame_id.lstrip("/") if first is not None else None
+        images = self._topics_of("sensor_msgs/msg/Image")
+        if cfg.depth_topic is None:
+            images = [t for t in images if self._is_depth(t)]
+        s["depth"] = self._choose("depth", cfg.depth_topic, images, ("depth",))
+        depth_frame = None
+        if s["depth"] is not None:
+            first = self._first(s["depth"])
+            depth_frame = first.header.frame_id.lstrip("/") if first is not None else None
+        self._find_cameras(depth_frame)
+        odo = self._topics_of("nav_msgs/msg/Odometry") or self._topics_of("geometry_msgs/msg/PoseStamped")
+        s["odometry"] = self._choose("odometry", cfg.odometry_topic, odo, ("ground_truth", "odom"))
+        s["obstacles"] = self._choose("obstacles", None, self._topics_of("visualization_msgs/msg/MarkerArray"), ("obstacle",))
+        s["event_labels"] = self._choose("event labels", None, self._topics_of("evproc_msgs/msg/EventLabels"))
+        segs = [t for t in self._topics_of("std_msgs/msg/String") if "segment" in t.lower()]
+        s["segments"] = self._choose("segments", None, segs)
+        for name in self._topics_of("tf2_msgs/msg/TFMessage"):
+            if name.rstrip("/").endswith("tf_static"):
+                for _topic, _t, raw in self._backend.messages([name]):
+                    for tf in messages.transforms_from_msg(self.deserialize(name, raw)):
+                        self.tf.add(tf)
+
+    def _peek_events(self, topic: str) -> None:
+        for _topic, _t, raw in self._backend.messages([topic]):
+            chunk = self.decode_events(topic, raw)
+            self.events_frame = chunk.frame_id.lstrip("/")
+            if chunk.width and chunk.height:
+                self.events_size = (chunk.width, chunk.height)
+            return
+
+    def _is_depth(self, topic: str) -> bool:
+        first = self._first(topic)
+        return first is not None and first.encoding.upper() in DEPTH_ENCODINGS
+
+    def _find_cameras(self, depth_frame: str | None) -> None:
+        infos = {}
+        for name in self._topics_of("sensor_msgs/msg/CameraInfo"):
+            msg = self._first(name)
+            if msg is None:
+                continue
+            try:
+                infos[name] = messages.camera_from_msg(msg)
+            except DecodeError as exc:
+                logger.warning("%s: ignoring CameraInfo on %s: %s", self.path, name, exc.message)
+        cfg = self.io_config
+        if cfg.camera_info_topic is not None:
+            if cfg.camera_info_topic not in infos:
+                raise StreamMissingError(f"camera info topic {cfg.camera_info_topic} is not a usable CameraInfo", self.path)
+            event_topic = cfg.camera_info_topic
+        else:
+            event_topic = self._match_camera(infos, self.events_frame, self.events_size, ("dvs", "event"), exclude=("depth",))
+        depth_topic = self._match_camera(
+            {k: v for k, v in infos.items() if k != event_topic}, depth_frame, None, ("depth",)
+        )
+        self.streams["camera_info"] = event_topic
+        self.streams["depth_camera_info"] = depth_topic
+        self.camera = infos.get(event_topic) if event_topic else None
+        self.depth_camera = infos.get(depth_topic) if depth_topic else None
+
+    @staticmethod
+    def _match_camera(
+        infos: dict[str, CameraModel], frame: str | None, size: tuple[int, int] | None,
+        words: tuple[str, ...], exclude: tuple[str, ...] = (),
+    ) -> str | None:  # fmt: skip
+        """The CameraInfo whose frame_id is `frame`, else whose size is `size`, else by topic name."""
+        if frame:
+            for name, cam in infos.items():
+                if cam.frame_id.lstrip("/") == frame:
+                    return name
+        if size:
+            for name, cam in infos.items():
+                if (cam.width, cam.height) == size:
+                    return name
+        for word in words:
+            for name in infos:
+                if word in name.lower() and not any(x in name.lower() for x in exclude):
+                    return name
+        return None
+
+    # -- decoding --------------------------------------------------------------------------------
+    def deserialize(self, topic: str, raw: bytes | memoryview) -> Any:
+        """Generic decode of one message of `topic` with the log's type store (`DecodeError` if bad)."""
+        msgtype = self.topics[topic].msgtype
+        try:
+            if self.cdr:
+                return self.typestore.deserialize_cdr(raw, msgtype)
+            return self.typestore.deserialize_ros1(raw, msgtype)
+        except Exception as exc:  # rosbags raises assorted classes on corrupt bytes
+            raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc}", self.path) from None
+
+    def decode_events(self, topic: str, raw: bytes | memoryview) -> EventChunk:
+        """One events message → `EventChunk` (events in message order)."""
+        msgtype = self.topics[topic].msgtype
+        if self._event_fast.get(msgtype):
+            try:
+                head, events = event_codecs.decode_event_array(raw, self.cdr)
+            except DecodeError as exc:
+                raise DecodeError(f"{topic}: {exc.message}", self.path) from None
+            return EventChunk(head.stamp_ns, head.frame_id, head.width, head.height, events)
+        msg = self.deserialize(topic, raw)
+        evs = msg.events
+        t_ns = np.array([int(e.ts.sec) * 1_000_000_000 + int(e.ts.nanosec) for e in evs], dtype=np.int64)
+        events = Events(
+            t_ns,
+            np.array([e.x for e in evs], dtype=np.uint16),
+            np.array([e.y for e in evs], dtype=np.uint16),
+            np.array([1 if e.polarity else -1 for e in evs], dtype=np.int8),
+        )
+        return EventChunk(messages.stamp_ns(msg.header), msg.header.frame_id, int(msg.width), int(msg.height), events)
+
+    def count_events(self) -> int:
+        """Exact number of events in the events stream (reads only the counts where possible)."""
+        topic = self.streams["events"]
+        if topic is None:
+            return 0
+        total = 0
+        fast = self._event_fast.get(self.topics[topic].msgtype)
+        for _topic, _t, raw in self._backend.messages([topic]):
+            if fast:
+                try:
+                    total += event_codecs.event_array_header(raw, self.cdr)[1].count
+                except DecodeError as exc:
+                    raise DecodeError(f"{topic}: {exc.message}", self.path) from None
+            else:
+                total += len(self.decode_events(topic, raw).events)
+        return total
+
+    def _convert(self, kind: str, topic: str, t_ns: int, raw: bytes | memoryview) -> Any:
+        if kind == "events":
+            chunk = self.decode_events(topic, raw)
+            ev = chunk.events
+            if len(ev) > 1 and np.any(np.diff(ev.t_ns) < 0):
+                ev = ev.select(np.argsort(ev.t_ns, kind="stable"))
+                self.stats.events_unsorted_messages += 1
+            if self.io_config.polarity_inverted:
+                ev = Events(ev.t_ns, ev.x, ev.y, (-ev.p).astype(np.int8))
+            self.stats.event_messages += 1
+            self.stats.events += len(ev)
+            return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev)
+        if kind == "event_labels":
+            stamp, _frame, labels = event_codecs.decode_labels(raw, self.cdr)
+            return EventLabels(stamp, labels)
+        msg = self.deserialize(topic, raw)
+        if kind == "imu":
+            return messages.imu_from_msg(msg)
+        if kind == "depth":
+            return messages.depth_from_msg(msg)
+        if kind == "odometry":
+            return messages.odometry_from_msg(msg)
+        if kind == "obstacles":
+            return messages.obstacles_from_msg(msg, t_ns)
+        if kind == "segments":
+            return messages.segment_from_msg(msg, t_ns)
+        if kind in ("camera_info", "depth_camera_info"):
+            return messages.camera_from_msg(msg)
+        raise InputError(f"unknown stream kind {kind!r}")
+
+    def iter_streams(self, kinds: Iterable[str]) -> Iterator[tuple[str, Any]]:
+        """Yield `(kind, item)` for the requested streams present in the log, in log-time order.
+
+        Items: events → `EventChunk` (time-sorted), imu → `ImuSample`, depth → `DepthFrame`,
+        odometry → `Odometry`, obstacles → `ObstacleSet`, event_labels → `EventLabels`,
+        segments → `Segment`, camera_info / depth_camera_info → `CameraModel`.
+        """
+        by_topic: dict[str, list[str]] = {}
+        for kind in kinds:
+            if kind not in STREAM_KINDS:
+                raise InputError(f"unknown stream kind {kind!r}")
+            topic = self.streams.get(kind)
+            if topic is not None:
+                by_topic.setdefault(topic, []).append(kind)
+        if not by_topic:
+            return
+        for topic, t_ns, raw in self._backend.messages(list(by_topic)):
+            for kind in by_topic[topic]:
+                yield kind, self._convert(kind, topic, t_ns, raw)
+
+    def require(self, *kinds: str) -> None:
+        """Raise `StreamMissingError` naming the first missing stream (with the fix)."""
+        for kind in kinds:
+            if kind == "camera_info" and self.camera is None:
+                raise StreamMissingError(
+                    "no CameraInfo for the event camera (give one with --camera FILE or --camera-info-topic)", self.path
+                )
+            if self.streams.get(kind) is None:
+                option = {"events": "--events-topic", "imu": "--imu-topic", "depth": "--depth-topic",
+                          "odometry": "--odometry-topic"}.get(kind)  # fmt: skip
+                hint = f" (name it with {option})" if option else ""
+                raise StreamMissingError(f"no {kind} stream in the log{hint}", self.path)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def close(self) -> None:
+        self._backend.close()
+
+    def __enter__(self) -> Log:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _fieldnames(defs: Any) -> list[tuple[str, Any]]:
+    return [(name, desc) for name, desc in defs[1]]
+
+
+def open_log(path: str | Path, io_config: IoConfig | None = None) -> Log:
+    """Open a log (ROS 1 bag, ROS 2 bag folder, or MCAP file). Raises `InputError` with the path."""
+    path = Path(path)
+    backend = open_backend(path)
+    try:
+        return Log(path, backend, io_config or IoConfig())
+    except InputError:
+        backend.close()
+        raise
+    except Exception as exc:
+        backend.close()
+        raise LogFormatError(f"cannot read the log: {type(exc).__name__}: {exc}", path) from None
