@@ -38,6 +38,122 @@ class IoConfig:
 # --- end section: compensation ---
 
 # --- section: detection ---
+@dataclass
+class ThresholdConfig:
+    """Threshold on the normalised mean-timestamp image ρ (SPEC §5.3); ρ is dimensionless."""
+
+    method: str = "adaptive"
+    """`adaptive` (the paper), `fixed` (τ = fixed_b) or `falanga` (τ = falanga_a·‖ω‖ + falanga_b)."""
+    k_sigma: float = 1.0
+    """adaptive: weight of σ_ρ, the spatial standard deviation of ρ over active pixels."""
+    k_omega_s_rad: float = 0.05
+    """adaptive: weight of the angular speed ‖ω‖, per rad/s."""
+    k_v_s_m: float = 0.01
+    """adaptive: weight of the UAV speed ‖v‖, per m/s."""
+    bias: float = 0.05
+    """adaptive: constant b added to τ."""
+    tau_min: float = 0.1
+    """adaptive: lower clip of τ."""
+    tau_max: float = 0.45
+    """adaptive: upper clip of τ (ρ of a single late event is at most about 0.5)."""
+    fixed_b: float = 0.2
+    """fixed: τ = fixed_b."""
+    falanga_a: float = 0.5
+    """falanga: a in τ = a·‖ω‖ + b, per rad/s (their released configuration)."""
+    falanga_b: float = 0.2
+    """falanga: b in τ = a·‖ω‖ + b."""
+
+
+@dataclass
+class DepthLookupConfig:
+    """Depth of a detection from the registered depth image (SPEC §5.6)."""
+
+    roi_scale: float = 1.5
+    """The oriented rectangle's sides are multiplied by this before the depth lookup."""
+    roi_pad_px: float = 2.0
+    """Added to each side of the rectangle (px) after scaling."""
+    min_m: float = 0.5
+    """Depths below this (m) are ignored (sensor minimum range)."""
+    max_m: float = 18.0
+    """Depths above this (m) are ignored (sensor maximum range)."""
+    bin_m: float = 0.2
+    """Width of the depth histogram's bins (m)."""
+    mode_min_fraction: float = 0.1
+    """A bin is significant when it holds at least this fraction of the valid depths in the ROI."""
+    mode_min_pixels: int = 4
+    """... and at least this many pixels."""
+    centre_offset_factor: float = 0.71
+    """Centre = surface point + factor·r along the bearing. The surface point is the median depth of
+    the nearest mode; for a sphere that median lies √½·r in front of the centre, hence 0.71."""
+
+
+@dataclass
+class TrackerConfig:
+    """Constant-velocity Kalman tracker in the world frame (SPEC §5.7)."""
+
+    meas_sigma_m: float = 0.15
+    """Standard deviation of a 3D detection's position, per axis (m)."""
+    accel_sigma_m_s2: float = 4.0
+    """White-acceleration process noise, per axis (m/s²)."""
+    init_speed_sigma_m_s: float = 10.0
+    """Velocity standard deviation of a new track, per axis (m/s)."""
+    gate_chi2: float = 11.34
+    """Mahalanobis gate on the innovation (χ², 3 degrees of freedom; 11.34 = 99 %)."""
+    gate_max_m: float = 2.0
+    """Largest distance (m) between a prediction and a detection that may be associated."""
+    birth_hits: int = 2
+    """A tentative track is confirmed (gets an id, is reported) after this many hits."""
+    tentative_max_misses: int = 1
+    """A tentative track is dropped after this many consecutive missed windows."""
+    death_misses: int = 5
+    """A confirmed track is dropped after this many consecutive missed windows."""
+
+
+@dataclass
+class CollisionConfig:
+    """Collision prediction against the UAV's own motion (SPEC §5.8)."""
+
+    uav_radius_m: float = 0.3
+    """Radius of a sphere that contains the UAV (m)."""
+    margin_m: float = 0.3
+    """Safety margin added to the two radii (m)."""
+    horizon_s: float = 3.0
+    """Time of closest approach is searched on [0, horizon_s] (s)."""
+
+
+@dataclass
+class ScoringConfig:
+    """Ground-truth metrics on simulator logs (SPEC §5, ground-truth metrics)."""
+
+    presence_min_events: int = 20
+    """An obstacle with at least this many labelled events in a window is present in it."""
+    majority_fraction: float = 0.5
+    """A detection matches the obstacle owning at least this share of the events in its rectangle."""
+    range_m: float = 12.0
+    """Object precision/recall are also reported over the windows with an obstacle this close (m)."""
+
+
+@dataclass
+class DetectionConfig:
+    """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring."""
+
+    smoothing_sigma_px: float = 0.0
+    """Gaussian smoothing of ρ (px, standard deviation); 0 disables it."""
+    open_px: int = 3
+    """Side of the square structuring element of the opening (px); below 2 disables it."""
+    close_px: int = 5
+    """Side of the square structuring element of the closing (px); below 2 disables it."""
+    min_area_px: int = 10
+    """Connected components smaller than this (px, after morphology) are dropped."""
+    max_detections: int = 20
+    """Only the largest components are kept, at most this many per window."""
+    threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
+    depth: DepthLookupConfig = field(default_factory=DepthLookupConfig)
+    tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
+    scoring: ScoringConfig = field(default_factory=ScoringConfig)
+
+
 # --- end section: detection ---
 
 # --- section: planning ---
@@ -49,6 +165,7 @@ class Config:
     """The whole configuration; sections are added as the stages land."""
 
     io: IoConfig = field(default_factory=IoConfig)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
 
 
 def to_dict(obj: Any) -> Any:

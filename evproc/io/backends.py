@@ -79,7 +79,7 @@ class Rosbag1Backend(Backend):
                 info.count += conn.msgcount
         counts = sum(t.count for t in self.topics.values())
         self.start_ns = int(self._reader.start_time) if counts else 0
-        self.end_ns = int(self._reader.end_time) if counts else 0
+        self.end_ns = int(self._reader.end_time) - 1 if counts else 0  # rosbags: time *after* the last message
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         wanted = set(topics)

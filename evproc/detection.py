@@ -1,0 +1,297 @@
+"""Detection of moving obstacles in one window of compensated events (SPEC §5.1–5.5).
+
+Input: compensated event positions in undistorted pixel coordinates of the ideal pinhole `K`
+(x = column, y = row, pixel centres at integers), their times, the window's bounds, the image size,
+the angular speed ‖ω‖ (rad/s) and the UAV speed ‖v‖ (m/s). Output: the normalised mean-timestamp
+image ρ, the dynamic mask, the component labels and one oriented rectangle per component.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from evproc.config import DetectionConfig, ThresholdConfig
+from evproc.errors import UsageError
+
+log = logging.getLogger(__name__)
+
+THRESHOLD_METHODS = ("adaptive", "fixed", "falanga")
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One dynamic region as an oriented rectangle, in undistorted pixel coordinates.
+
+    `width_px` is the long side, along the direction `angle_deg` (degrees from +x toward +y, i.e.
+    clockwise on screen, in (−90, 90]); `height_px` is the short side. Sides measure pixel extent
+    (a single pixel is 1×1). `label` is the component's value in `DetectionResult.labels`;
+    `bbox` = (x0, y0, w, h) its axis-aligned pixel bounds.
+    """
+
+    cx_px: float
+    cy_px: float
+    width_px: float
+    height_px: float
+    angle_deg: float
+    area_px: int
+    label: int
+    bbox: tuple[int, int, int, int]
+
+    def contains(
+        self, x: np.ndarray, y: np.ndarray, scale: float = 1.0, pad_px: float = 0.0
+    ) -> np.ndarray:
+        """Boolean mask of the points (x, y) inside the rectangle, its sides scaled then padded."""
+        th = np.deg2rad(self.angle_deg)
+        c, s = np.cos(th), np.sin(th)
+        dx = np.asarray(x, dtype=np.float64) - self.cx_px
+        dy = np.asarray(y, dtype=np.float64) - self.cy_px
+        u = dx * c + dy * s
+        w = dy * c - dx * s
+        half_w = 0.5 * (self.width_px * scale + pad_px)
+        half_h = 0.5 * (self.height_px * scale + pad_px)
+        return (np.abs(u) <= half_w) & (np.abs(w) <= half_h)
+
+    def pixel_bounds(
+        self, width: int, height: int, scale: float = 1.0, pad_px: float = 0.0
+    ) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1), x1/y1 exclusive: pixel box holding the scaled and padded rectangle."""
+        th = np.deg2rad(self.angle_deg)
+        c, s = abs(np.cos(th)), abs(np.sin(th))
+        w = self.width_px * scale + pad_px
+        h = self.height_px * scale + pad_px
+        ex = 0.5 * (w * c + h * s)
+        ey = 0.5 * (w * s + h * c)
+        x0 = max(0, int(np.floor(self.cx_px - ex)))
+        y0 = max(0, int(np.floor(self.cy_px - ey)))
+        x1 = min(width, int(np.ceil(self.cx_px + ex)) + 1)
+        y1 = min(height, int(np.ceil(self.cy_px + ey)) + 1)
+        return x0, y0, x1, y1
+
+
+@dataclass(frozen=True, slots=True)
+class DetectionResult:
+    """Everything one window's detection produced. Images are H×W.
+
+    `rho`: normalised mean timestamp (float32, 0 where no event); `counts`: events per pixel;
+    `mask`: ρ > τ after morphology; `labels`: int32, component label of the kept components
+    (0 elsewhere) — the pixels the detector calls dynamic; `threshold`: τ used.
+    """
+
+    rho: np.ndarray
+    counts: np.ndarray
+    mask: np.ndarray
+    labels: np.ndarray
+    threshold: float
+    detections: list[Detection]
+
+    @property
+    def dynamic(self) -> np.ndarray:
+        """H×W bool: pixels of the kept components."""
+        return self.labels > 0
+
+
+def pixel_index(
+    x: np.ndarray, y: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Round (x, y) to the nearest pixel; return (linear index y·W + x, in-image mask)."""
+    if np.issubdtype(np.asarray(x).dtype, np.integer):
+        xi = np.asarray(x, dtype=np.int64)
+        yi = np.asarray(y, dtype=np.int64)
+    else:
+        xi = np.rint(x).astype(np.int64)
+        yi = np.rint(y).astype(np.int64)
+    inside = (xi >= 0) & (xi < width) & (yi >= 0) & (yi < height)
+    return yi * width + xi, inside
+
+
+def mean_timestamp_image(
+    x: np.ndarray,
+    y: np.ndarray,
+    t_ns: np.ndarray,
+    t_start_ns: int,
+    t_end_ns: int,
+    width: int,
+    height: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised mean-timestamp image (SPEC §5.1, Falanga et al. 2020).
+
+    T̄(x) = mean(t_i − t_start) over the events at pixel x; ρ(x) = (T̄(x) − mean_active T̄)/Δt with
+    Δt = t_end − t_start. Returns (ρ float32 H×W, 0 at pixels without events; counts int64 H×W).
+    Events outside the image are ignored.
+    """
+    dt_ns = int(t_end_ns) - int(t_start_ns)
+    if dt_ns <= 0:
+        raise UsageError(f"window must have positive length, got {dt_ns} ns")
+    n_pix = width * height
+    idx, inside = pixel_index(x, y, width, height)
+    if not inside.all():
+        idx = idx[inside]
+        t_ns = np.asarray(t_ns)[inside]
+    rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns)
+    counts = np.bincount(idx, minlength=n_pix)
+    sums = np.bincount(idx, weights=rel, minlength=n_pix)
+    n_active = np.count_nonzero(counts)
+    # Whole-image arithmetic (no boolean indexing: it is slow on scattered masks).
+    tbar = sums / np.maximum(counts, 1)
+    mean = tbar.sum() / n_active if n_active else 0.0
+    rho = np.where(counts > 0, tbar - mean, 0.0).astype(np.float32)
+    return rho.reshape(height, width), counts.reshape(height, width)
+
+
+def smooth_rho(rho: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian smoothing of ρ (SPEC §5.2); pixels without events count as ρ = 0 (the mean)."""
+    if sigma_px <= 0:
+        return rho
+    return cv2.GaussianBlur(rho, (0, 0), sigmaX=sigma_px, sigmaY=sigma_px,
+                            borderType=cv2.BORDER_CONSTANT)
+
+
+def threshold_fixed(b: float) -> float:
+    """`fixed` baseline: τ = b."""
+    return float(b)
+
+
+def threshold_falanga(omega_norm_rad_s: float, a: float, b: float) -> float:
+    """`falanga` baseline (Falanga et al. 2020): τ = a·‖ω‖ + b."""
+    return float(a * omega_norm_rad_s + b)
+
+
+def threshold_adaptive(
+    rho: np.ndarray,
+    active: np.ndarray,
+    omega_norm_rad_s: float,
+    v_norm_m_s: float,
+    cfg: ThresholdConfig,
+) -> float:
+    """The paper's motion-aware threshold (SPEC §5.3).
+
+    τ = μ_ρ + k_σ·σ_ρ + k_ω·‖ω‖ + k_v·‖v‖ + b, clipped to [τ_min, τ_max]; μ_ρ, σ_ρ over `active`.
+    """
+    n = np.count_nonzero(active)
+    if n:
+        r = (rho * active).ravel()
+        mu = float(r.sum(dtype=np.float64)) / n
+        sigma = float(np.sqrt(max(float(np.dot(r, r)) / n - mu * mu, 0.0)))
+    else:
+        mu = sigma = 0.0
+    tau = (mu + cfg.k_sigma * sigma + cfg.k_omega_s_rad * omega_norm_rad_s
+           + cfg.k_v_s_m * v_norm_m_s + cfg.bias)
+    return float(np.clip(tau, cfg.tau_min, cfg.tau_max))
+
+
+def compute_threshold(
+    rho: np.ndarray,
+    active: np.ndarray,
+    omega_norm_rad_s: float,
+    v_norm_m_s: float,
+    cfg: ThresholdConfig,
+) -> float:
+    """τ by `cfg.method` (adaptive | fixed | falanga)."""
+    if cfg.method == "adaptive":
+        return threshold_adaptive(rho, active, omega_norm_rad_s, v_norm_m_s, cfg)
+    if cfg.method == "fixed":
+        return threshold_fixed(cfg.fixed_b)
+    if cfg.method == "falanga":
+        return threshold_falanga(omega_norm_rad_s, cfg.falanga_a, cfg.falanga_b)
+    raise UsageError(
+        f"unknown threshold method {cfg.method!r} (choose from {', '.join(THRESHOLD_METHODS)})"
+    )
+
+
+def _kernel(side_px: int) -> np.ndarray | None:
+    if side_px < 2:
+        return None
+    return np.ones((side_px, side_px), dtype=np.uint8)
+
+
+def morphology(mask: np.ndarray, open_px: int, close_px: int) -> np.ndarray:
+    """Opening then closing of a uint8 0/1 mask with square structuring elements (SPEC §5.4)."""
+    out = mask
+    k = _kernel(open_px)
+    if k is not None:
+        out = cv2.morphologyEx(out, cv2.MORPH_OPEN, k)
+    k = _kernel(close_px)
+    if k is not None:
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, k)
+    return out
+
+
+def components(
+    mask: np.ndarray, min_area_px: int, max_components: int
+) -> tuple[np.ndarray, list[Detection]]:
+    """8-connected components of a uint8 mask, those under `min_area_px` dropped; at most
+    `max_components` kept (largest first, ties by label). Each → `Detection` via cv2.minAreaRect.
+
+    Returns (labels int32 H×W with only the kept components, detections in label order).
+    """
+    full = np.zeros(mask.shape, dtype=np.int32)
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return full, []
+    # Labelling costs time per pixel: label only the box that holds the mask.
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(
+        np.ascontiguousarray(mask[by:by + bh, bx:bx + bw]), connectivity=8, ltype=cv2.CV_32S)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero(areas >= min_area_px) + 1
+    if keep.size > max_components:
+        order = np.lexsort((keep, -areas[keep - 1]))
+        keep = np.sort(keep[order[:max_components]])
+    if keep.size < n - 1:
+        lut = np.zeros(n, dtype=np.int32)
+        lut[keep] = keep
+        labels = lut[labels]
+    full[by:by + bh, bx:bx + bw] = labels
+    detections = []
+    for k in keep:
+        x0, y0, w, h, area = (int(v) for v in stats[k, :5])
+        roi = (labels[y0:y0 + h, x0:x0 + w] == k).view(np.uint8)
+        (cx, cy), (rw, rh), ang = cv2.minAreaRect(cv2.findNonZero(roi))
+        x0 += bx
+        y0 += by
+        detections.append(_canonical(cx + x0, cy + y0, rw + 1.0, rh + 1.0, ang, area, int(k),
+                                     (x0, y0, w, h)))
+    return full, detections
+
+
+def _canonical(cx: float, cy: float, w: float, h: float, ang: float, area: int, label: int,
+               bbox: tuple[int, int, int, int]) -> Detection:
+    """Width = long side, angle of the long side in (−90, 90] (independent of OpenCV's version)."""
+    if w < h:
+        w, h = h, w
+        ang += 90.0
+    ang = (ang + 90.0) % 180.0 - 90.0
+    if ang == -90.0:
+        ang = 90.0
+    return Detection(float(cx), float(cy), float(w), float(h), float(ang), area, label, bbox)
+
+
+def detect(
+    x: np.ndarray,
+    y: np.ndarray,
+    t_ns: np.ndarray,
+    t_start_ns: int,
+    t_end_ns: int,
+    width: int,
+    height: int,
+    omega_norm_rad_s: float,
+    v_norm_m_s: float,
+    cfg: DetectionConfig,
+) -> DetectionResult:
+    """Detect moving obstacles in one window (SPEC §5.1–5.5).
+
+    ρ → optional smoothing → τ (cfg.threshold) → mask ρ > τ on pixels with events → opening,
+    closing → 8-connected components ≥ min area → oriented rectangles.
+    """
+    rho, counts = mean_timestamp_image(x, y, t_ns, t_start_ns, t_end_ns, width, height)
+    active = counts > 0
+    rho = smooth_rho(rho, cfg.smoothing_sigma_px)
+    tau = compute_threshold(rho, active, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
+    mask = ((rho > tau) & active).view(np.uint8)
+    mask = morphology(mask, cfg.open_px, cfg.close_px)
+    labels, detections = components(mask, cfg.min_area_px, cfg.max_detections)
+    log.debug("window %d: tau=%.3f, %d detections", t_end_ns, tau, len(detections))
+    return DetectionResult(rho, counts, mask.astype(bool), labels, tau, detections)

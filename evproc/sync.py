@@ -1,0 +1,457 @@
+"""Windows and synchronisation (SPEC §3): cut the event stream into windows and attach to each the
+IMU samples that cover it, the nearest depth frame, the pose at the window end and the segment.
+
+Streaming: input is an iterator of `(kind, item)` in log-time order as produced by
+`log.iter_streams(...)` (kinds `events`, `imu`, `depth`, `odometry`, `segments`, `obstacles`,
+`event_labels`; others are ignored). Memory is bounded by the event rate times
+(window length + lookahead), not by the log length.
+
+Windows: by `Δt` (`window_ns`), tiling time from the first event, `[t0 + kΔt, t0 + (k+1)Δt)`,
+`t_end_ns = t0 + (k+1)Δt`; empty windows inside the stream are emitted too (zero events). Or by `N`
+events (`batch_events`), `t_start_ns`/`t_end_ns` = first/last event time. Both are independent of
+message boundaries. The reference time of a window is `t_end_ns` (SPEC §4).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from evproc.errors import UsageError
+from evproc.geometry import slerp
+from evproc.types import DepthFrame, EventChunk, EventLabels, Events, ImuSample, ObstacleSet, Odometry, Segment
+
+log = logging.getLogger(__name__)
+
+LABEL_MISSING = 65534
+"""Label given to events whose `EventLabels` message never arrived (not an obstacle id)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Window:
+    """One window of events and the data synchronised to it (times in ns)."""
+
+    index: int
+    t_start_ns: int
+    t_end_ns: int
+    """Reference time t_ref of the window (SPEC §4)."""
+    events: Events
+    labels: np.ndarray | None
+    """uint16 per event (obstacle id, 0 static, 65535 noise, `LABEL_MISSING`), None without labels."""
+    imu_t_ns: np.ndarray
+    """int64 (M,): up to `imu_history` samples before the window, all inside it, one after it."""
+    omega_imu: np.ndarray
+    """float64 (M, 3) gyro rates in the IMU frame, rad/s."""
+    imu_frame_id: str | None
+    imu_gap: bool
+    """True when the IMU samples do not cover the window with spacing <= `imu_max_gap_ns`."""
+    depth: DepthFrame | None
+    """Depth frame nearest to `t_end_ns` within `depth_max_dt_ns`, else None."""
+    odometry: Odometry | None
+    """Pose/velocity interpolated at `t_end_ns` (position linear, rotation slerp), None without pose."""
+    segment: str | None
+    """Motion segment active at `t_end_ns` (last `Segment` at or before it)."""
+    obstacles: ObstacleSet | None = None
+    """Latest ground-truth obstacle set at or before `t_end_ns`."""
+
+
+@dataclass
+class SyncStats:
+    """Counters of one synchronisation run."""
+
+    windows: int = 0
+    windows_without_depth: int = 0
+    windows_with_imu_gap: int = 0
+    windows_without_imu: int = 0
+    windows_without_odometry: int = 0
+    """Counted only when the stream carries odometry at all."""
+    events: int = 0
+    late_events: int = 0
+    """Events older than the open window's start (out of order across messages), kept in it."""
+    chunks_missing_labels: int = 0
+    max_buffered_items: int = 0
+    """Peak number of buffered items (event parts, IMU samples, frames, poses, pending windows)."""
+
+
+@dataclass(frozen=True)
+class SyncParams:
+    """Synchronisation parameters (SPEC §3); exactly one of `window_ns`, `batch_events`."""
+
+    window_ns: int | None = 10_000_000
+    batch_events: int | None = None
+    depth_max_dt_ns: int = 25_000_000
+    imu_history: int = 10
+    imu_max_gap_ns: int = 10_000_000
+    odometry_max_gap_ns: int = 200_000_000
+    lookahead_ns: int = 50_000_000
+    """A window is released once the stream has passed its end by this much (depth lookahead,
+    plus slack for message latency). Must be >= `depth_max_dt_ns`."""
+    with_labels: bool = False
+    """Pair each events message with its `EventLabels` message (same stamp)."""
+
+    def __post_init__(self) -> None:
+        if (self.window_ns is None) == (self.batch_events is None):
+            raise UsageError("give exactly one of window length and batch size")
+        if self.window_ns is not None and self.window_ns <= 0:
+            raise UsageError(f"window length must be > 0, got {self.window_ns} ns")
+        if self.batch_events is not None and self.batch_events <= 0:
+            raise UsageError(f"batch size must be > 0, got {self.batch_events}")
+        if self.lookahead_ns < self.depth_max_dt_ns:
+            raise UsageError("lookahead must be at least the depth tolerance")
+        if self.imu_history < 0:
+            raise UsageError("imu_history must be >= 0")
+
+
+@dataclass
+class _Open:
+    """A window whose events are being collected."""
+
+    index: int
+    t_start_ns: int
+    t_end_ns: int | None  # None in batch mode until closed
+    parts: list[Events] = field(default_factory=list)
+    label_parts: list[np.ndarray] = field(default_factory=list)
+    count: int = 0
+    last_t_ns: int = 0
+
+
+def interpolate_odometry(a: Odometry, b: Odometry, t_ns: int) -> Odometry:
+    """Pose at `t_ns` between `a` and `b`: position and velocities linear, rotation slerp."""
+    span = b.t_ns - a.t_ns
+    s = 0.0 if span <= 0 else (t_ns - a.t_ns) / span
+
+    def lerp(u: np.ndarray | None, v: np.ndarray | None) -> np.ndarray | None:
+        if u is None or v is None:
+            return u if v is None else (v if u is None else None)
+        return (1.0 - s) * np.asarray(u, float) + s * np.asarray(v, float)
+
+    return Odometry(
+        t_ns=int(t_ns),
+        p_world_m=lerp(a.p_world_m, b.p_world_m),
+        R_world_body=slerp(np.asarray(a.R_world_body, float), np.asarray(b.R_world_body, float), s),
+        v_world_m_s=lerp(a.v_world_m_s, b.v_world_m_s),
+        omega_body=lerp(a.omega_body, b.omega_body),
+    )
+
+
+class Synchronizer:
+    """Turns a time-ordered `(kind, item)` stream into `Window`s; counters in `.stats`."""
+
+    def __init__(self, params: SyncParams) -> None:
+        self.p = params
+        self.stats = SyncStats()
+
+    # ------------------------------------------------------------------ public
+
+    def windows(self, stream: Iterable[tuple[str, object]]) -> Iterator[Window]:
+        self._reset()
+        for kind, item in stream:
+            self._accept(kind, item)
+            yield from self._release(final=False)
+            self._prune()
+            self._track_buffer()
+        self._flush_labels(force=True)
+        self._close_open()
+        yield from self._release(final=True)
+
+    # ------------------------------------------------------------------ state
+
+    def _reset(self) -> None:
+        self.stats = SyncStats()
+        self._now = -(2**62)
+        self._t0: int | None = None
+        self._next_index = 0
+        self._open: _Open | None = None
+        self._pending: deque[_Open] = deque()
+        self._imu: deque[tuple[int, np.ndarray]] = deque()
+        self._imu_frame: str | None = None
+        self._depth: deque[DepthFrame] = deque()
+        self._odom: deque[Odometry] = deque()
+        self._seen_odometry = False
+        self._segments: deque[Segment] = deque()
+        self._obstacles: deque[ObstacleSet] = deque()
+        self._unlabelled: deque[EventChunk] = deque()
+        self._labels: dict[int, EventLabels] = {}
+        self._last_label_stamp = -(2**62)
+
+    def _buffered(self) -> int:
+        n = len(self._imu) + len(self._depth) + len(self._odom) + len(self._segments)
+        n += len(self._obstacles) + len(self._unlabelled) + len(self._labels) + len(self._pending)
+        n += sum(len(w.parts) for w in self._pending)
+        if self._open is not None:
+            n += len(self._open.parts)
+        return n
+
+    def _track_buffer(self) -> None:
+        self.stats.max_buffered_items = max(self.stats.max_buffered_items, self._buffered())
+
+    # ------------------------------------------------------------------ input
+
+    def _accept(self, kind: str, item: Any) -> None:
+        if kind == "events":
+            ev = item.events
+            t_item = int(ev.t_ns[-1]) if len(ev) else int(item.stamp_ns)
+            self._now = max(self._now, t_item)
+            if self.p.with_labels:
+                self._unlabelled.append(item)
+                self._flush_labels(force=False)
+            else:
+                self._add_events(ev, None)
+        elif kind == "event_labels":
+            self._labels[int(item.t_ns)] = item
+            self._last_label_stamp = max(self._last_label_stamp, int(item.t_ns))
+            self._flush_labels(force=False)
+        elif kind == "imu":
+            self._now = max(self._now, int(item.t_ns))
+            self._imu_frame = item.frame_id
+            self._imu.append((int(item.t_ns), np.asarray(item.omega_imu, dtype=np.float64).reshape(3)))
+        elif kind == "depth":
+            self._now = max(self._now, int(item.t_ns))
+            self._depth.append(item)
+        elif kind == "odometry":
+            self._now = max(self._now, int(item.t_ns))
+            self._seen_odometry = True
+            self._odom.append(item)
+        elif kind == "segments":
+            self._segments.append(item)
+        elif kind == "obstacles":
+            self._obstacles.append(item)
+
+    def _flush_labels(self, force: bool) -> None:
+        """Move events chunks whose labels arrived (or will never arrive) into the windows."""
+        while self._unlabelled:
+            chunk = self._unlabelled[0]
+            stamp = int(chunk.stamp_ns)
+            lab = self._labels.pop(stamp, None)
+            if lab is None:
+                overdue = self._last_label_stamp > stamp or self._now > stamp + self.p.lookahead_ns
+                if not (force or overdue):
+                    return
+            self._unlabelled.popleft()
+            n = len(chunk.events)
+            if lab is not None and lab.labels.shape[0] == n:
+                labels = np.asarray(lab.labels, dtype=np.uint16)
+            else:
+                self.stats.chunks_missing_labels += 1
+                labels = np.full(n, LABEL_MISSING, dtype=np.uint16)
+            self._add_events(chunk.events, labels)
+            # labels stamped before this chunk can no longer match one (stamps increase)
+            for old in [k for k in self._labels if k < stamp]:
+                del self._labels[old]
+
+    def _add_events(self, ev: Events, labels: np.ndarray | None) -> None:
+        n = len(ev)
+        if n == 0:
+            return
+        self.stats.events += n
+        if self._t0 is None:
+            self._t0 = int(ev.t_ns[0])
+        if self.p.window_ns is not None:
+            self._add_by_time(ev, labels)
+        else:
+            self._add_by_count(ev, labels)
+
+    def _new_open(self, t_start_ns: int, t_end_ns: int | None) -> _Open:
+        w = _Open(index=self._next_index, t_start_ns=t_start_ns, t_end_ns=t_end_ns, last_t_ns=t_start_ns)
+        self._next_index += 1
+        return w
+
+    def _put(self, w: _Open, ev: Events, labels: np.ndarray | None) -> None:
+        w.parts.append(ev)
+        if labels is not None:
+            w.label_parts.append(labels)
+        w.count += len(ev)
+        w.last_t_ns = max(w.last_t_ns, int(ev.t_ns[-1]))
+
+    def _add_by_time(self, ev: Events, labels: np.ndarray | None) -> None:
+        dt = self.p.window_ns
+        assert dt is not None and self._t0 is not None
+        t = ev.t_ns
+        i = 0
+        n = len(ev)
+        while i < n:
+            if self._open is None:
+                k = max(0, (int(t[i]) - self._t0) // dt)
+                start = self._t0 + k * dt
+                self._open = self._new_open(start, start + dt)
+            w = self._open
+            assert w.t_end_ns is not None
+            j = int(np.searchsorted(t, w.t_end_ns, side="left"))
+            if j > i:
+                late = int(np.count_nonzero(t[i:j] < w.t_start_ns))
+                self.stats.late_events += late
+                self._put(w, ev.select(slice(i, j)), None if labels is None else labels[i:j])
+                i = j
+            if i < n:  # the next event is at or beyond this window's end: close it, open the next
+                self._pending.append(w)
+                self._open = self._new_open(w.t_end_ns, w.t_end_ns + dt)
+
+    def _add_by_count(self, ev: Events, labels: np.ndarray | None) -> None:
+        cap = self.p.batch_events
+        assert cap is not None
+        i = 0
+        n = len(ev)
+        while i < n:
+            if self._open is None:
+                self._open = self._new_open(int(ev.t_ns[i]), None)
+            w = self._open
+            take = min(cap - w.count, n - i)
+            self._put(w, ev.select(slice(i, i + take)), None if labels is None else labels[i : i + take])
+            i += take
+            if w.count >= cap:
+                w.t_end_ns = w.last_t_ns
+                self._pending.append(w)
+                self._open = None
+
+    def _close_open(self) -> None:
+        w = self._open
+        self._open = None
+        if w is None or w.count == 0:
+            return
+        if w.t_end_ns is None:
+            w.t_end_ns = w.last_t_ns
+        self._pending.append(w)
+
+    # ------------------------------------------------------------------ output
+
+    def _release(self, final: bool) -> Iterator[Window]:
+        while self._pending:
+            w = self._pending[0]
+            assert w.t_end_ns is not None
+            if not final and self._now <= w.t_end_ns + self.p.lookahead_ns:
+                return
+            self._pending.popleft()
+            yield self._build(w)
+
+    def _build(self, w: _Open) -> Window:
+        assert w.t_end_ns is not None
+        t_end = w.t_end_ns
+        events = Events.concat(w.parts) if w.parts else Events.empty()
+        labels = None
+        if self.p.with_labels:
+            labels = np.concatenate(w.label_parts) if w.label_parts else np.empty(0, np.uint16)
+        imu_t, omega, gap = self._imu_for(w.t_start_ns, t_end)
+        depth = self._depth_for(t_end)
+        odom = self._odometry_for(t_end)
+        segment = None
+        for s in self._segments:
+            if s.t_ns <= t_end:
+                segment = s.name
+            else:
+                break
+        obstacles = None
+        for o in self._obstacles:
+            if o.t_ns <= t_end:
+                obstacles = o
+            else:
+                break
+        st = self.stats
+        st.windows += 1
+        st.windows_without_depth += depth is None
+        st.windows_with_imu_gap += gap
+        st.windows_without_imu += imu_t.shape[0] == 0
+        st.windows_without_odometry += self._seen_odometry and odom is None
+        return Window(
+            index=w.index,
+            t_start_ns=w.t_start_ns,
+            t_end_ns=t_end,
+            events=events,
+            labels=labels,
+            imu_t_ns=imu_t,
+            omega_imu=omega,
+            imu_frame_id=self._imu_frame,
+            imu_gap=gap,
+            depth=depth,
+            odometry=odom,
+            segment=segment,
+            obstacles=obstacles,
+        )
+
+    def _imu_for(self, t_start: int, t_end: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        if not self._imu:
+            return np.empty(0, np.int64), np.empty((0, 3)), True
+        t = np.fromiter((s[0] for s in self._imu), dtype=np.int64, count=len(self._imu))
+        lo = int(np.searchsorted(t, t_start, side="left"))
+        hi = int(np.searchsorted(t, t_end, side="right"))
+        a = max(0, lo - self.p.imu_history)
+        b = min(t.shape[0], hi + 1)
+        omega = np.array([self._imu[k][1] for k in range(a, b)], dtype=np.float64).reshape(-1, 3)
+        # covered: samples from the last one <= t_start to the first one >= t_end, spaced <= the
+        # gap limit, with the first/last within the gap limit of t_start/t_end
+        gap_ns = self.p.imu_max_gap_ns
+        first = int(np.searchsorted(t, t_start, side="right")) - 1
+        last = int(np.searchsorted(t, t_end, side="left"))
+        seg = t[max(first, 0) : min(last, t.shape[0] - 1) + 1]
+        gap = (
+            seg.shape[0] == 0
+            or abs(int(seg[0]) - t_start) > gap_ns
+            or abs(t_end - int(seg[-1])) > gap_ns
+            or (seg.shape[0] > 1 and int(np.diff(seg).max()) > gap_ns)
+        )
+        return t[a:b], omega, bool(gap)
+
+    def _depth_for(self, t_end: int) -> DepthFrame | None:
+        best = None
+        best_dt = self.p.depth_max_dt_ns + 1
+        for d in self._depth:
+            dt = abs(int(d.t_ns) - t_end)
+            if dt < best_dt:
+                best, best_dt = d, dt
+        return best
+
+    def _odometry_for(self, t_end: int) -> Odometry | None:
+        prev = nxt = None
+        for o in self._odom:
+            if o.t_ns <= t_end:
+                prev = o
+            else:
+                nxt = o
+                break
+        gap = self.p.odometry_max_gap_ns
+        if prev is not None and nxt is not None and nxt.t_ns - prev.t_ns <= gap:
+            return interpolate_odometry(prev, nxt, t_end)
+        near = [o for o in (prev, nxt) if o is not None and abs(o.t_ns - t_end) <= gap / 2]
+        if not near:
+            return None
+        o = min(near, key=lambda q: abs(q.t_ns - t_end))
+        return interpolate_odometry(o, o, t_end)
+
+    # ------------------------------------------------------------------ memory
+
+    def _earliest_needed(self) -> tuple[int, int] | None:
+        """(earliest start, earliest end lower bound) over windows not yet released."""
+        ws = list(self._pending)
+        if self._open is not None:
+            ws.append(self._open)
+        if not ws:
+            if self._unlabelled:
+                t = int(self._unlabelled[0].stamp_ns)
+                return t, t
+            return None
+        start = min(w.t_start_ns for w in ws)
+        end = min(w.t_end_ns if w.t_end_ns is not None else w.last_t_ns for w in ws)
+        if self._unlabelled:
+            t = int(self._unlabelled[0].stamp_ns)
+            start, end = min(start, t), min(end, t)
+        return start, end
+
+    def _prune(self) -> None:
+        need = self._earliest_needed()
+        if need is None:
+            # nothing open: keep only what a future window could use (events come after `now`)
+            start = end = self._now
+        else:
+            start, end = need
+        h = self.p.imu_history
+        while len(self._imu) > h and self._imu[h][0] < start:
+            self._imu.popleft()
+        while self._depth and self._depth[0].t_ns < end - self.p.depth_max_dt_ns:
+            self._depth.popleft()
+        for buf in (self._odom, self._segments, self._obstacles):
+            while len(buf) >= 2 and buf[1].t_ns <= end:
+                buf.popleft()
