@@ -35,6 +35,46 @@ class IoConfig:
 # --- end section: sim ---
 
 # --- section: compensation ---
+@dataclass
+class CompensationConfig:
+    """Windows and ego-motion compensation (SPEC §3, §4)."""
+
+    methods: tuple[str, ...] = ("none", "linear", "nonlinear", "rigid")
+    """Methods to run, among `none`, `linear`, `nonlinear`, `rigid`."""
+    window_ms: float = 10.0
+    """Window length Δt (ms), windows tile time from the first event. Ignored with `batch_events`."""
+    batch_events: int | None = None
+    """Windows of this many events instead of `window_ms` (the paper uses about 15,000)."""
+    imu_mode: str = "mean10"
+    """`mean10` (the paper: mean of the last `imu_mean_samples` rates, constant over the window)
+    or `integrate` (gyro integrated on SO(3), rotation interpolated per event)."""
+    imu_mean_samples: int = 10
+    """mean10: number of most recent gyro samples (at or before the window end) averaged."""
+    eta: float = 1.0
+    """nonlinear: η, the factor on the per-axis nonlinear shift Δl (1 = the exact Zhao shift).
+    Provisional default until the sweep on `sequences` (seed 0) runs."""
+    gamma: float = 0.0
+    """nonlinear: γ of the depth scaling S(D), in metres (S is 1 + γ·(1/D − 1/D_max)); 0 = no
+    depth scaling. Provisional default until the sweep on `sequences` (seed 0) runs."""
+    depth_min_m: float = 0.5
+    """S(D): depths are clipped to [depth_min_m, depth_max_m] (m)."""
+    depth_max_m: float = 18.0
+    """S(D): upper clip of the depth (m); S = 1 at this depth."""
+    depth_eps_m: float = 0.01
+    """S(D): ε added to the depth for numerical stability (m)."""
+    depth_max_dt_ms: float = 25.0
+    """A window uses the depth frame nearest to its end within this many ms, else none."""
+    depth_fill_holes: bool = True
+    """Fill one-pixel cracks of the depth image registered into the event camera (3×3 nearest)."""
+    imu_max_gap_ms: float = 10.0
+    """A window is flagged `imu_gap` when its IMU samples are spaced more than this (ms)."""
+    odometry_max_gap_ms: float = 200.0
+    """Pose samples further apart than this (ms) are not interpolated across."""
+    lookahead_ms: float = 50.0
+    """A window is processed once the log has passed its end by this much (ms): the depth
+    tolerance plus slack for message latency. Memory grows with it."""
+
+
 # --- end section: compensation ---
 
 # --- section: detection ---
@@ -137,9 +177,10 @@ class ScoringConfig:
 class DetectionConfig:
     """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring."""
 
-    smoothing_sigma_px: float = 0.0
-    """Gaussian smoothing of ρ (px, standard deviation); 0 disables it."""
-    open_px: int = 3
+    smoothing_sigma_px: float = 1.0
+    """Gaussian smoothing of ρ (px, standard deviation; pixels without events count as ρ = 0);
+    0 disables it. Averages out the scatter of ρ at pixels with few events."""
+    open_px: int = 2
     """Side of the square structuring element of the opening (px); below 2 disables it."""
     close_px: int = 5
     """Side of the square structuring element of the closing (px); below 2 disables it."""
@@ -157,6 +198,106 @@ class DetectionConfig:
 # --- end section: detection ---
 
 # --- section: planning ---
+@dataclass
+class ApfConfig:
+    """Planner gains and limits (SPEC §6). Forces are velocities (m/s); clearances in metres."""
+
+    k_att_1_s: float = 1.0
+    """Attraction gain: F_att = k_att (g − p), per second."""
+    d_att_m: float = 3.0
+    """Attraction saturates beyond this distance to the goal: ‖F_att‖ ≤ k_att·d_att (m)."""
+    k_rep_m4_s: float = 1.5
+    """Repulsion gain: F_rep = k_rep (1/d − 1/d0)(1/d²) n (m⁴/s)."""
+    k_rot_m3_s: float = 6.0
+    """Rotational gain: F_rot = k_rot (1/d − 1/d0)(1/d) t (m³/s); 0 is the classical APF."""
+    d0_m: float = 3.0
+    """Influence distance d0: obstacles with clearance d ≥ d0 exert no force (m)."""
+    d_min_m: float = 0.05
+    """Clearances below this are clipped to it inside the force formulas (m)."""
+    r_uav_m: float = 0.25
+    """UAV radius, part of every clearance (m)."""
+    v_max_m_s: float = 3.0
+    """Commanded speed limit (m/s)."""
+    horizon_s: float = 2.0
+    """Closest approach is searched on [0, horizon_s] (SPEC §5.8) (s)."""
+    collision_margin_m: float = 0.2
+    """A collision is predicted when the miss distance < r_obstacle + r_uav + margin (m)."""
+    static_speed_m_s: float = 0.5
+    """Obstacles observed slower than this enter at their observed position, not a prediction (m/s)."""
+    rot_degenerate_sin: float = 0.1
+    """|ĝ − (ĝ·n)n| below this on first contact: head-on, the side comes from the other obstacles'
+    repulsion, else from the fixed axis."""
+    rot_flip_sin: float = 0.5
+    """A remembered side is given up only when the goal side is opposite and |ĝ − (ĝ·n)n| ≥ this."""
+    rot_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """Fixed axis a (world): the degenerate tangent is ±normalize(n × a)."""
+    rot_side: str = "left"
+    """Side of the fixed-axis tangent in a head-on encounter: `left` (n × a) or `right`."""
+    roll_speed_m_s: float = 2.0
+    """Roll baseline: lateral escape speed added to the attraction while a collision is predicted."""
+    roll_hold_s: float = 0.5
+    """Roll baseline: the escape lasts at least this long once triggered (s)."""
+    roll_side: str = "left"
+    """Roll baseline: fixed escape side relative to the direction to the goal (`left`/`right`)."""
+    yaw_min_speed_m_s: float = 0.1
+    """The yaw command holds its last value when the horizontal command is slower than this (m/s)."""
+
+
+@dataclass
+class KinematicUavConfig:
+    """Closed-loop UAV model: first-order velocity tracking with limits (SPEC §6)."""
+
+    dt_s: float = 0.01
+    """Simulation and planner period (s)."""
+    tau_s: float = 0.15
+    """Velocity-tracking time constant: a = (v_cmd − v)/τ before clipping (s)."""
+    a_max_m_s2: float = 2.0
+    """Acceleration limit (m/s²)."""
+    v_max_m_s: float = 3.0
+    """Speed limit (m/s)."""
+    yaw_rate_max_rad_s: float = 1.5
+    """Yaw follows the yaw command at most this fast (rad/s); display only."""
+
+
+@dataclass
+class ScenarioConfig:
+    """Closed-loop scenarios: geometry, sensing and success (SPEC §6)."""
+
+    start_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """UAV start position in W (m); the aisle runs along +y."""
+    goal_m: tuple[float, float, float] = (0.0, 20.0, 1.0)
+    """Goal position in W (m)."""
+    goal_tolerance_m: float = 0.3
+    """The goal is reached within this distance (m)."""
+    time_limit_s: float = 15.0
+    """Success requires reaching the goal within this time (s)."""
+    ball_speed_m_s: float = 10.0
+    """Speed of the thrown balls (m/s)."""
+    ball_gap_m: float = 4.0
+    """two-balls: distance of the second ball behind the first, on the same line (m)."""
+    sense_range_m: float = 15.0
+    """Obstacles are observed only within this distance of the UAV (m)."""
+    latency_s: float = 0.02
+    """Observation latency: the planner sees obstacle states this old (s)."""
+    pos_noise_m: float = 0.05
+    """Standard deviation of observed obstacle positions, per axis, white per step (m)."""
+    vel_noise_m_s: float = 0.2
+    """Standard deviation of observed obstacle velocities, per axis, white per step (m/s)."""
+    occlusion: bool = True
+    """A sphere hidden behind a nearer sphere (line of sight) is not observed."""
+
+
+@dataclass
+class PlanningConfig:
+    """Planner (`evproc plan`): APF variants, open-loop replay, closed-loop benchmark (SPEC §6)."""
+
+    apf: ApfConfig = field(default_factory=ApfConfig)
+    uav: KinematicUavConfig = field(default_factory=KinematicUavConfig)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    replay_dt_s: float = 0.01
+    """Open loop: a command is computed at recorded poses at least this far apart (s)."""
+    track_max_age_s: float = 0.05
+    """Open loop: a track row older than this at the pose time is not used (s)."""
 # --- end section: planning ---
 
 
@@ -165,7 +306,9 @@ class Config:
     """The whole configuration; sections are added as the stages land."""
 
     io: IoConfig = field(default_factory=IoConfig)
+    compensation: CompensationConfig = field(default_factory=CompensationConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
 
 
 def to_dict(obj: Any) -> Any:

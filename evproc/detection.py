@@ -123,6 +123,24 @@ def mean_timestamp_image(
     Δt = t_end − t_start. Returns (ρ float32 H×W, 0 at pixels without events; counts int64 H×W).
     Events outside the image are ignored.
     """
+    rho, counts, _ = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
+    return rho, counts
+
+
+def _mean_timestamp(
+    x: np.ndarray,
+    y: np.ndarray,
+    t_ns: np.ndarray,
+    t_start_ns: int,
+    t_end_ns: int,
+    width: int,
+    height: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`mean_timestamp_image` plus the flat indices of the active pixels.
+
+    Full-image float temporaries and boolean indexing are avoided: on this kind of machine fresh
+    pages of large temporaries and scattered boolean masks cost more than the arithmetic.
+    """
     dt_ns = int(t_end_ns) - int(t_start_ns)
     if dt_ns <= 0:
         raise UsageError(f"window must have positive length, got {dt_ns} ns")
@@ -134,12 +152,12 @@ def mean_timestamp_image(
     rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns)
     counts = np.bincount(idx, minlength=n_pix)
     sums = np.bincount(idx, weights=rel, minlength=n_pix)
-    n_active = np.count_nonzero(counts)
-    # Whole-image arithmetic (no boolean indexing: it is slow on scattered masks).
-    tbar = sums / np.maximum(counts, 1)
-    mean = tbar.sum() / n_active if n_active else 0.0
-    rho = np.where(counts > 0, tbar - mean, 0.0).astype(np.float32)
-    return rho.reshape(height, width), counts.reshape(height, width)
+    active_idx = np.flatnonzero(counts)
+    rho = np.zeros(n_pix, dtype=np.float32)
+    if active_idx.size:
+        tbar = sums[active_idx] / counts[active_idx]
+        rho[active_idx] = tbar - tbar.mean()
+    return rho.reshape(height, width), counts.reshape(height, width), active_idx
 
 
 def smooth_rho(rho: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -161,21 +179,19 @@ def threshold_falanga(omega_norm_rad_s: float, a: float, b: float) -> float:
 
 
 def threshold_adaptive(
-    rho: np.ndarray,
-    active: np.ndarray,
+    rho_active: np.ndarray,
     omega_norm_rad_s: float,
     v_norm_m_s: float,
     cfg: ThresholdConfig,
 ) -> float:
     """The paper's motion-aware threshold (SPEC §5.3).
 
-    τ = μ_ρ + k_σ·σ_ρ + k_ω·‖ω‖ + k_v·‖v‖ + b, clipped to [τ_min, τ_max]; μ_ρ, σ_ρ over `active`.
+    τ = μ_ρ + k_σ·σ_ρ + k_ω·‖ω‖ + k_v·‖v‖ + b, clipped to [τ_min, τ_max]; μ_ρ, σ_ρ are the mean and
+    standard deviation of `rho_active`, the values of ρ at the pixels with events.
     """
-    n = np.count_nonzero(active)
-    if n:
-        r = (rho * active).ravel()
-        mu = float(r.sum(dtype=np.float64)) / n
-        sigma = float(np.sqrt(max(float(np.dot(r, r)) / n - mu * mu, 0.0)))
+    if rho_active.size:
+        mu = float(rho_active.mean(dtype=np.float64))
+        sigma = float(rho_active.std(dtype=np.float64))
     else:
         mu = sigma = 0.0
     tau = (mu + cfg.k_sigma * sigma + cfg.k_omega_s_rad * omega_norm_rad_s
@@ -184,15 +200,14 @@ def threshold_adaptive(
 
 
 def compute_threshold(
-    rho: np.ndarray,
-    active: np.ndarray,
+    rho_active: np.ndarray,
     omega_norm_rad_s: float,
     v_norm_m_s: float,
     cfg: ThresholdConfig,
 ) -> float:
-    """τ by `cfg.method` (adaptive | fixed | falanga)."""
+    """τ by `cfg.method` (adaptive | fixed | falanga); `rho_active`: ρ at the pixels with events."""
     if cfg.method == "adaptive":
-        return threshold_adaptive(rho, active, omega_norm_rad_s, v_norm_m_s, cfg)
+        return threshold_adaptive(rho_active, omega_norm_rad_s, v_norm_m_s, cfg)
     if cfg.method == "fixed":
         return threshold_fixed(cfg.fixed_b)
     if cfg.method == "falanga":
@@ -286,10 +301,10 @@ def detect(
     ρ → optional smoothing → τ (cfg.threshold) → mask ρ > τ on pixels with events → opening,
     closing → 8-connected components ≥ min area → oriented rectangles.
     """
-    rho, counts = mean_timestamp_image(x, y, t_ns, t_start_ns, t_end_ns, width, height)
+    rho, counts, active_idx = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
     active = counts > 0
     rho = smooth_rho(rho, cfg.smoothing_sigma_px)
-    tau = compute_threshold(rho, active, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
+    tau = compute_threshold(rho.ravel()[active_idx], omega_norm_rad_s, v_norm_m_s, cfg.threshold)
     mask = ((rho > tau) & active).view(np.uint8)
     mask = morphology(mask, cfg.open_px, cfg.close_px)
     labels, detections = components(mask, cfg.min_area_px, cfg.max_detections)

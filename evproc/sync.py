@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from evproc.config import CompensationConfig
 from evproc.errors import UsageError
 from evproc.geometry import slerp
-from evproc.types import DepthFrame, EventChunk, EventLabels, Events, ImuSample, ObstacleSet, Odometry, Segment
+from evproc.types import DepthFrame, EventChunk, EventLabels, Events, ObstacleSet, Odometry, Segment
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +106,24 @@ class SyncParams:
             raise UsageError("lookahead must be at least the depth tolerance")
         if self.imu_history < 0:
             raise UsageError("imu_history must be >= 0")
+
+    @staticmethod
+    def from_config(cfg: CompensationConfig, with_labels: bool = False) -> SyncParams:
+        """Parameters from the `compensation` config section (ms → ns)."""
+
+        def ns(ms: float) -> int:
+            return int(round(ms * 1e6))
+
+        return SyncParams(
+            window_ns=None if cfg.batch_events is not None else ns(cfg.window_ms),
+            batch_events=cfg.batch_events,
+            depth_max_dt_ns=ns(cfg.depth_max_dt_ms),
+            imu_history=max(cfg.imu_mean_samples, 1),
+            imu_max_gap_ns=ns(cfg.imu_max_gap_ms),
+            odometry_max_gap_ns=ns(cfg.odometry_max_gap_ms),
+            lookahead_ns=ns(cfg.lookahead_ms),
+            with_labels=with_labels,
+        )
 
 
 @dataclass

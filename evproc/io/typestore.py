@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import re
 from importlib import resources
 
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
@@ -66,13 +67,20 @@ def shared_ros1_typestore() -> Typestore:
 def parse_embedded(msgtype: str, text: str, encoding: str) -> dict[str, object]:
     """Parse a log-embedded definition (`ros1msg`/`ros2msg` text with `MSG:` sections, or `ros2idl`).
 
-    `#include` lines of IDL schemas (written by `ros2 bag record`) are dropped before parsing: the
-    included types follow in the same schema text.
+    `ros2idl` schemas (as `ros2 bag record` writes them) hold one `IDL: pkg/msg/Type` section per
+    type, separated by lines of `=`, with `#include` lines that name the other sections: each
+    section is parsed on its own, without its includes.
     """
-    if encoding == "ros2idl":
-        cleaned = "\n".join(line for line in text.splitlines() if not line.lstrip().startswith("#include"))
-        return dict(get_types_from_idl(cleaned))
-    return dict(get_types_from_msg(text, msgtype))
+    if encoding != "ros2idl":
+        return dict(get_types_from_msg(text, msgtype))
+    types: dict[str, object] = {}
+    for section in re.split(r"^=+\s*$", text, flags=re.MULTILINE):
+        body = "\n".join(
+            line for line in section.splitlines() if not line.startswith("IDL:") and not line.lstrip().startswith("#include")
+        )
+        if body.strip():
+            types.update(get_types_from_idl(body))
+    return types
 
 
 def register_embedded(typestore: Typestore, defs: dict[str, tuple[str, str]]) -> list[str]:
@@ -88,6 +96,6 @@ def register_embedded(typestore: Typestore, defs: dict[str, tuple[str, str]]) ->
             types = parse_embedded(msgtype, text, encoding)
             add_missing(typestore, types)
         except Exception as exc:  # rosbags raises several unrelated classes on bad definitions
-            logger.warning("cannot parse the embedded definition of %s: %s", msgtype, exc)
+            logger.warning("cannot parse the embedded definition of %s: %s", msgtype, str(exc).splitlines()[0][:200])
             failed.append(msgtype)
     return failed

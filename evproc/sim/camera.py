@@ -108,7 +108,7 @@ def pixel_rays(camera: CameraModel) -> np.ndarray:
         x = (pix[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
         return np.stack([x, y, np.ones_like(x)], axis=1)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    xy = cv2.undistortPointsIter(pix.reshape(-1, 1, 2), camera.K, camera.D, None, None, criteria).reshape(-1, 2)
+    xy = cv2.undistortPoints(pix.reshape(-1, 1, 2), camera.K, camera.D, None, None, None, criteria).reshape(-1, 2)
     Kinv = np.linalg.inv(camera.K)
     target = (pix @ Kinv[:2, :2].T) + Kinv[:2, 2]  # distorted normalised coordinates of pixel centres
     eps = 1e-6

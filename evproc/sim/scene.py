@@ -152,7 +152,7 @@ def _mip(img: np.ndarray, soften_texels: float = 1.0) -> MipTexture:
 
     base = np.clip(img, 0.02, 1.0).astype(np.float32)
     if soften_texels > 0:
-        base = cv2.GaussianBlur(base, (0, 0), soften_texels, borderType=cv2.BORDER_WRAP if hasattr(cv2, "BORDER_WRAP") else cv2.BORDER_REFLECT)
+        base = cv2.GaussianBlur(base, (0, 0), soften_texels, borderType=cv2.BORDER_REFLECT)
     levels = [base]
     while min(levels[-1].shape) > 4:
         levels.append(cv2.pyrDown(levels[-1]))

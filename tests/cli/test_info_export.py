@@ -1,0 +1,143 @@
+"""Smoke and error tests of `evproc info` and `evproc export` (exit codes, outputs, one-line errors)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.cli.run import run
+from tests.synthetic_logs import HEIGHT, WIDTH, make_content, write_with_evproc, write_with_rosbags
+
+
+@pytest.fixture(scope="module")
+def content():
+    return make_content(seed=1, messages_n=4, per_message=30)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory, content):
+    d = tmp_path_factory.mktemp("cli")
+    return {
+        "mcap": write_with_evproc(d / "a.mcap", "mcap", content),
+        "rosbag1": write_with_rosbags(d / "b.bag", "rosbag1", content),
+        "rosbag2": write_with_rosbags(d / "c_bag", "rosbag2-sqlite3", content),
+    }
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1", "rosbag2"])
+def test_info_json(logs, content, fmt):
+    code, out, err = run("info", logs[fmt], "--json")
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["format"] == fmt
+    assert s["events"]["count"] == len(content.all_events)
+    assert (s["events"]["width"], s["events"]["height"]) == (WIDTH, HEIGHT)
+    assert s["events"]["triggers"] == 0
+    assert s["camera"]["width"] == WIDTH and s["camera"]["fx"] == pytest.approx(255.5)
+    assert s["streams"]["events"] == "/dvs/events"
+    topics = {t["name"]: t for t in s["topics"]}
+    assert topics["/dvs/events"]["type"] == "dvs_msgs/msg/EventArray"
+    assert topics["/dvs/events"]["count"] == len(content.events)
+    assert s["end_ns"] >= s["start_ns"] and s["duration_s"] == pytest.approx((s["end_ns"] - s["start_ns"]) / 1e9)
+    assert s["events"]["rate_ev_s"] == pytest.approx(len(content.all_events) / s["duration_s"])
+
+
+def test_info_text(logs):
+    code, out, _ = run("info", logs["rosbag1"])
+    assert code == 0
+    assert "dvs_msgs/msg/EventArray" in out and f"{WIDTH}x{HEIGHT}" in out and "/dvs/imu" in out
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1", "rosbag2"])
+def test_export_npz_and_txt(logs, content, tmp_path, fmt):
+    want = content.all_events
+    code, _, err = run("export", logs[fmt], "--out", tmp_path / "e.npz")
+    assert code == 0, err
+    data = np.load(tmp_path / "e.npz")
+    assert {k: data[k].dtype for k in data} == {"t_ns": np.int64, "x": np.uint16, "y": np.uint16, "p": np.int8}
+    for name in ("t_ns", "x", "y", "p"):
+        np.testing.assert_array_equal(data[name], getattr(want, name))
+    code, _, err = run("export", logs[fmt], "--out", tmp_path / "e.txt")
+    assert code == 0, err
+    lines = (tmp_path / "e.txt").read_text().splitlines()
+    assert len(lines) == len(want)
+    t0 = int(want.t_ns[0])
+    assert lines[0] == f"{t0 // 10**9}.{t0 % 10**9:09d} {want.x[0]} {want.y[0]} {int(want.p[0] > 0)}"
+
+
+def test_export_refuses_to_clobber(logs, tmp_path):
+    out = tmp_path / "e.npz"
+    out.write_bytes(b"precious")
+    code, _, err = run("export", logs["mcap"], "--out", out)
+    assert code == 3 and "exists already" in err and out.read_bytes() == b"precious"
+    code, _, _ = run("export", logs["mcap"], "--out", out, "--force")
+    assert code == 0 and out.read_bytes() != b"precious"
+
+
+def _file(name: str, data: bytes):
+    def make(p):
+        (p / name).write_bytes(data)
+        return p / name
+
+    return make
+
+
+def _folder(p):
+    (p / "folder").mkdir()
+    return p / "folder"
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda p: p / "missing.bag", "no such file"),
+        (_file("empty.mcap", b""), "file is empty"),
+        (_file("noise.bag", np.random.default_rng(0).bytes(4096)), "unknown file signature"),
+        (_file("fake.mcap", b"\x89MCAP0\r\n" + b"\x00" * 64), "not a readable MCAP file"),
+        (_file("fake.bag", b"#ROSBAG V2.0\n" + b"\x01" * 64), "not a readable ROS 1 bag"),
+        (_folder, "not a ROS 2 bag"),
+    ],
+)
+def test_bad_input_one_line_exit_3(tmp_path, make, message):
+    path = make(tmp_path)
+    code, out, err = run("info", path)
+    assert code == 3
+    assert err.count("\n") == 1 and err.startswith(f"evproc: error: {path}: ") and message in err
+    assert "Traceback" not in err and out == ""
+
+
+def test_usage_error_exit_2(logs, tmp_path):
+    code, _, err = run("export", logs["mcap"], "--out", tmp_path / "e.csv")
+    assert code == 2 and "must end in .npz or .txt" in err
+    code, _, _ = run("info")
+    assert code == 2
+
+
+def test_missing_stream_override(logs):
+    code, _, err = run("info", logs["mcap"], "--events-topic", "/nope")
+    assert code == 3 and "/nope" in err
+
+
+def test_cli_starts_without_heavy_modules(logs):
+    """`evproc --help` and `evproc info` must not import pandas, matplotlib or OpenCV."""
+    code = (
+        "import sys\n"
+        "from tests.cli.run import run\n"
+        f"assert run('--help')[0] == 0\n"
+        f"assert run('info', {str(logs['mcap'])!r})[0] == 0\n"
+        "heavy = [m for m in ('pandas', 'matplotlib', 'cv2') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_console_script_exit_code(tmp_path):
+    """The installed entry point maps errors the same way (a real process, real exit code)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "evproc.cli.main", "info", str(tmp_path / "nope.mcap")], capture_output=True, text=True
+    )
+    assert proc.returncode == 3 and proc.stderr.startswith("evproc: error:") and "Traceback" not in proc.stderr
