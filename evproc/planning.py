@@ -751,7 +751,7 @@ def run_scenario(scenario: Scenario, planner: str, cfg: PlanningConfig, kernel: 
         for b in scenario.balls:
             if b.id in thrown and t_obs >= thrown[b.id][2]:
                 b0, vb, tb, rb = thrown[b.id]
-                seen.append((b.id, b0 + vb * (t_obs - tb) + pos_noise[k, j + 1], vb + vel_noise[k, j + 1], rb))
+                seen.append((b.id, b0 + vb * (t_obs - tb) + pos_noise[k, j], vb + vel_noise[k, j], rb))
             j += 1
         seen = [o for o in seen if np.linalg.norm(o[1] - p) - o[3] <= sc.sense_range_m]
         if sc.occlusion and len(seen) > 1:

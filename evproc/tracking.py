@@ -1,9 +1,10 @@
 """Detections to 3D, tracking in the world frame, prediction and collision test (SPEC §5.6–5.8).
 
 Frames: camera optical C (x right, y down, z forward), world W (z up). A pose `R_world_cam`,
-`p_world_cam` maps C into W: p_W = R_world_cam @ p_C + p_world_cam. Depth images are z-depth in
-metres (NaN invalid), already registered into the event camera's undistorted pixel grid (the same
-ideal pinhole `K` as the compensated events; registration lives in `evproc.geometry`).
+`p_world_cam` maps C into W: p_W = R_world_cam @ p_C + p_world_cam. Depth images here are z-depth
+in metres (NaN invalid) on the event camera's undistorted pixel grid (the ideal pinhole `K` of the
+compensated events). Registration of the depth camera into the event camera is done elsewhere
+(`evproc.compensation.DepthRegistration`, raw grid); `depth_on_undistorted_grid` resamples it.
 """
 
 from __future__ import annotations
@@ -12,17 +13,43 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from evproc.config import CollisionConfig, DepthLookupConfig, TrackerConfig
 from evproc.detection import Detection
 from evproc.errors import InputError
+from evproc.geometry import pinhole_rays, project_points
+from evproc.types import CameraModel
 
 log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------------------
 # 3D from depth (SPEC §5.6)
+
+
+def raw_pixel_map(camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Raw (distorted) pixel position of every pixel of the undistorted grid (same W×H and `K`).
+
+    Float32 H×W maps for `cv2.remap`: `map_x[v, u], map_y[v, u]` = where the ray through
+    undistorted pixel (u, v) lands on the sensor.
+    """
+    ys, xs = np.mgrid[0:camera.height, 0:camera.width]
+    x, y, _ = project_points(pinhole_rays(camera, xs.ravel(), ys.ravel()), camera, distort=True)
+    shape = (camera.height, camera.width)
+    return x.reshape(shape).astype(np.float32), y.reshape(shape).astype(np.float32)
+
+
+def depth_on_undistorted_grid(
+    depth_raw_m: np.ndarray, maps: tuple[np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """Depth registered on the event camera's raw pixel grid (what `DepthRegistration.register`
+    returns) → the same z-depth on the undistorted grid of the compensated events (nearest
+    pixel; NaN outside the sensor). `maps` from `raw_pixel_map`."""
+    return cv2.remap(np.asarray(depth_raw_m, dtype=np.float32), maps[0], maps[1],
+                     interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=float("nan"))
 
 
 def nearest_depth_mode(depths_m: np.ndarray, cfg: DepthLookupConfig) -> float | None:

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "simulate": ("evproc.cli.simulate", "simulate", "Generate a warehouse flight log with ground truth."),
     "compensate": ("evproc.cli.compensate", "compensate", "Ego-motion compensation and density tables."),
     "plan": ("evproc.cli.plan", "plan", "APF planner: open-loop replay or closed-loop benchmark."),
+    "bench": ("evproc.cli.bench", "bench", "Measure each stage's throughput against references."),
 }
 
 

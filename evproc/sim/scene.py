@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 TEXEL_M = 0.01
+MIP_LEVELS = 7
+"""Mip levels 0..6: texels of 1 cm to 64 cm."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,11 @@ class MipTexture:
     @property
     def shape(self) -> tuple[int, int]:
         return self.levels[0].shape  # type: ignore[return-value]
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        """(u, v) extent in metres of one period of the texture."""
+        return self.shape[1] * TEXEL_M, self.shape[0] * TEXEL_M
 
 
 @dataclass(frozen=True)
@@ -154,13 +161,15 @@ def _mip(img: np.ndarray, soften_texels: float = 1.0) -> MipTexture:
     if soften_texels > 0:
         base = cv2.GaussianBlur(base, (0, 0), soften_texels, borderType=cv2.BORDER_REFLECT)
     levels = [base]
-    while min(levels[-1].shape) > 4:
-        levels.append(cv2.pyrDown(levels[-1]))
+    for _ in range(MIP_LEVELS - 1):
+        levels.append(cv2.pyrDown(levels[-1], borderType=cv2.BORDER_REFLECT))
     return MipTexture(levels)
 
 
 def _shape(u_m: float, v_m: float) -> tuple[int, int]:
-    return int(round(v_m / TEXEL_M)), int(round(u_m / TEXEL_M))
+    """Texture shape (rows = v, columns = u) rounded to a multiple of 2**(MIP_LEVELS-1) texels."""
+    m = 2 ** (MIP_LEVELS - 1)
+    return m * max(1, int(round(v_m / TEXEL_M / m))), m * max(1, int(round(u_m / TEXEL_M / m)))
 
 
 def build_scene(geometry: AisleGeometry, seed: int, balls: list[Ball] | None = None,
