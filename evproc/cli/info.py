@@ -18,8 +18,9 @@ def _size(path: Path) -> int:
 
 
 def _when(t_ns: int) -> str:
-    stamp = datetime.fromtimestamp(t_ns / 1e9, tz=UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
-    return f"{stamp} UTC ({t_ns / 1e9:.9f})"
+    sec, nsec = divmod(t_ns, 1_000_000_000)
+    stamp = datetime.fromtimestamp(sec, tz=UTC).strftime("%Y-%m-%d %H:%M:%S")
+    return f"{stamp}.{nsec:09d} UTC ({sec}.{nsec:09d} s)"
 
 
 def format_summary(s: dict, size_bytes: int) -> str:

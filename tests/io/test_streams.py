@@ -1,0 +1,85 @@
+"""Stream selection rules, the static transform tree, and bounded memory while iterating."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from evproc.errors import InputError
+from evproc.io.reader import Log, TfTree, open_log
+from evproc.io.writer import LogWriter
+from evproc.types import CameraModel, Events, Transform
+from tests.synthetic_logs import CAMERA
+
+
+def _rot_z(a: float) -> np.ndarray:
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def test_tf_tree_composes_and_inverts():
+    tree = TfTree([
+        Transform("world", "base", _rot_z(0.3), np.array([1.0, 2.0, 3.0])),
+        Transform("base", "cam", _rot_z(-0.1), np.array([0.1, 0.0, 0.0])),
+    ])  # fmt: skip
+    p_cam = np.array([0.5, -0.2, 4.0])
+    w_c = tree.lookup("world", "cam")
+    expected = _rot_z(0.3) @ (_rot_z(-0.1) @ p_cam + [0.1, 0, 0]) + [1, 2, 3]
+    np.testing.assert_allclose(w_c.R @ p_cam + w_c.t, expected)
+    c_w = tree.lookup("cam", "world")
+    np.testing.assert_allclose(c_w.R @ expected + c_w.t, p_cam)
+    with pytest.raises(InputError, match="no transform"):
+        tree.lookup("cam", "elsewhere")
+
+
+def _cam(w: int, h: int, frame: str) -> CameraModel:
+    return CameraModel(w, h, CAMERA.K, CAMERA.D, "plumb_bob", frame)
+
+
+def test_event_camera_info_by_frame_then_size_then_name():
+    infos = {"/a/camera_info": _cam(640, 480, "rgb"), "/b/camera_info": _cam(346, 260, "davis")}
+    assert Log._match_camera(infos, "davis", (640, 480), ()) == "/b/camera_info"  # frame wins over size
+    assert Log._match_camera(infos, "other", (346, 260), ()) == "/b/camera_info"  # then size
+    assert Log._match_camera(infos, None, None, ("a/",)) == "/a/camera_info"  # then topic name
+    assert Log._match_camera(infos, None, None, ("dvs",)) is None
+
+
+def test_camera_found_by_frame_not_topic_name(tmp_path):
+    path = tmp_path / "x.mcap"
+    ev = Events(np.array([1, 2]), np.array([1, 2], np.uint16), np.array([1, 2], np.uint16), np.array([1, -1], np.int8))
+    with LogWriter(path) as w:
+        w.write_camera_info("/cam0/info", 0, _cam(640, 480, "rgb_optical"))
+        w.write_camera_info("/cam1/info", 0, _cam(346, 260, "ev_optical"))
+        w.write_events("/sensor/stream", 5, "ev_optical", 346, 260, ev)
+    with open_log(path) as log:
+        assert log.streams["events"] == "/sensor/stream"
+        assert log.streams["camera_info"] == "/cam1/info" and log.camera.width == 346
+
+
+def _write_long(path, fmt: str, messages_n: int) -> None:
+    rng = np.random.default_rng(0)
+    n = 2000
+    ev = Events(
+        np.arange(n, dtype=np.int64), rng.integers(0, 240, n).astype(np.uint16),
+        rng.integers(0, 180, n).astype(np.uint16), np.ones(n, np.int8),
+    )  # fmt: skip
+    with LogWriter(path, fmt) as w:
+        for k in range(messages_n):
+            w.write_events("/dvs/events", k * 10**6, "cam", 240, 180, Events(ev.t_ns + k * 10**6, ev.x, ev.y, ev.p))
+
+
+@pytest.mark.parametrize(("fmt", "name"), [("mcap", "l.mcap"), ("rosbag1", "l.bag"), ("rosbag2", "l_bag")])
+def test_iteration_memory_does_not_grow_with_length(tmp_path, fmt, name):
+    peaks = []
+    for messages_n in (100, 800):
+        path = tmp_path / f"{messages_n}_{name}"
+        _write_long(path, fmt, messages_n)
+        with open_log(path) as log:
+            tracemalloc.start()
+            count = sum(len(item.events) for _k, item in log.iter_streams(["events"]))
+            peaks.append(tracemalloc.get_traced_memory()[1])
+            tracemalloc.stop()
+        assert count == 2000 * messages_n
+    # 8x the log, same working set (one message and one chunk); 16 MB of 8x data would be ~6x
+    assert peaks[1] < 1.5 * peaks[0] + 2e6, peaks
