@@ -57,6 +57,8 @@ def format_summary(s: dict, size_bytes: int) -> str:
         )
     else:
         lines.append("Camera:            none (no CameraInfo for the event camera)")
+    if s.get("damage"):
+        lines.append(f"Damaged:           {s['damage']}")
     return "\n".join(lines)
 
 

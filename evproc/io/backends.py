@@ -12,6 +12,7 @@ from __future__ import annotations
 import heapq
 import logging
 import sqlite3
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,8 @@ class Backend:
     topics: dict[str, TopicInfo]
     start_ns: int
     end_ns: int
+    damage: str | None = None
+    """What could not be read of a damaged (e.g. truncated) container, or None."""
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         raise NotImplementedError
@@ -64,11 +67,17 @@ class Rosbag1Backend(Backend):
     def __init__(self, path: Path) -> None:
         from rosbags.rosbag1 import Reader, ReaderError
 
+        self._scan: _Ros1Scan | None = None
         self._reader = Reader(path)
         try:
             self._reader.open()
-        except ReaderError as exc:
-            raise LogFormatError(f"not a readable ROS 1 bag: {exc}", path) from None
+        except ReaderError as exc:  # unindexed (recording cut short) or damaged index: scan records
+            self._scan = _Ros1Scan(path, f"damaged ROS 1 bag ({exc})")
+            self.topics, self.start_ns, self.end_ns = self._scan.topics, self._scan.start_ns, self._scan.end_ns
+            self.damage = self._scan.damage
+            if not self.topics:
+                raise LogFormatError(f"not a readable ROS 1 bag: {exc}", path) from None
+            return
         self.topics = {}
         for conn in self._reader.connections:
             msgtype = ros2_typename(conn.msgtype)
@@ -83,6 +92,9 @@ class Rosbag1Backend(Backend):
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         wanted = set(topics)
+        if self._scan is not None:
+            yield from self._scan.messages(wanted)
+            return
         conns = [c for c in self._reader.connections if c.topic in wanted]
         if not conns:
             return
@@ -90,7 +102,215 @@ class Rosbag1Backend(Backend):
             yield conn.topic, int(t_ns), raw
 
     def close(self) -> None:
-        self._reader.close()
+        if self._scan is None:
+            self._reader.close()
+
+
+class _Ros1Scan:
+    """Sequential reader of a ROS 1 bag's records (format 2.0) for bags without a usable index.
+
+    Records: `u32 header_len, header (u32 len + "name=value" fields), u32 data_len, data`; op 0x05
+    chunks hold connection (0x07) and message (0x02) records, compressed `none`, `bz2` or `lz4`.
+    Reading stops at the first damaged record; messages come in file order.
+    """
+
+    def __init__(self, path: Path, reason: str) -> None:
+        self.path = path
+        self.conns: dict[int, TopicInfo] = {}
+        self.topics: dict[str, TopicInfo] = {}
+        start, end, count, good = None, None, 0, 13
+        for kind, conn, t_ns, _data, position in self._records():
+            if kind == "conn":
+                continue
+            info = self.conns.get(conn)
+            if info is not None:
+                info.count += 1
+                count += 1
+                start = t_ns if start is None else min(start, t_ns)
+                end = t_ns if end is None else max(end, t_ns)
+            good = position
+        self.start_ns, self.end_ns = (start or 0), (end or 0)
+        size = path.stat().st_size
+        lost = max(size - good, 0)
+        self.damage = (
+            f"{reason}; read {count} messages from the intact first {good / 2**20:.2f} MiB, "
+            f"{lost / 2**20:.2f} MiB ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
+        )
+        logger.warning("%s: %s", path, self.damage)
+
+    @staticmethod
+    def _fields(header: bytes) -> dict[str, bytes]:
+        fields, pos = {}, 0
+        while pos + 4 <= len(header):
+            (n,) = struct.unpack_from("<I", header, pos)
+            pos += 4
+            name, _, value = header[pos : pos + n].partition(b"=")
+            fields[name.decode(errors="replace")] = value
+            pos += n
+        return fields
+
+    def _parse(self, buf: bytes | memoryview, pos: int, end: int) -> Iterator[tuple[int, dict[str, bytes], memoryview, int]]:
+        view = memoryview(buf)
+        while pos + 4 <= end:
+            (hlen,) = struct.unpack_from("<I", view, pos)
+            if pos + 8 + hlen > end:
+                return
+            header = bytes(view[pos + 4 : pos + 4 + hlen])
+            (dlen,) = struct.unpack_from("<I", view, pos + 4 + hlen)
+            dstart = pos + 8 + hlen
+            if dstart + dlen > end:
+                return
+            fields = self._fields(header)
+            op = fields.get("op", b"\xff")[0]
+            yield op, fields, view[dstart : dstart + dlen], dstart + dlen
+            pos = dstart + dlen
+
+    def _records(self) -> Iterator[tuple[str, int, int, memoryview, int]]:
+        """Yield ("conn"|"msg", conn id, t_ns, data, file position after the record)."""
+        import bz2
+
+        import lz4.frame
+
+        with self.path.open("rb") as fh:
+            if fh.read(13) != b"#ROSBAG V2.0\n":
+                return
+            while True:
+                head = fh.read(4)
+                if len(head) < 4:
+                    return
+                (hlen,) = struct.unpack("<I", head)
+                header = fh.read(hlen)
+                size = fh.read(4)
+                if len(header) < hlen or len(size) < 4:
+                    return
+                (dlen,) = struct.unpack("<I", size)
+                payload = fh.read(dlen)
+                if len(payload) < dlen:
+                    return
+                position = fh.tell()
+                fields = self._fields(header)
+                op = fields.get("op", b"\xff")[0]
+                if op == 0x05:
+                    compression = fields.get("compression", b"none").decode(errors="replace")
+                    try:
+                        if compression == "none":
+                            inner: bytes = payload
+                        elif compression == "bz2":
+                            inner = bz2.decompress(payload)
+                        elif compression == "lz4":
+                            inner = lz4.frame.decompress(payload)
+                        else:
+                            return
+                    except Exception:  # a damaged chunk: stop here
+                        return
+                    yield from self._inner(inner, position)
+                elif op in (0x02, 0x07):
+                    yield from self._inner_one(op, fields, memoryview(payload), position)
+
+    def _inner(self, buf: bytes | memoryview, position: int) -> Iterator[tuple[str, int, int, memoryview, int]]:
+        for op, fields, payload, _pos in self._parse(buf, 0, len(buf)):
+            yield from self._inner_one(op, fields, payload, position)
+
+    def _inner_one(self, op: int, fields: dict[str, bytes], payload: memoryview, position: int) -> Iterator[tuple[str, int, int, memoryview, int]]:
+        if "conn" not in fields or len(fields["conn"]) != 4:
+            return
+        (conn,) = struct.unpack("<I", fields["conn"])
+        if op == 0x07:
+            if conn not in self.conns:
+                c = self._fields(bytes(payload))
+                topic = fields.get("topic", c.get("topic", b"")).decode(errors="replace")
+                msgtype = ros2_typename(c.get("type", b"").decode(errors="replace"))
+                info = self.topics.get(topic)
+                if info is None:
+                    info = TopicInfo(topic, msgtype, 0, c.get("message_definition", b"").decode(errors="replace"), "ros1msg")
+                    self.topics[topic] = info
+                self.conns[conn] = info
+            yield "conn", conn, 0, payload, position
+        elif op == 0x02 and "time" in fields and len(fields["time"]) == 8:
+            sec, nsec = struct.unpack("<II", fields["time"])
+            yield "msg", conn, sec * 1_000_000_000 + nsec, payload, position
+
+    def messages(self, topics: set[str]) -> Iterator[RawMessage]:
+        for kind, conn, t_ns, data, _pos in self._records():
+            if kind == "msg":
+                info = self.conns.get(conn)
+                if info is not None and info.name in topics:
+                    yield info.name, t_ns, bytes(data)
+
+
+class _IndexedMcap:
+    """An MCAP file with a summary section: topics from the summary, messages in log-time order."""
+
+    def __init__(self, path: Path, handle: Any) -> None:
+        from mcap.reader import make_reader
+
+        self.reader = make_reader(handle)
+        summary = self.reader.get_summary()
+        if summary is None:
+            raise LogFormatError("MCAP file has no summary section", path)
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        self.channels = [(c, summary.schemas.get(c.schema_id), int(counts.get(cid, 0))) for cid, c in summary.channels.items()]
+        stats = summary.statistics
+        self.span = (stats.message_start_time, stats.message_end_time) if stats and stats.message_count else None
+        self.damage: str | None = None
+
+    def messages(self, topics: list[str]) -> Iterator[RawMessage]:
+        for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):
+            yield channel.topic, int(message.log_time), message.data
+
+
+class _ScannedMcap:
+    """An MCAP file without a usable summary (unfinished or truncated recording): read record by
+    record up to the first damaged byte, in file order (MCAP writers write in arrival order)."""
+
+    def __init__(self, path: Path, reason: str) -> None:
+        self.path = path
+        self.channels_by_id: dict[int, Any] = {}
+        self.schemas: dict[int, Any] = {}
+        counts: dict[int, int] = {}
+        start, end = None, None
+        good = 0
+        size = path.stat().st_size
+        for record, position in self._records():
+            kind = type(record).__name__
+            if kind == "Schema":
+                self.schemas[record.id] = record
+            elif kind == "Channel":
+                self.channels_by_id[record.id] = record
+            elif kind == "Message":
+                counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
+                start = record.log_time if start is None else min(start, record.log_time)
+                end = record.log_time if end is None else max(end, record.log_time)
+            good = position
+        self.channels = [(c, self.schemas.get(c.schema_id), counts.get(cid, 0)) for cid, c in self.channels_by_id.items()]
+        self.span = (start, end) if start is not None else None
+        lost = max(size - good, 0)
+        self.damage = (
+            f"{reason}; read {sum(counts.values())} messages from the intact first {good / 2**20:.2f} MiB, "
+            f"{lost / 2**20:.2f} MiB ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
+        )
+        logger.warning("%s: %s", path, self.damage)
+
+    def _records(self) -> Iterator[tuple[Any, int]]:
+        from mcap.stream_reader import StreamReader
+
+        with self.path.open("rb") as handle:
+            reader = StreamReader(handle, record_size_limit=2**31)
+            it = reader.records
+            while True:
+                try:
+                    record = next(it)
+                except StopIteration:
+                    return
+                except Exception:  # truncated or corrupt from here on: keep what was read
+                    return
+                yield record, handle.tell()
+
+    def messages(self, topics: list[str]) -> Iterator[RawMessage]:
+        wanted = {cid for cid, c in self.channels_by_id.items() if c.topic in topics}
+        for record, _pos in self._records():
+            if type(record).__name__ == "Message" and record.channel_id in wanted:
+                yield self.channels_by_id[record.channel_id].topic, int(record.log_time), record.data
 
 
 class McapBackend(Backend):
@@ -100,52 +320,47 @@ class McapBackend(Backend):
     cdr = True
 
     def __init__(self, files: list[Path], display: Path) -> None:
-        from mcap.reader import make_reader
-
         self._files = []
-        self._readers = []
+        self._sources: list[_IndexedMcap | _ScannedMcap] = []
         self.topics = {}
-        starts, ends = [], []
+        starts, ends, damage = [], [], []
         for path in files:
             handle = path.open("rb")
             self._files.append(handle)
+            source: _IndexedMcap | _ScannedMcap
             try:
-                reader = make_reader(handle)
-                summary = reader.get_summary()
-            except Exception as exc:  # the mcap library raises many classes on corrupt files
-                raise LogFormatError(f"not a readable MCAP file: {exc}", path) from None
-            self._readers.append(reader)
-            if summary is None:
-                raise LogFormatError("MCAP file has no summary section (unfinished recording?)", path)
-            counts = summary.statistics.channel_message_counts if summary.statistics else {}
-            for cid, channel in summary.channels.items():
+                source = _IndexedMcap(path, handle)
+            except Exception as exc:  # the mcap library raises many classes on damaged files
+                source = _ScannedMcap(path, f"damaged MCAP file ({type(exc).__name__})")
+                if not source.channels:
+                    raise LogFormatError(f"not a readable MCAP file: {exc}", path) from None
+            self._sources.append(source)
+            if source.damage:
+                damage.append(f"{path.name}: {source.damage}")
+            for channel, schema, count in source.channels:
                 if channel.message_encoding != "cdr":
                     logger.info("%s: skipping topic %s with encoding %s", path, channel.topic, channel.message_encoding)
                     continue
-                schema = summary.schemas.get(channel.schema_id)
-                name = ros2_typename(schema.name) if schema else ""
                 info = self.topics.get(channel.topic)
                 if info is None:
+                    name = ros2_typename(schema.name) if schema else ""
                     text = schema.data.decode(errors="replace") if schema else ""
                     info = TopicInfo(channel.topic, name, 0, text, schema.encoding if schema else "")
                     self.topics[channel.topic] = info
-                info.count += int(counts.get(cid, 0))
-            if summary.statistics and summary.statistics.message_count:
-                starts.append(summary.statistics.message_start_time)
-                ends.append(summary.statistics.message_end_time)
+                info.count += count
+            if source.span:
+                starts.append(source.span[0])
+                ends.append(source.span[1])
         self.start_ns = int(min(starts)) if starts else 0
         self.end_ns = int(max(ends)) if ends else 0
+        self.damage = "; ".join(damage) or None
         self._display = display
-
-    def _iter_one(self, reader: Any, topics: list[str]) -> Iterator[RawMessage]:
-        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-            yield channel.topic, int(message.log_time), message.data
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         wanted = [t for t in topics if t in self.topics]
         if not wanted:
             return
-        streams = [self._iter_one(r, wanted) for r in self._readers]
+        streams = [source.messages(wanted) for source in self._sources]
         yield from streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda m: m[1])
 
     def close(self) -> None:
@@ -159,15 +374,23 @@ class SqliteBackend(Backend):
     format = "rosbag2"
     cdr = True
 
-    def __init__(self, files: list[Path], meta_types: dict[str, str]) -> None:
+    def __init__(self, files: list[Path]) -> None:
+        self._paths = files
+        self._damaged: set[Path] = set()
         self._dbs = []
         self.topics = {}
         self._ids: list[dict[int, str]] = []
         starts, ends = [], []
+        self._copies: list[Path] = []
         for path in files:
             try:
                 db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-                tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+                try:
+                    tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+                except sqlite3.DatabaseError:
+                    db.close()
+                    db = self._open_truncated(path)
+                    tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
                 if not {"topics", "messages"} <= tables:
                     raise LogFormatError("sqlite file has no rosbag2 tables", path)
                 defs = {}
@@ -186,9 +409,16 @@ class SqliteBackend(Backend):
                     if info is None:
                         text, enc = defs.get(typ, ("", ""))
                         self.topics[name] = info = TopicInfo(name, ros2_typename(typ), 0, text, enc)
-                for tid, count, tmin, tmax in db.execute(
-                    "SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) FROM messages GROUP BY topic_id"
-                ):
+                try:
+                    rows = db.execute(
+                        "SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) FROM messages GROUP BY topic_id"
+                    ).fetchall()
+                except sqlite3.DatabaseError as exc:
+                    rows = self._scan_damaged(db, path, exc)
+                else:
+                    if path in self._damaged:  # header repaired and every row readable
+                        rows = self._scan_damaged(db, path, sqlite3.DatabaseError("file truncated"))
+                for tid, count, tmin, tmax in rows:
                     if tid in ids:
                         self.topics[ids[tid]].count += count
                         starts.append(tmin)
@@ -200,23 +430,74 @@ class SqliteBackend(Backend):
         self.start_ns = int(min(starts)) if starts else 0
         self.end_ns = int(max(ends)) if ends else 0
 
-    def _iter_one(self, db: sqlite3.Connection, ids: dict[int, str], topics: set[str]) -> Iterator[RawMessage]:
+    def _open_truncated(self, path: Path) -> sqlite3.Connection:
+        """Open a truncated `.db3` through a temporary copy whose header no longer claims the lost
+        pages (the in-header size is invalidated, so sqlite sizes the file by its length)."""
+        import tempfile
+
+        with path.open("rb") as src:
+            head = bytearray(src.read(100))
+            if len(head) < 100 or not head.startswith(b"SQLite format 3\x00"):
+                raise sqlite3.DatabaseError("not an sqlite3 file")
+            fd, name = tempfile.mkstemp(suffix=".db3", prefix="evproc-recover-")
+            copy = Path(name)
+            self._copies.append(copy)
+            head[92:96] = (int.from_bytes(head[24:28], "big") ^ 1).to_bytes(4, "big")
+            with open(fd, "wb") as dst:
+                dst.write(head)
+                while block := src.read(1 << 20):
+                    dst.write(block)
+        self._damaged.add(path)
+        return sqlite3.connect(f"file:{copy}?mode=ro", uri=True)
+
+    def _scan_damaged(self, db: sqlite3.Connection, path: Path, exc: Exception) -> list[tuple[int, int, int, int]]:
+        """Per-topic (id, count, min, max) of the rows readable in storage order before the damage."""
+        self._damaged.add(path)
+        stats: dict[int, list[int]] = {}
+        read = 0
+        try:
+            for tid, t_ns in db.execute("SELECT topic_id, timestamp FROM messages"):
+                if not isinstance(t_ns, int):
+                    continue  # a damaged row
+                entry = stats.setdefault(tid, [0, t_ns, t_ns])
+                entry[0] += 1
+                entry[1], entry[2] = min(entry[1], t_ns), max(entry[2], t_ns)
+                read += 1
+        except sqlite3.DatabaseError:
+            pass
+        text = f"damaged sqlite3 storage ({exc}); read the first {read} messages in storage order, the rest is lost"
+        self.damage = "; ".join(filter(None, [self.damage, f"{path.name}: {text}"]))
+        logger.warning("%s: %s", path, text)
+        return [(tid, c, lo, hi) for tid, (c, lo, hi) in stats.items()]
+
+    def _iter_one(self, db: sqlite3.Connection, ids: dict[int, str], topics: set[str], damaged: bool) -> Iterator[RawMessage]:
         wanted = [tid for tid, name in ids.items() if name in topics]
         if not wanted:
             return
         marks = ",".join("?" * len(wanted))
-        query = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) ORDER BY timestamp, id"
-        for tid, t_ns, data in db.execute(query, wanted):
-            yield ids[tid], int(t_ns), data
+        order = "" if damaged else " ORDER BY timestamp, id"  # a damaged file is read in storage order
+        query = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}){order}"
+        try:
+            for tid, t_ns, data in db.execute(query, wanted):
+                if tid in ids and isinstance(t_ns, int) and isinstance(data, bytes):
+                    yield ids[tid], int(t_ns), data
+        except sqlite3.DatabaseError:
+            if not damaged:
+                raise
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         wanted = set(topics)
-        streams = [self._iter_one(db, ids, wanted) for db, ids in zip(self._dbs, self._ids, strict=True)]
+        streams = [
+            self._iter_one(db, ids, wanted, path in self._damaged)
+            for db, ids, path in zip(self._dbs, self._ids, self._paths, strict=True)
+        ]
         yield from heapq.merge(*streams, key=lambda m: m[1])
 
     def close(self) -> None:
         for db in self._dbs:
             db.close()
+        for copy in self._copies:
+            copy.unlink(missing_ok=True)
 
 
 def _open_rosbag2(folder: Path) -> Backend:
@@ -239,13 +520,10 @@ def _open_rosbag2(folder: Path) -> Backend:
     storage = meta.get("storage_identifier") or ""
     if not storage:  # seen in real recordings: tell the storage by the files' extension
         storage = "mcap" if all(f.suffix == ".mcap" for f in files) else "sqlite3"
-    meta_types = {
-        t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in meta.get("topics_with_message_count") or []
-    }
     if storage == "mcap":
         backend: Backend = McapBackend(files, folder)
     elif storage == "sqlite3":
-        backend = SqliteBackend(files, meta_types)
+        backend = SqliteBackend(files)
     else:
         raise LogFormatError(f"rosbag2 storage {storage!r} is not supported (mcap and sqlite3 are)", folder)
     backend.format = "rosbag2"
@@ -272,7 +550,7 @@ def open_backend(path: Path) -> Backend:
     if magic.startswith(b"#ROSBAG V2.0"):
         return Rosbag1Backend(path)
     if magic.startswith(b"SQLite format"):
-        return SqliteBackend([path], {})
+        return SqliteBackend([path])
     if path.name == "metadata.yaml":
         return _open_rosbag2(path.parent)
     raise LogFormatError("not a ROS 1 bag, ROS 2 bag or MCAP file (unknown file signature)", path)

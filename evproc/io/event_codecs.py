@@ -24,7 +24,7 @@ from evproc.types import Events
 NS = 1_000_000_000
 
 # (field, offset within the record, dtype char) for the fields of one event
-_ROS1_EVENT = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "u4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
+_ROS1_EVENT = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "i4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
 _CDR_EVENT0 = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "i4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
 _CDR_EVENTK = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 6, "i4"), ("nsec", 10, "u4"), ("p", 14, "u1"))
 ROS1_EVENT_SIZE = 13
@@ -93,7 +93,7 @@ def parse_header_cdr(raw: memoryview | bytes) -> tuple[str, int, str, int]:
 def parse_header_ros1(raw: memoryview | bytes) -> tuple[int, str, int]:
     """ROS 1 `std_msgs/Header`: (stamp_ns, frame_id, position after it)."""
     _need(raw, 12, "header stamp")
-    _seq, sec, nsec = struct.unpack_from("<III", raw, 0)
+    _seq, sec, nsec = struct.unpack_from("<IiI", raw, 0)  # sec as int32, like rosbags
     frame_id, pos = _string(raw, 12, "<", cdr=False)
     return sec * NS + nsec, frame_id, pos
 
@@ -109,10 +109,17 @@ def event_array_header(raw: memoryview | bytes, cdr: bool) -> tuple[str, EventAr
     _need(raw, pos + 12, "height, width and event count")
     height, width, count = struct.unpack_from(endian + "III", raw, pos)
     pos += 12
-    if count:
-        size = ROS1_EVENT_SIZE * count if not cdr else 13 + CDR_EVENT_PERIOD * (count - 1)
-        _need(raw, pos + size, f"{count} events")
+    size = (ROS1_EVENT_SIZE * count if not cdr else 13 + CDR_EVENT_PERIOD * (count - 1)) if count else 0
+    _check_size(raw, pos + size, cdr, f"{count} events")
     return endian, EventArrayHeader(stamp_ns, frame_id, height, width, count, pos)
+
+
+def _check_size(raw: memoryview | bytes, end: int, cdr: bool, what: str) -> None:
+    """The message must end where its content ends: exactly (ROS 1), or within 3 padding bytes (CDR),
+    the rules of rosbags' deserialisers."""
+    _need(raw, end, what)
+    if (not cdr and end != len(raw)) or (cdr and end + 3 < len(raw)):
+        raise DecodeError(f"message size mismatch: content ends at byte {end}, message has {len(raw)}")
 
 
 def _field(raw: memoryview | bytes, endian: str, dtype: str, offset: int, count: int, stride: int) -> np.ndarray:
@@ -167,7 +174,7 @@ def _header_cdr(stamp_ns: int, frame_id: str) -> bytearray:
 def _header_ros1(stamp_ns: int, frame_id: str, seq: int) -> bytearray:
     sec, nsec = divmod(int(stamp_ns), NS)
     name = frame_id.encode()
-    return bytearray(struct.pack("<IIII", seq & 0xFFFFFFFF, sec, nsec, len(name)) + name)
+    return bytearray(struct.pack("<IiII", seq & 0xFFFFFFFF, sec, nsec, len(name)) + name)
 
 
 def encode_event_array(
@@ -205,7 +212,7 @@ def decode_labels(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, np.ndar
     _need(raw, pos + 4, "label count")
     (count,) = struct.unpack_from(endian + "I", raw, pos)
     pos += 4
-    _need(raw, pos + 2 * count, f"{count} labels")
+    _check_size(raw, pos + 2 * count, cdr, f"{count} labels")
     labels = np.frombuffer(raw, dtype=np.dtype("u2").newbyteorder(endian), count=count, offset=pos)
     return stamp_ns, frame_id, labels.astype(np.uint16)
 

@@ -8,6 +8,7 @@ rosbags' generic deserialiser. Iteration is a stream: memory does not grow with 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -81,9 +82,17 @@ class ReadStats:
     """What the reader dropped or repaired while iterating (reported by the commands)."""
 
     event_messages: int = 0
+    empty_event_messages: int = 0
     events: int = 0
+    """Events delivered (after the drops below)."""
+    events_outside_sensor: int = 0
+    """Dropped: x ≥ width or y ≥ height of the sensor."""
     events_unsorted_messages: int = 0
+    """Messages whose events were out of time order (sorted, stable)."""
     undecodable_messages: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
 
 
 class Log:
@@ -98,7 +107,10 @@ class Log:
         self.topics: dict[str, TopicInfo] = backend.topics
         self.start_ns: int = backend.start_ns
         self.end_ns: int = backend.end_ns
+        self.damage: str | None = backend.damage
+        """What of a damaged container could not be read (also logged as a warning), or None."""
         self.stats = ReadStats()
+        self._label_index: dict[int, np.ndarray] = {}
         self.typestore = self._build_typestore()
         self._event_fast = self._event_layout_is_known()
         self.streams: dict[str, str | None] = dict.fromkeys(STREAM_KINDS)
@@ -141,8 +153,11 @@ class Log:
         return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]
 
     def _first(self, topic: str) -> Any | None:
-        for _topic, _t, raw in self._backend.messages([topic]):
-            return self.deserialize(topic, raw)
+        for _topic, _t, raw in self._raw_messages([topic]):
+            try:
+                return self.deserialize(topic, raw)
+            except DecodeError:
+                continue
         return None
 
     def _choose(self, kind: str, override: str | None, candidates: list[str], prefer: tuple[str, ...] = ()) -> str | None:
@@ -182,13 +197,16 @@ class Log:
         s["segments"] = self._choose("segments", None, segs)
         for name in self._topics_of("tf2_msgs/msg/TFMessage"):
             if name.rstrip("/").endswith("tf_static"):
-                for _topic, _t, raw in self._backend.messages([name]):
+                for _topic, _t, raw in self._raw_messages([name]):
                     for tf in messages.transforms_from_msg(self.deserialize(name, raw)):
                         self.tf.add(tf)
 
     def _peek_events(self, topic: str) -> None:
-        for _topic, _t, raw in self._backend.messages([topic]):
-            chunk = self.decode_events(topic, raw)
+        for _topic, _t, raw in self._raw_messages([topic]):
+            try:
+                chunk = self.decode_events(topic, raw)
+            except DecodeError:
+                continue
             self.events_frame = chunk.frame_id.lstrip("/")
             if chunk.width and chunk.height:
                 self.events_size = (chunk.width, chunk.height)
@@ -275,37 +293,29 @@ class Log:
         return EventChunk(messages.stamp_ns(msg.header), msg.header.frame_id, int(msg.width), int(msg.height), events)
 
     def count_events(self) -> int:
-        """Exact number of events in the events stream (reads only the counts where possible)."""
+        """Exact number of events in the decodable events messages (reads only the counts where possible)."""
         topic = self.streams["events"]
         if topic is None:
             return 0
         total = 0
         fast = self._event_fast.get(self.topics[topic].msgtype)
-        for _topic, _t, raw in self._backend.messages([topic]):
-            if fast:
-                try:
+        for _topic, _t, raw in self._raw_messages([topic]):
+            try:
+                if fast:
                     total += event_codecs.event_array_header(raw, self.cdr)[1].count
-                except DecodeError as exc:
-                    raise DecodeError(f"{topic}: {exc.message}", self.path) from None
-            else:
-                total += len(self.decode_events(topic, raw).events)
+                else:
+                    total += len(self.decode_events(topic, raw).events)
+            except DecodeError:
+                continue  # counted by iter_streams when the events are read
         return total
 
     def _convert(self, kind: str, topic: str, t_ns: int, raw: bytes | memoryview) -> Any:
         if kind == "events":
-            chunk = self.decode_events(topic, raw)
-            ev = chunk.events
-            if len(ev) > 1 and np.any(np.diff(ev.t_ns) < 0):
-                ev = ev.select(np.argsort(ev.t_ns, kind="stable"))
-                self.stats.events_unsorted_messages += 1
-            if self.io_config.polarity_inverted:
-                ev = Events(ev.t_ns, ev.x, ev.y, (-ev.p).astype(np.int8))
-            self.stats.event_messages += 1
-            self.stats.events += len(ev)
-            return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev)
+            return self._clean_events(self.decode_events(topic, raw))
         if kind == "event_labels":
             stamp, _frame, labels = event_codecs.decode_labels(raw, self.cdr)
-            return EventLabels(stamp, labels)
+            index = self._label_index.pop(stamp, None)
+            return EventLabels(stamp, labels if index is None or index.shape[0] > labels.shape[0] else labels[index])
         msg = self.deserialize(topic, raw)
         if kind == "imu":
             return messages.imu_from_msg(msg)
@@ -320,6 +330,47 @@ class Log:
         if kind in ("camera_info", "depth_camera_info"):
             return messages.camera_from_msg(msg)
         raise InputError(f"unknown stream kind {kind!r}")
+
+    def _clean_events(self, chunk: EventChunk) -> EventChunk:
+        """Drop events outside the sensor and sort out-of-order ones (stable), counting both.
+
+        The same selection is applied to the `EventLabels` of the same stamp, so labels stay
+        aligned with their events. Polarity is inverted here when configured.
+        """
+        ev, st = chunk.events, self.stats
+        st.event_messages += 1
+        if len(ev) == 0:
+            st.empty_event_messages += 1
+            return chunk
+        index: np.ndarray | None = None
+        width, height = self.sensor_size(chunk)
+        if width and height:
+            inside = (ev.x < width) & (ev.y < height)
+            if not inside.all():
+                index = np.flatnonzero(inside)
+                st.events_outside_sensor += len(ev) - index.shape[0]
+                ev = ev.select(index)
+        if len(ev) > 1 and bool((ev.t_ns[1:] < ev.t_ns[:-1]).any()):
+            order = np.argsort(ev.t_ns, kind="stable")
+            index = order if index is None else index[order]
+            ev = ev.select(order)
+            st.events_unsorted_messages += 1
+        if self.io_config.polarity_inverted:
+            ev = Events(ev.t_ns, ev.x, ev.y, (-ev.p).astype(np.int8))
+        if index is not None and self.streams["event_labels"] is not None:
+            self._label_index[chunk.stamp_ns] = index
+            while len(self._label_index) > 1024:  # labels that never came: keep the map bounded
+                self._label_index.pop(next(iter(self._label_index)))
+        st.events += len(ev)
+        return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev)
+
+    def sensor_size(self, chunk: EventChunk | None = None) -> tuple[int, int]:
+        """(width, height) of the event sensor: CameraInfo, else the events messages, else (0, 0)."""
+        if self.camera is not None:
+            return self.camera.width, self.camera.height
+        if chunk is not None and chunk.width and chunk.height:
+            return chunk.width, chunk.height
+        return self.events_size or (0, 0)
 
     def iter_streams(self, kinds: Iterable[str]) -> Iterator[tuple[str, Any]]:
         """Yield `(kind, item)` for the requested streams present in the log, in log-time order.
@@ -337,9 +388,34 @@ class Log:
                 by_topic.setdefault(topic, []).append(kind)
         if not by_topic:
             return
-        for topic, t_ns, raw in self._backend.messages(list(by_topic)):
+        for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             for kind in by_topic[topic]:
-                yield kind, self._convert(kind, topic, t_ns, raw)
+                try:
+                    item = self._convert(kind, topic, t_ns, raw)
+                except DecodeError as exc:
+                    bad = self.stats.undecodable_messages
+                    if topic not in bad:
+                        logger.warning("%s: skipping undecodable messages on %s: %s", self.path, topic, exc.message)
+                    bad[topic] = bad.get(topic, 0) + 1
+                    continue
+                yield kind, item
+
+    def _raw_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
+        """The backend's messages; damage found while reading ends the stream with a warning."""
+        it = self._backend.messages(topics)
+        while True:
+            try:
+                message = next(it)
+            except StopIteration:
+                return
+            except InputError:
+                raise
+            except Exception as exc:  # container libraries raise many classes on damaged data
+                text = f"damaged data after {self.stats.event_messages} event messages ({type(exc).__name__}: {exc}); the rest is not read"
+                logger.warning("%s: %s", self.path, text)
+                self.damage = "; ".join(filter(None, [self.damage, text]))
+                return
+            yield message
 
     def require(self, *kinds: str) -> None:
         """Raise `StreamMissingError` naming the first missing stream (with the fix)."""

@@ -38,4 +38,5 @@ def log_summary(log: Log) -> dict[str, Any]:
         "streams": dict(log.streams),
         "events": events,
         "camera": camera,
+        "damage": log.damage,
     }

@@ -42,7 +42,7 @@ class _McapBackend:
         from mcap.writer import CompressionType, Writer
 
         self._file = path.open("wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         self._writer.start(profile="ros2", library="evproc")
         self._store = store
 

@@ -118,3 +118,31 @@ def test_labels_equal_rosbags(labels, frame_id, stamp, cdr):
     got_stamp, got_frame, got = event_codecs.decode_labels(ref, cdr)
     assert (got_stamp, got_frame) == (stamp, frame_id)
     np.testing.assert_array_equal(got, arr)
+
+
+def _base_message(cdr: bool) -> bytes:
+    n = 5
+    ev = Events(np.arange(n, dtype=np.int64) * 1000 + NS, np.arange(n, dtype=np.uint16), np.arange(n, dtype=np.uint16), np.ones(n, np.int8))
+    return event_codecs.encode_event_array(123, "cam", 2, 3, ev, cdr)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.booleans(), st.data())
+def test_corrupted_messages_decode_like_rosbags_or_raise(cdr, data):
+    """Mutated and cut messages: either exactly rosbags' result, or an `EvprocError` — nothing else."""
+    from evproc.errors import EvprocError
+
+    raw = bytearray(_base_message(cdr))
+    for _ in range(data.draw(st.integers(0, 4))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(0, len(raw) + 3))
+    raw = bytes(raw[:cut]) + b"\0" * max(0, cut - len(raw))
+    store = TS2 if cdr else TS1
+    try:
+        head, ours = event_codecs.decode_event_array(raw, cdr)
+    except EvprocError:
+        return
+    ref = store.deserialize_cdr(raw, "dvs_msgs/msg/EventArray") if cdr else store.deserialize_ros1(raw, "dvs_msgs/msg/EventArray")
+    assert (head.frame_id, head.count, head.width, head.height) == (ref.header.frame_id, len(ref.events), ref.width, ref.height)
+    want = [(e.x, e.y, e.ts.sec * NS + e.ts.nanosec, 1 if e.polarity else -1) for e in ref.events]
+    assert list(zip(ours.x.tolist(), ours.y.tolist(), ours.t_ns.tolist(), ours.p.tolist(), strict=True)) == want

@@ -1,0 +1,87 @@
+"""Damaged logs: truncated containers are read up to the damage with a warning saying how much was
+lost; random corruption gives a result or an `EvprocError`, never another exception."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from evproc.errors import EvprocError
+from evproc.io.reader import open_log
+from tests.synthetic_logs import make_content, write_with_evproc, write_with_rosbags
+
+KINDS = ["mcap", "rosbag1", "rosbag1-rosbags", "rosbag2-mcap", "rosbag2-sqlite3"]
+
+
+def _write(kind: str, base, content):
+    if kind == "mcap":
+        return write_with_evproc(base / "l.mcap", "mcap", content), None
+    if kind == "rosbag1":
+        return write_with_evproc(base / "l.bag", "rosbag1", content), None
+    if kind == "rosbag1-rosbags":
+        return write_with_rosbags(base / "l.bag", "rosbag1", content), None
+    bag = (write_with_evproc(base / "l_bag", "rosbag2", content) if kind == "rosbag2-mcap"
+           else write_with_rosbags(base / "l_bag", "rosbag2-sqlite3", content))  # fmt: skip
+    return bag, next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+
+
+def _events(log):
+    return np.concatenate([c.events.t_ns for _k, c in log.iter_streams(["events"])] or [np.empty(0, np.int64)])
+
+
+@pytest.fixture(scope="module")
+def content():
+    return make_content(seed=2, messages_n=60, per_message=3000)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_truncated_reads_the_intact_part(tmp_path, content, kind, caplog):
+    path, storage = _write(kind, tmp_path, content)
+    with open_log(path) as log:
+        full = _events(log)
+        assert log.damage is None
+    target = storage or path
+    data = target.read_bytes()
+    target.write_bytes(data[: int(len(data) * 0.7)])
+    with caplog.at_level("WARNING"), open_log(path) as log:
+        part = _events(log)
+        assert log.damage and "could not be read" in log.damage or "lost" in log.damage
+    assert any("damaged" in r.message for r in caplog.records)
+    assert 0 < len(part) < len(full)
+    np.testing.assert_array_equal(part, full[: len(part)])  # a prefix, nothing invented
+
+
+@st.composite
+def corruption(draw):
+    cut = draw(st.floats(0.0, 1.0))
+    flips = draw(st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(0, 255)), max_size=6))
+    return cut, flips
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(damage=corruption())
+def test_random_corruption_never_escapes(tmp_path_factory, kind, damage):
+    small = make_content(seed=4, messages_n=5, per_message=50)
+    base = tmp_path_factory.mktemp("c")
+    try:
+        path, storage = _write(kind, base, small)
+        target = storage or path
+        data = bytearray(target.read_bytes())
+        cut, flips = damage
+        for where, value in flips:
+            data[int(where * (len(data) - 1))] = value
+        target.write_bytes(bytes(data[: max(1, int(len(data) * cut))]) if cut < 1.0 else bytes(data))
+        try:
+            with open_log(path) as log:
+                for _ in log.iter_streams(["events", "imu", "depth", "odometry", "obstacles", "event_labels", "segments"]):
+                    pass
+                log.count_events()
+        except EvprocError:
+            pass
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
