@@ -132,7 +132,11 @@ def rotations_constant_rate(omega_cam: np.ndarray, dt_s: np.ndarray) -> EventRot
 
 
 def rotations_integrated(
-    imu_t_ns: np.ndarray, omega_cam: np.ndarray, t_ns: np.ndarray, t_ref_ns: int
+    imu_t_ns: np.ndarray,
+    omega_cam: np.ndarray,
+    t_ns: np.ndarray,
+    t_ref_ns: int,
+    dt_s: np.ndarray | None = None,
 ) -> EventRotations:
     """`integrate` mode: gyro integrated on SO(3), rotation of each event interpolated (SPEC §3).
 
@@ -143,42 +147,48 @@ def rotations_integrated(
     Approximation: between two knots `Θ_i` is the linear interpolation of the knots' rotation
     vectors. Exact when the rate's axis is constant over the window (e.g. a constant rate); otherwise
     the error is second order in the rate change within one IMU interval (tested against fine
-    integration).
+    integration). `dt_s` (float32 `t_ref − t_i`, s) may be passed to reuse `prepare`'s.
     """
     t_imu = np.asarray(imu_t_ns, dtype=np.int64)
     w = np.asarray(omega_cam, dtype=np.float64).reshape(-1, 3)
     t_ev = np.asarray(t_ns, dtype=np.int64)
-    if t_ev.shape[0] == 0:
-        e = np.empty(0, np.float32)
-        return EventRotations(e, e, e)
+    n = t_ev.shape[0]
     if t_imu.shape[0] == 0:
         raise UsageError("integrate mode needs at least one IMU sample")
-    t_lo = min(int(t_ev.min()), t_ref_ns)
+    if n == 0 or int(t_ev.min()) >= t_ref_ns:
+        z = np.zeros(n, np.float32)
+        return EventRotations(z, z.copy(), z.copy())
+    if dt_s is None:
+        dt_s = (np.subtract(t_ref_ns, t_ev, dtype=np.int64) * 1e-9).astype(np.float32)
+    t_lo = int(t_ev.min())
     inner = t_imu[(t_imu > t_lo) & (t_imu < t_ref_ns)]
     knots = np.unique(np.concatenate(([t_lo], inner, [t_ref_ns])))
     rel = (knots - t_ref_ns).astype(np.float64)
     t_rel_imu = (t_imu - t_ref_ns).astype(np.float64)
     rates = np.stack([np.interp(rel, t_rel_imu, w[:, a]) for a in range(3)], axis=1)
-    theta = np.zeros((knots.shape[0], 3))
-    if knots.shape[0] > 1:
-        dts = np.diff(knots).astype(np.float64) * 1e-9
-        steps = so3_exp(0.5 * (rates[1:] + rates[:-1]) * dts[:, None])
-        R = np.eye(3)
-        for k in range(knots.shape[0] - 2, -1, -1):
-            R = steps[k] @ R
-            theta[k] = so3_log(R)
-    # per-event linear interpolation between knots (knots span all events)
-    k = np.clip(np.searchsorted(knots, t_ev, side="right") - 1, 0, max(knots.shape[0] - 2, 0))
-    if knots.shape[0] == 1:
-        z = np.zeros(t_ev.shape[0], np.float32)
-        return EventRotations(z, z.copy(), z.copy())
-    span = (knots[k + 1] - knots[k]).astype(np.float64)
-    s = ((t_ev - knots[k]).astype(np.float64) / span).astype(np.float32)
+    dts = np.diff(knots).astype(np.float64) * 1e-9
+    steps = so3_exp(0.5 * (rates[1:] + rates[:-1]) * dts[:, None])
+    Rs = np.empty((knots.shape[0], 3, 3))
+    Rs[-1] = np.eye(3)
+    for k in range(knots.shape[0] - 2, -1, -1):
+        Rs[k] = steps[k] @ Rs[k + 1]
+    theta = so3_log(Rs)
+    # per interval k = [knot_k, knot_k+1): Θ = c_k + s_k · (t_ref − t), linear in the event's dt
+    dt_knot = -rel * 1e-9
+    slope = (theta[1:] - theta[:-1]) / (dt_knot[1:] - dt_knot[:-1])[:, None]
+    icpt = (theta[:-1] - slope * dt_knot[:-1, None]).astype(np.float32)
+    slope = slope.astype(np.float32)
+    if n < 2 or bool(np.all(t_ev[1:] >= t_ev[:-1])):  # sorted (the normal case): no per-event search
+        bounds = np.searchsorted(t_ev, knots[1:-1], side="left")
+        k = np.repeat(np.arange(knots.shape[0] - 1), np.diff(np.concatenate(([0], bounds, [n]))))
+    else:
+        k = np.clip(np.searchsorted(knots, t_ev, side="right") - 1, 0, knots.shape[0] - 2)
     out = []
     for a in range(3):
-        th0 = theta[k, a].astype(np.float32)
-        th1 = theta[k + 1, a].astype(np.float32)
-        out.append(th0 + s * (th1 - th0))
+        th = slope[:, a][k]
+        th *= dt_s
+        th += icpt[:, a][k]
+        out.append(th)
     return EventRotations(*out)
 
 
@@ -200,7 +210,7 @@ def event_rotations(
         w = mean_rate(imu_t_ns, omega_cam, t_ref_ns, mean_samples)
         assert w is not None
         return rotations_constant_rate(w, dt_s)
-    return rotations_integrated(imu_t_ns, omega_cam, t_ns, t_ref_ns)
+    return rotations_integrated(imu_t_ns, omega_cam, t_ns, t_ref_ns, dt_s)
 
 
 # ---------------------------------------------------------------- warps
@@ -588,6 +598,8 @@ class WindowCompensation:
     v_cam_m_s: np.ndarray | None
     """Camera velocity in C at the window end (m/s), None without a pose stream."""
     depth_used: bool
+    depth_event_fraction: float
+    """Share of the window's events with a valid registered depth (NaN without depth)."""
     results: dict[str, tuple[WarpResult, DensityMetrics]]
     notes: tuple[str, ...]
 
@@ -666,6 +678,10 @@ class Compensator:
             omega_cam=omega_mean,
             v_cam_m_s=v_cam,
             depth_used=depth_event is not None,
+            depth_event_fraction=(
+                float(np.count_nonzero(np.isfinite(depth_event))) / max(len(prep), 1)
+                if depth_event is not None else math.nan
+            ),
             results=results,
             notes=tuple(notes),
         )

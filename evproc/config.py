@@ -32,6 +32,66 @@ class IoConfig:
 
 
 # --- section: sim (owned by the simulator) ---
+@dataclass
+class SimConfig:
+    """`evproc simulate` (SPEC §7). Times in s unless the name says otherwise."""
+
+    contrast_threshold: float = 0.2
+    """Nominal ESIM contrast threshold C (log intensity), both polarities."""
+    contrast_sigma: float = 0.03
+    """Std of the fixed per-pixel threshold mismatch (log intensity), seeded."""
+    refractory_s: float = 1.0e-4
+    """Refractory period of a pixel after an event (s)."""
+    noise_rate_hz: float = 0.1
+    """Background noise events per pixel per second (label 65535)."""
+    max_px_per_render: float = 0.5
+    """Adaptive render rate: largest image motion between two renders (px)."""
+    min_render_dt_s: float = 5.0e-5
+    """Shortest time between renders (s); caps the render rate at 20 kHz."""
+    max_render_dt_s: float = 2.0e-3
+    """Longest time between renders (s)."""
+    events_period_s: float = 0.002
+    """Period of the `/dvs/events` messages (s); one labels message per events message."""
+    imu_rate_hz: float = 1000.0
+    """IMU sample rate (Hz)."""
+    depth_rate_hz: float = 60.0
+    """Depth frame rate (Hz)."""
+    depth_noise_rel: float = 0.01
+    """Depth noise std relative to the depth (0.01 = 1 %)."""
+    depth_min_m: float = 0.5
+    """Depth below this is invalid (NaN), m."""
+    depth_max_m: float = 18.0
+    """Depth above this is invalid (NaN), m."""
+    odometry_rate_hz: float = 1000.0
+    """Ground-truth odometry rate (Hz)."""
+    obstacles_rate_hz: float = 200.0
+    """Ground-truth obstacle MarkerArray rate (Hz)."""
+    gyro_noise_density: float = 1.0e-4
+    """Gyro white noise, rad/s/√Hz."""
+    gyro_bias_sigma: float = 0.005
+    """Gyro initial bias std per axis, rad/s."""
+    gyro_bias_walk: float = 2.0e-5
+    """Gyro bias random walk, rad/s²/√Hz."""
+    accel_noise_density: float = 2.0e-3
+    """Accelerometer white noise, m/s²/√Hz."""
+    accel_bias_sigma: float = 0.05
+    """Accelerometer initial bias std per axis, m/s²."""
+    accel_bias_walk: float = 3.0e-4
+    """Accelerometer bias random walk, m/s³/√Hz."""
+    flicker_hz: float = 100.0
+    """Frequency of the lamps' flicker (Hz), used when flicker_amplitude > 0."""
+    flicker_amplitude: float = 0.0
+    """Relative amplitude of the lamps' flicker (0 = off, 0.1 = ±10 %)."""
+    ball_speed_m_s: float = 10.0
+    """Speed of the balls (m/s)."""
+    ball_radius_min_m: float = 0.12
+    """Smallest ball radius (m); each ball's radius is drawn uniformly from [min, max] by seed."""
+    ball_radius_max_m: float = 0.3
+    """Largest ball radius (m)."""
+    start_time_ns: int = 1_700_000_000_000_000_000
+    """Log time of the first sample (ns since the Unix epoch)."""
+
+
 # --- end section: sim ---
 
 # --- section: compensation ---
@@ -108,10 +168,10 @@ class ThresholdConfig:
 class DepthLookupConfig:
     """Depth of a detection from the registered depth image (SPEC §5.6)."""
 
-    roi_scale: float = 1.5
-    """The oriented rectangle's sides are multiplied by this before the depth lookup."""
+    roi_scale: float = 2.0
+    """Depth ROI: the detection's rectangle with both sides = roi_scale × its long side + pad."""
     roi_pad_px: float = 2.0
-    """Added to each side of the rectangle (px) after scaling."""
+    """Added to each side of the depth ROI (px) after scaling."""
     min_m: float = 0.5
     """Depths below this (m) are ignored (sensor minimum range)."""
     max_m: float = 18.0
@@ -125,6 +185,11 @@ class DepthLookupConfig:
     centre_offset_factor: float = 0.71
     """Centre = surface point + factor·r along the bearing. The surface point is the median depth of
     the nearest mode; for a sphere that median lies √½·r in front of the centre, hence 0.71."""
+    centre_from_depth: bool = True
+    """Take the image centre and radius from the depth mode's pixels (centroid, √(n/π)) rather
+    than from the rectangle, which may cover only the leading crescent of the obstacle."""
+    depth_radius_max_ratio: float = 1.5
+    """... unless the mode's radius exceeds this × half the rectangle's long side (background)."""
 
 
 @dataclass
@@ -206,12 +271,16 @@ class ApfConfig:
     """Attraction gain: F_att = k_att (g − p), per second."""
     d_att_m: float = 3.0
     """Attraction saturates beyond this distance to the goal: ‖F_att‖ ≤ k_att·d_att (m)."""
-    k_rep_m4_s: float = 1.5
-    """Repulsion gain: F_rep = k_rep (1/d − 1/d0)(1/d²) n (m⁴/s)."""
-    k_rot_m3_s: float = 6.0
-    """Rotational gain: F_rot = k_rot (1/d − 1/d0)(1/d) t (m³/s); 0 is the classical APF."""
-    d0_m: float = 3.0
-    """Influence distance d0: obstacles with clearance d ≥ d0 exert no force (m)."""
+    k_rep_m4_s: float = 15.0
+    """Repulsion gain: F_rep = k_rep (1/d − 1/d0)(1/d²) n (m⁴/s). With d0 = 5 m the repulsion equals
+    the saturated attraction (3 m/s) at d ≈ 1.5 m. Gains from a sweep on scenario seeds 1000–1019
+    (the benchmark reports seeds 0–99)."""
+    k_rot_m3_s: float = 20.0
+    """Rotational gain: F_rot = k_rot (1/d − 1/d0)(1/d) t (m³/s), ≈ 2× the attraction at d = 1.5 m;
+    0 is the classical APF."""
+    d0_m: float = 5.0
+    """Influence distance d0: obstacles with clearance d ≥ d0 exert no force (m). It must exceed the
+    stopping distance at v_max (2.25 m at 3 m/s and 2 m/s²) plus the lag, or the UAV cannot brake."""
     d_min_m: float = 0.05
     """Clearances below this are clipped to it inside the force formulas (m)."""
     r_uav_m: float = 0.25
@@ -306,6 +375,7 @@ class Config:
     """The whole configuration; sections are added as the stages land."""
 
     io: IoConfig = field(default_factory=IoConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     compensation: CompensationConfig = field(default_factory=CompensationConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)

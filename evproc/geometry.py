@@ -147,8 +147,8 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     near_pi = ~small & ~regular
     if np.any(near_pi):
         for i in np.flatnonzero(near_pi):
-            # R ≈ 2nnᵀ − I near π: take the column of (R + I)/2 with the largest diagonal.
-            B = (M[i] + np.eye(3)) / 2.0
+            # symmetric part (R + Rᵀ)/2 = cos φ I + (1 − cos φ) nnᵀ: take its largest column
+            B = ((M[i] + M[i].T) / 2.0 - cos[i] * np.eye(3)) / (1.0 - cos[i])
             k = int(np.argmax(np.diag(B)))
             n = B[:, k] / np.sqrt(max(B[k, k], 1e-300))
             # fix the sign of n with the antisymmetric part (valid while sin(phi) > 0)

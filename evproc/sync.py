@@ -24,7 +24,7 @@ import numpy as np
 
 from evproc.config import CompensationConfig
 from evproc.errors import UsageError
-from evproc.geometry import slerp
+from evproc.geometry import slerp, so3_exp
 from evproc.types import DepthFrame, EventChunk, EventLabels, Events, ObstacleSet, Odometry, Segment
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,8 @@ class Window:
     depth: DepthFrame | None
     """Depth frame nearest to `t_end_ns` within `depth_max_dt_ns`, else None."""
     odometry: Odometry | None
-    """Pose/velocity interpolated at `t_end_ns` (position linear, rotation slerp), None without pose."""
+    """Pose/velocity interpolated at `t_end_ns` (position linear, rotation slerp); extrapolated
+    from the nearest sample (within half `odometry_max_gap_ns`) at the ends; None without pose."""
     segment: str | None
     """Motion segment active at `t_end_ns` (last `Segment` at or before it)."""
     obstacles: ObstacleSet | None = None
@@ -158,6 +159,18 @@ def interpolate_odometry(a: Odometry, b: Odometry, t_ns: int) -> Odometry:
     )
 
 
+def extrapolate_odometry(o: Odometry, t_ns: int) -> Odometry:
+    """Pose at `t_ns` from one sample, moved with its own velocity and body rate when known."""
+    dt_s = (t_ns - o.t_ns) * 1e-9
+    p = np.asarray(o.p_world_m, float)
+    R = np.asarray(o.R_world_body, float)
+    if o.v_world_m_s is not None:
+        p = p + np.asarray(o.v_world_m_s, float) * dt_s
+    if o.omega_body is not None:
+        R = R @ so3_exp(np.asarray(o.omega_body, float) * dt_s)
+    return Odometry(int(t_ns), p, R, o.v_world_m_s, o.omega_body)
+
+
 class Synchronizer:
     """Turns a time-ordered `(kind, item)` stream into `Window`s; counters in `.stats`."""
 
@@ -257,6 +270,7 @@ class Synchronizer:
                 labels = np.asarray(lab.labels, dtype=np.uint16)
             else:
                 self.stats.chunks_missing_labels += 1
+                log.debug("events message stamped %d ns: no matching labels message", stamp)
                 labels = np.full(n, LABEL_MISSING, dtype=np.uint16)
             self._add_events(chunk.events, labels)
             # labels stamped before this chunk can no longer match one (stamps increase)
@@ -438,7 +452,7 @@ class Synchronizer:
         if not near:
             return None
         o = min(near, key=lambda q: abs(q.t_ns - t_end))
-        return interpolate_odometry(o, o, t_end)
+        return extrapolate_odometry(o, t_end)
 
     # ------------------------------------------------------------------ memory
 

@@ -1,0 +1,181 @@
+import numpy as np
+import pytest
+
+from evproc.config import CompensationConfig
+from evproc.errors import UsageError
+from evproc.geometry import so3_exp, so3_log
+from evproc.sync import LABEL_MISSING, SyncParams, Synchronizer, interpolate_odometry
+from evproc.types import DepthFrame, EventChunk, EventLabels, Odometry
+from tests.synthetic import random_events, sensor_stream
+
+T0 = 1_000_000_000
+MS = 1_000_000
+
+
+def run(stream, **kw):
+    s = Synchronizer(SyncParams(**kw))
+    return list(s.windows(stream)), s.stats
+
+
+def collect_events(stream):
+    ts = []
+    for kind, item in stream:
+        if kind == "events":
+            ts.append(item.events.t_ns)
+    return np.concatenate(ts)
+
+
+def test_time_windows_tile_from_the_first_event_across_messages():
+    rng = np.random.default_rng(0)
+    all_t = collect_events(sensor_stream(105 * MS, np.random.default_rng(0), event_msg_ns=3_300_000))
+    wins, st = run(sensor_stream(105 * MS, rng, event_msg_ns=3_300_000), window_ns=10 * MS)
+    t0 = int(all_t[0])
+    assert [w.index for w in wins] == list(range(len(wins)))
+    for k, w in enumerate(wins):
+        assert w.t_start_ns == t0 + k * 10 * MS and w.t_end_ns == w.t_start_ns + 10 * MS
+        if len(w.events):
+            assert w.events.t_ns.min() >= w.t_start_ns and w.events.t_ns.max() < w.t_end_ns
+    got = np.concatenate([w.events.t_ns for w in wins])
+    np.testing.assert_array_equal(got, all_t)  # every event exactly once, in order
+    assert st.windows == len(wins) and st.events == all_t.shape[0]
+    assert wins[-1].t_end_ns > all_t[-1]
+
+
+def test_batch_windows_have_n_events():
+    rng = np.random.default_rng(1)
+    all_t = collect_events(sensor_stream(60 * MS, np.random.default_rng(1)))
+    wins, _ = run(sensor_stream(60 * MS, rng), window_ns=None, batch_events=1500)
+    sizes = [len(w.events) for w in wins]
+    assert all(s == 1500 for s in sizes[:-1]) and 0 < sizes[-1] <= 1500
+    assert sum(sizes) == all_t.shape[0]
+    for w in wins:
+        assert w.t_start_ns == w.events.t_ns[0] and w.t_end_ns == w.events.t_ns[-1]
+
+
+def test_depth_nearest_within_tolerance_and_counted():
+    def stream():
+        rng = np.random.default_rng(2)
+        for k in range(10):  # events 0..100 ms
+            yield "events", EventChunk(T0 + k * 10 * MS, "dvs", 240, 180,
+                                       random_events(rng, T0 + k * 10 * MS, T0 + (k + 1) * 10 * MS, 100))
+            if k == 1:  # one depth frame at 22 ms, after the window ending ~10 ms was closed
+                yield "depth", DepthFrame(T0 + 22 * MS, "d", np.ones((2, 2), np.float32))
+            if k == 2:
+                yield "depth", DepthFrame(T0 + 31 * MS, "d", np.ones((2, 2), np.float32))
+
+    wins, st = run(stream(), window_ns=10 * MS)
+    t0 = wins[0].t_start_ns
+    for w in wins:
+        cands = [t for t in (T0 + 22 * MS, T0 + 31 * MS) if abs(t - w.t_end_ns) <= 25 * MS]
+        if cands:
+            best = min(cands, key=lambda t: (abs(t - w.t_end_ns), t))
+            assert w.depth is not None and w.depth.t_ns == best
+        else:
+            assert w.depth is None
+    assert st.windows_without_depth == sum(w.depth is None for w in wins) > 0
+    assert wins[0].t_end_ns == t0 + 10 * MS and wins[0].depth.t_ns == T0 + 22 * MS
+
+
+def test_imu_gap_is_flagged_and_history_kept():
+    rng = np.random.default_rng(3)
+    wins, st = run(sensor_stream(200 * MS, rng, imu_gap=(100 * MS, 130 * MS)), window_ns=10 * MS)
+    gaps = [w for w in wins if w.imu_gap]
+    assert st.windows_with_imu_gap == len(gaps) > 0
+    for w in wins:
+        overlaps = w.t_start_ns - T0 < 130 * MS + 10 * MS and w.t_end_ns - T0 > 100 * MS - 10 * MS
+        if not overlaps:
+            assert not w.imu_gap
+        if (w.t_start_ns - T0) > 102 * MS and (w.t_end_ns - T0) < 128 * MS:
+            assert w.imu_gap
+    ok = [w for w in wins if not w.imu_gap and T0 + 20 * MS < w.t_start_ns and w.t_end_ns < T0 + 199 * MS]
+    for w in ok:
+        assert np.count_nonzero(w.imu_t_ns <= w.t_end_ns) >= 10 + 9  # history + inside
+        assert np.count_nonzero(w.imu_t_ns < w.t_start_ns) == 10
+        assert w.imu_t_ns[-1] > w.t_end_ns  # one sample after, for integration
+        np.testing.assert_allclose(w.omega_imu, np.tile([0.1, -0.2, 0.3], (w.imu_t_ns.shape[0], 1)))
+    assert st.windows_without_imu == 0
+
+
+def test_no_imu_at_all():
+    rng = np.random.default_rng(4)
+    wins, st = run(sensor_stream(50 * MS, rng, imu_ns=None), window_ns=10 * MS)
+    assert st.windows_without_imu == len(wins) == st.windows_with_imu_gap
+    assert all(w.imu_t_ns.shape == (0,) and w.omega_imu.shape == (0, 3) for w in wins)
+
+
+def test_odometry_interpolated_at_window_end_and_segments():
+    rng = np.random.default_rng(5)
+    segs = ((0, "hover"), (55 * MS, "yaw"), (120 * MS, "aggressive"))
+    wins, st = run(sensor_stream(200 * MS, rng, segments=segs, odom_ns=7 * MS), window_ns=10 * MS)
+    assert st.windows_without_odometry == 0
+    for w in wins:
+        s = (w.t_end_ns - T0) * 1e-9
+        o = w.odometry
+        assert o is not None and o.t_ns == w.t_end_ns
+        np.testing.assert_allclose(o.p_world_m, [s, 0, 0], atol=1e-9)  # 1 m/s along x
+        np.testing.assert_allclose(so3_log(o.R_world_body), [0, 0, 0.5 * s], atol=1e-9)  # slerp
+        np.testing.assert_allclose(o.v_world_m_s, [1, 0, 0])
+        rel = w.t_end_ns - T0
+        expect = "aggressive" if rel >= 120 * MS else "yaw" if rel >= 55 * MS else "hover"
+        assert w.segment == expect
+
+
+def test_interpolate_odometry_slerp_halfway():
+    a = Odometry(0, np.zeros(3), np.eye(3), np.zeros(3))
+    b = Odometry(100, np.array([2.0, 0, 0]), so3_exp(np.array([0, 1.0, 0])), np.array([1.0, 0, 0]))
+    m = interpolate_odometry(a, b, 25)
+    np.testing.assert_allclose(m.p_world_m, [0.5, 0, 0])
+    np.testing.assert_allclose(so3_log(m.R_world_body), [0, 0.25, 0], atol=1e-12)
+    np.testing.assert_allclose(m.v_world_m_s, [0.25, 0, 0])
+
+
+@pytest.mark.parametrize("labels_first", [False, True])
+def test_labels_are_paired_with_their_events(labels_first):
+    rng = np.random.default_rng(6)
+    items = []
+    truth = []
+    for k in range(30):
+        t = T0 + k * 2 * MS
+        ev = random_events(rng, t, t + 2 * MS, 200)
+        lab = (np.arange(200) % 7 + k).astype(np.uint16)
+        chunk = ("events", EventChunk(t, "dvs", 240, 180, ev))
+        labels = ("event_labels", EventLabels(t, lab))
+        if k == 12:  # lost labels message
+            items.append(chunk)
+            truth.append(np.full(200, LABEL_MISSING, np.uint16))
+            continue
+        items += [labels, chunk] if labels_first else [chunk, labels]
+        truth.append(lab)
+    wins, st = run(items, window_ns=5 * MS, with_labels=True)
+    got = np.concatenate([w.labels for w in wins])
+    np.testing.assert_array_equal(got, np.concatenate(truth))
+    assert all(w.labels.shape[0] == len(w.events) for w in wins)
+    assert st.chunks_missing_labels == 1
+
+
+def test_memory_is_bounded_on_long_streams():
+    peaks = []
+    for dur in (300 * MS, 3000 * MS):
+        rng = np.random.default_rng(7)
+        s = Synchronizer(SyncParams(window_ns=10 * MS))
+        n = 0
+        for w in s.windows(sensor_stream(dur, rng, event_rate_hz=20_000)):
+            n += 1
+            assert w.depth is not None and not w.imu_gap
+        peaks.append(s.stats.max_buffered_items)
+        assert n == s.stats.windows >= dur // (10 * MS)
+    assert peaks[1] <= peaks[0] + 2
+    assert peaks[1] < 200  # ~ (window + lookahead) × (1 kHz IMU + 1 kHz messages) + a few frames
+
+
+def test_params_from_config_and_validation():
+    p = SyncParams.from_config(CompensationConfig(window_ms=5.0, depth_max_dt_ms=20.0))
+    assert p.window_ns == 5 * MS and p.batch_events is None and p.depth_max_dt_ns == 20 * MS
+    p = SyncParams.from_config(CompensationConfig(batch_events=15000), with_labels=True)
+    assert p.window_ns is None and p.batch_events == 15000 and p.with_labels
+    with pytest.raises(UsageError):
+        SyncParams(window_ns=10, batch_events=10)
+    with pytest.raises(UsageError):
+        SyncParams(window_ns=0)
+    with pytest.raises(UsageError):
+        SyncParams(window_ns=10, lookahead_ns=1, depth_max_dt_ns=5)
