@@ -29,6 +29,9 @@ class IoConfig:
     odometry_topic: str | None = None
     polarity_inverted: bool = False
     """The Gazebo DVS plugin inverts polarity; set to undo it."""
+    camera_file: str | None = None
+    """YAML calibration of the event camera (width, height, K, D) for logs without CameraInfo;
+    it replaces the log's CameraInfo when given."""
 
 
 # --- section: sim (owned by the simulator) ---
@@ -186,10 +189,10 @@ class DepthLookupConfig:
     """Centre = surface point + factor·r along the bearing. The surface point is the median depth of
     the nearest mode; for a sphere that median lies √½·r in front of the centre, hence 0.71."""
     centre_from_depth: bool = True
-    """Take the image centre and radius from the depth mode's pixels (centroid, √(n/π)) rather
-    than from the rectangle, which may cover only the leading crescent of the obstacle."""
-    depth_radius_max_ratio: float = 1.5
-    """... unless the mode's radius exceeds this × half the rectangle's long side (background)."""
+    """Grow the depth mode into the obstacle's silhouette in depth and take the centre, radius and
+    depth from it rather than from the rectangle, which may cover only the leading crescent."""
+    max_obstacle_radius_m: float = 1.0
+    """A silhouette wider than an obstacle of this radius (m) is background: not used."""
 
 
 @dataclass
@@ -245,8 +248,10 @@ class DetectionConfig:
     smoothing_sigma_px: float = 1.0
     """Gaussian smoothing of ρ (px, standard deviation; pixels without events count as ρ = 0);
     0 disables it. Averages out the scatter of ρ at pixels with few events."""
-    open_px: int = 2
-    """Side of the square structuring element of the opening (px); below 2 disables it."""
+    open_px: int = 0
+    """Side of the square structuring element of the opening (px); below 2 disables it. Off by
+    default: smoothing and `min_area_px` already remove specks, while a 2×2 opening erases the
+    thin leading crescents of moving obstacles (synthetic windows: hit rate 1.0 → 0.65)."""
     close_px: int = 5
     """Side of the square structuring element of the closing (px); below 2 disables it."""
     min_area_px: int = 10

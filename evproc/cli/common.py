@@ -19,6 +19,10 @@ def io_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--camera-info-topic", default=None, help="CameraInfo topic of the event camera."),
         click.option("--odometry-topic", default=None, help="Odometry or PoseStamped topic."),
         click.option("--polarity-inverted", is_flag=True, help="Invert polarity (Gazebo DVS plugin logs)."),
+        click.option(
+            "--camera", "camera_file", default=None, type=click.Path(dir_okay=False),
+            help="Event camera calibration YAML (width, height, K, D) for logs without CameraInfo.",
+        ),
     ]
     for option in reversed(options):
         func = option(func)
@@ -34,4 +38,23 @@ def io_config_from(kwargs: dict[str, Any]) -> IoConfig:
         camera_info_topic=kwargs.pop("camera_info_topic"),
         odometry_topic=kwargs.pop("odometry_topic"),
         polarity_inverted=kwargs.pop("polarity_inverted"),
+        camera_file=kwargs.pop("camera_file"),
     )
+
+
+def read_report(log: Any) -> list[str]:
+    """Lines saying what the reader dropped, repaired or could not read (empty when nothing)."""
+    st = log.stats
+    lines = []
+    if st.events_outside_sensor:
+        w, h = log.sensor_size()
+        lines.append(f"dropped {st.events_outside_sensor} events outside the {w}x{h} sensor")
+    if st.events_unsorted_messages:
+        lines.append(f"sorted {st.events_unsorted_messages} event messages whose events were out of time order")
+    if st.empty_event_messages:
+        lines.append(f"{st.empty_event_messages} event messages were empty")
+    for topic, n in st.undecodable_messages.items():
+        lines.append(f"skipped {n} undecodable messages on {topic}")
+    if log.damage:
+        lines.append(f"damaged log: {log.damage}")
+    return lines

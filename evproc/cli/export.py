@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from evproc.cli.common import io_config_from, io_options
+from evproc.cli.common import io_config_from, io_options, read_report
 from evproc.errors import UsageError
 
 
@@ -31,7 +31,10 @@ def export(log: Path, out: Path, relative: bool, force: bool, **kwargs: object) 
         chunks = (item.events for _kind, item in opened.iter_streams(["events"]))
         with atomic_output(out, overwrite=force) as tmp:
             if suffix == ".npz":
-                written = exporter.write_npz(tmp, chunks, opened.count_events())
+                written = exporter.write_npz(tmp, chunks)
             else:
                 written = exporter.write_txt(tmp, chunks, relative=relative)
+        notes = read_report(opened)
     click.echo(f"wrote {written} events to {out}", err=True)
+    for line in notes:
+        click.echo(f"  {line}", err=True)

@@ -5,6 +5,7 @@ bounded by one message whatever the log's length.
 
 from __future__ import annotations
 
+import shutil
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -12,39 +13,35 @@ from typing import BinaryIO
 
 import numpy as np
 
-from evproc.io.errors import DecodeError
 from evproc.types import EVENT_DTYPES, Events
 
 NS = 1_000_000_000
 
 
-def write_npz(path: Path, chunks: Iterable[Events], count: int) -> int:
-    """Stream `count` events into an uncompressed `.npz`, one `.npy` member per array.
+def write_npz(path: Path, chunks: Iterable[Events]) -> int:
+    """Stream events into an uncompressed `.npz`, one `.npy` member per array; returns the count.
 
-    The member headers need the final length, hence `count` (from `Log.count_events`); the data
-    are spooled to one temporary file per array, then stored in the zip. Returns events written.
+    The arrays are spooled to one temporary file each (the `.npy` headers need the final length),
+    then copied into the zip in blocks.
     """
-    spool = {name: path.with_name(f"{path.name}.{name}.npy") for name in EVENT_DTYPES}
+    spool = {name: path.with_name(f"{path.name}.{name}.raw") for name in EVENT_DTYPES}
     handles: dict[str, BinaryIO] = {}
     written = 0
     try:
-        for name, dtype in EVENT_DTYPES.items():
+        for name in EVENT_DTYPES:
             handles[name] = spool[name].open("wb")
-            np.lib.format.write_array_header_1_0(
-                handles[name], {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": (count,)}
-            )
         for ev in chunks:
-            n = min(len(ev), count - written)
-            for name in EVENT_DTYPES:
-                handles[name].write(np.ascontiguousarray(getattr(ev, name)[:n], dtype=EVENT_DTYPES[name]).tobytes())
-            written += n
+            for name, dtype in EVENT_DTYPES.items():
+                handles[name].write(np.ascontiguousarray(getattr(ev, name), dtype=dtype).tobytes())
+            written += len(ev)
         for handle in handles.values():
             handle.close()
-        if written != count:
-            raise DecodeError(f"the events stream changed while reading: expected {count} events, read {written}", path)
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for name in EVENT_DTYPES:
-                zf.write(spool[name], arcname=f"{name}.npy")
+            for name, dtype in EVENT_DTYPES.items():
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as member, spool[name].open("rb") as raw:
+                    header = {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": (written,)}
+                    np.lib.format.write_array_header_1_0(member, header)
+                    shutil.copyfileobj(raw, member, 1 << 20)
     finally:
         for handle in handles.values():
             handle.close()

@@ -239,6 +239,11 @@ class Log:
         self.streams["camera_info"] = event_topic
         self.streams["depth_camera_info"] = depth_topic
         self.camera = infos.get(event_topic) if event_topic else None
+        if cfg.camera_file is not None:
+            from evproc.io.camera_file import load_camera_yaml
+
+            self.camera = load_camera_yaml(cfg.camera_file, frame_id=self.events_frame or "")
+            self.streams["camera_info"] = None
         self.depth_camera = infos.get(depth_topic) if depth_topic else None
 
     @staticmethod
@@ -420,10 +425,13 @@ class Log:
     def require(self, *kinds: str) -> None:
         """Raise `StreamMissingError` naming the first missing stream (with the fix)."""
         for kind in kinds:
-            if kind == "camera_info" and self.camera is None:
-                raise StreamMissingError(
-                    "no CameraInfo for the event camera (give one with --camera FILE or --camera-info-topic)", self.path
-                )
+            if kind == "camera_info":
+                if self.camera is None:
+                    raise StreamMissingError(
+                        "no CameraInfo for the event camera (give one with --camera FILE or --camera-info-topic)",
+                        self.path,
+                    )
+                continue
             if self.streams.get(kind) is None:
                 option = {"events": "--events-topic", "imu": "--imu-topic", "depth": "--depth-topic",
                           "odometry": "--odometry-topic"}.get(kind)  # fmt: skip
