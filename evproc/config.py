@@ -136,6 +136,25 @@ class CompensationConfig:
     lookahead_ms: float = 50.0
     """A window is processed once the log has passed its end by this much (ms): the depth
     tolerance plus slack for message latency. Memory grows with it."""
+    imu_to_camera: str | None = None
+    """Override of `R_CI`, the rotation of gyro rates into the camera frame, for logs without
+    /tf_static (or with a wrong one): `identity` (IMU axes = camera optical axes), `flu` (IMU axes
+    x forward, y left, z up, camera looking along IMU x: REP 103 body vs optical frame) or
+    `rx,ry,rz`: `R_CI` as a rotation vector (rad). None = from /tf_static (camera ← IMU frame)."""
+    body_frame: str = "base_link"
+    """Frame of the odometry's body (its child frame); the camera's pose in it (/tf_static) turns
+    the body velocity into the camera velocity that `rigid` needs."""
+    static_only: bool = False
+    """Keep only the events labelled static scene (simulator labels = 0): the density of the
+    static part of a log with obstacles. Needs /ground_truth/event_labels."""
+    segment_rotation_min_rad_s: float = 0.3
+    """Segments classified from the IMU (logs without /ground_truth/segment): a window whose mean
+    ‖ω‖ over its gyro samples is at least this (rad/s) is `rotation`."""
+    segment_aggressive_min_rad_s: float = 3.0
+    """... at least this (rad/s): `aggressive`."""
+    segment_translation_min_m_s: float = 0.5
+    """... below the rotation threshold and with a pose speed of at least this (m/s): `translation`;
+    else `hover` (`low_rotation` when the log has no velocity)."""
 
 
 # --- end section: compensation ---

@@ -44,7 +44,7 @@ Vec3 = tuple[float, float, float]
 _EPS = 1e-9
 _MEM_EPS = 1e-3  # a remembered tangent nearly parallel to n is useless
 _TIE_EPS = 1e-3  # m/s: other obstacles' tangential repulsion below this does not pick a side
-NUMPY_KERNEL_MIN_OBSTACLES = 64
+NUMPY_KERNEL_MIN_OBSTACLES = 512
 """`kernel="auto"` uses the numpy kernel from this many obstacles on (measured: evproc.bench.planning)."""
 
 
@@ -254,65 +254,79 @@ def forces_np(
     if k_rot is None:
         k_rot = k_rot_cfg
     p_a = np.asarray(p, dtype=float)
-    f_att = attraction(p_a, goal, k_att, d_att)
     e = np.asarray(goal, dtype=float) - p_a
-    gdist = float(np.linalg.norm(e))
+    gdist = math.sqrt(float(e @ e))
+    f_att = e * (k_att * (d_att / gdist if gdist > d_att else 1.0))
     gh = e / gdist if gdist > _EPS else np.zeros(3)
+    z = (0.0, 0.0, 0.0)
     if len(obstacles) == 0:
-        z = (0.0, 0.0, 0.0)
         return Forces(tuple(f_att.tolist()), z, z, math.inf, False, 0, {})
-    arr = np.asarray(obstacles, dtype=float)
-    ids = arr[:, 0].astype(np.int64)
+    arr = np.array(obstacles, dtype=float)
     c, vo, r = arr[:, 1:4], arr[:, 4:7], arr[:, 7]
     dp = c - p_a
     ts, miss = closest_approach(dp, vo - np.asarray(v_uav, dtype=float), horizon)
-    collision = bool(np.any(miss < r + r_uav + margin))
-    cdist = np.sqrt(np.einsum("ij,ij->i", dp, dp))
-    clearance = float(np.min(cdist - r - r_uav))
-    dyn = np.einsum("ij,ij->i", vo, vo) >= static2
-    nvec = -dp - np.where(dyn[:, None], vo * ts[:, None], 0.0)
-    dist = np.sqrt(np.einsum("ij,ij->i", nvec, nvec))
-    d = dist - r - r_uav
+    rs = r + r_uav
+    collision = bool(np.any(miss < rs + margin))
+    cdist = np.sqrt(_dot(dp, dp))
+    clearance = float(np.min(cdist - rs))
+    nvec = -dp
+    dyn = _dot(vo, vo) >= static2
+    nvec[dyn] -= vo[dyn] * ts[dyn, None]
+    dist = np.sqrt(_dot(nvec, nvec))
+    d = dist - rs
     act = d < d0
-    if not np.any(act):
-        z = (0.0, 0.0, 0.0)
+    if not act.any():
         return Forces(tuple(f_att.tolist()), z, z, clearance, collision, 0, {})
-    ids, nvec, dist, d, dp, cdist = ids[act], nvec[act], dist[act], d[act], dp[act], cdist[act]
-    fallback = np.where((cdist > _EPS)[:, None], -dp / np.maximum(cdist, _EPS)[:, None], [1.0, 0.0, 0.0])
-    n = np.where((dist > _EPS)[:, None], nvec / np.maximum(dist, _EPS)[:, None], fallback)
-    dc = np.maximum(d, d_min)
-    w = 1.0 / dc - 1.0 / d0
-    rep = (k_rep * w / (dc * dc))[:, None] * n
+    ids = arr[act, 0].astype(np.int64).tolist()
+    nvec, dist, d, dp, cdist = nvec[act], dist[act], d[act], dp[act], cdist[act]
+    n = nvec / np.maximum(dist, _EPS)[:, None]
+    bad = dist <= _EPS  # predicted onto the UAV: away from the observed centre, else +x
+    if bad.any():
+        n[bad] = np.where((cdist[bad] > _EPS)[:, None], -dp[bad] / np.maximum(cdist[bad], _EPS)[:, None],
+                          np.array([1.0, 0.0, 0.0]))
+    rep = repulsion_magnitude(d, k_rep, d0, d_min)[:, None] * n
     f_rep = rep.sum(axis=0)
-    f_rot = np.zeros(3)
-    tangents: dict[int, Vec3] = {}
-    if k_rot != 0.0:
-        tg = gh[None, :] - (n @ gh)[:, None] * n
-        s = np.linalg.norm(tg, axis=1)
-        mem = np.array([memory.get(int(i), (np.nan, np.nan, np.nan)) for i in ids], dtype=float)
-        mq = mem - np.einsum("ij,ij->i", mem, n)[:, None] * n
-        sm = np.nan_to_num(np.linalg.norm(mq, axis=1), nan=0.0)
-        other = f_rep[None, :] - rep
-        oq = other - np.einsum("ij,ij->i", other, n)[:, None] * n
-        so = np.linalg.norm(oq, axis=1)
-        axt = np.cross(n, np.array([axx, axy, axz]))
-        sa = np.linalg.norm(axt, axis=1)
-        axt = np.where((sa < _MEM_EPS)[:, None], np.cross(n, np.array([1.0, 0.0, 0.0])), axt)
-        sa = np.linalg.norm(axt, axis=1)
-        t_fix = side * axt / sa[:, None]
-        t_tie = np.where((so > _TIE_EPS)[:, None], oq / np.maximum(so, _EPS)[:, None], t_fix)
-        t_goal = tg / np.maximum(s, _EPS)[:, None]
-        t_mem = np.nan_to_num(mq) / np.maximum(sm, _EPS)[:, None]
-        t = np.where(
-            (s >= flip_sin)[:, None], t_goal,
-            np.where((sm > _MEM_EPS)[:, None], t_mem, np.where((s >= deg_sin)[:, None], t_goal, t_tie)),
-        )
-        f_rot = ((k_rot * w / dc)[:, None] * t).sum(axis=0)
-        tangents = {int(i): tuple(v) for i, v in zip(ids.tolist(), t.tolist())}
+    if k_rot == 0.0:
+        return Forces(tuple(f_att.tolist()), tuple(f_rep.tolist()), z, clearance, collision, len(ids), {})
+    t = gh[None, :] - (n @ gh)[:, None] * n  # goal side
+    s = np.sqrt(_dot(t, t))
+    use_goal = s >= deg_sin
+    t /= np.maximum(s, _EPS)[:, None]
+    if memory:
+        mem = np.array([memory.get(i, (0.0, 0.0, 0.0)) for i in ids], dtype=float)
+        mq = mem - _dot(mem, n)[:, None] * n
+        sm = np.sqrt(_dot(mq, mq))
+        use_mem = (sm > _MEM_EPS) & (s < flip_sin)
+        t[use_mem] = mq[use_mem] / sm[use_mem, None]
+        use_goal |= use_mem
+    if not use_goal.all():  # head-on: the other obstacles' repulsion, else the fixed axis
+        h = ~use_goal
+        nh = n[h]
+        other = f_rep[None, :] - rep[h]
+        oq = other - _dot(other, nh)[:, None] * nh
+        so = np.sqrt(_dot(oq, oq))
+        fix = np.stack([nh[:, 1] * axz - nh[:, 2] * axy, nh[:, 2] * axx - nh[:, 0] * axz,
+                        nh[:, 0] * axy - nh[:, 1] * axx], axis=1)
+        sa = np.sqrt(_dot(fix, fix))
+        par = sa < _MEM_EPS
+        if par.any():  # n parallel to the axis: n × x̂
+            fix[par] = np.stack([np.zeros(int(par.sum())), nh[par, 2], -nh[par, 1]], axis=1)
+            sa = np.sqrt(_dot(fix, fix))
+        th = side * fix / sa[:, None]
+        tie = so > _TIE_EPS
+        th[tie] = oq[tie] / so[tie, None]
+        t[h] = th
+    f_rot = (rotational_magnitude(d, k_rot, d0, d_min)[:, None] * t).sum(axis=0)
+    tangents = {i: tuple(v) for i, v in zip(ids, t.tolist())}
     return Forces(
         tuple(f_att.tolist()), tuple(f_rep.tolist()), tuple(f_rot.tolist()), clearance, collision,
-        int(ids.shape[0]), tangents,
+        len(ids), tangents,
     )
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (N, 3) arrays."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 # --------------------------------------------------------------------------------------------
@@ -583,9 +597,10 @@ def make_scenario(name: str, seed: int, cfg: PlanningConfig) -> Scenario:
     - two-balls: a second ball `ball_gap_m` behind the first on the same line;
     - local-minimum: a box (a pallet stack, 3 m wide) straight between start and goal — its flat face
       is a stable equilibrium of the classical APF (a single sphere's is a saddle that noise breaks);
-    - corridor: a head-on ball with a shelf 0.8 m to the left (the roll side), the aisle open 3 m
-      to the right;
-    - random: 3–6 static spheres in the aisle and one ball from a random direction.
+    - corridor: a head-on ball with a shelf 0.7–0.9 m to the left (the roll side) and another 3 m to
+      the right, along 10–70 % of the way (the goal area stays clear);
+    - random: 3–6 static spheres at 4–13 m along the aisle (the goal outside their influence: an APF
+      cannot settle on a goal inside an obstacle's field) and one ball from a random direction.
     """
     sc = cfg.scenario
     rng = np.random.default_rng([seed, SCENARIOS.index(name) if name in SCENARIOS else 99, 7])
@@ -617,7 +632,7 @@ def make_scenario(name: str, seed: int, cfg: PlanningConfig) -> Scenario:
         return Scenario(name, seed, start, goal, boxes=((101, lo, hi),))
     if name == "corridor":
         gap = float(rng.uniform(0.7, 0.9))
-        y0, y1 = min(start[1], goal[1]) + 1.0, max(start[1], goal[1]) - 1.0
+        y0, y1 = start[1] + 0.1 * (goal[1] - start[1]), start[1] + 0.7 * (goal[1] - start[1])
         left = ((101, (start[0] - gap - 1.0, y0, 0.0), (start[0] - gap, y1, 3.0)),)
         right = ((102, (start[0] + 3.0, y0, 0.0), (start[0] + 4.0, y1, 3.0)),)
         return Scenario(name, seed, start, goal, boxes=left + right, balls=(thrown(1),))
@@ -628,7 +643,7 @@ def make_scenario(name: str, seed: int, cfg: PlanningConfig) -> Scenario:
         while len(spheres) < n and k < 200:
             k += 1
             r = float(rng.uniform(0.2, 0.5))
-            c = (float(rng.uniform(-1.5, 1.5)), float(rng.uniform(4.0, 16.0)), float(rng.uniform(0.6, 1.4)))
+            c = (float(rng.uniform(-1.5, 1.5)), float(rng.uniform(4.0, 13.0)), float(rng.uniform(0.6, 1.4)))
             if min(math.dist(c, start), math.dist(c, goal)) < r + 1.0:
                 continue
             if any(math.dist(c, c2) < r + r2 + 0.8 for _, c2, r2 in spheres):
