@@ -113,12 +113,14 @@ class CompensationConfig:
     or `integrate` (gyro integrated on SO(3), rotation interpolated per event)."""
     imu_mean_samples: int = 10
     """mean10: number of most recent gyro samples (at or before the window end) averaged."""
-    eta: float = 1.0
+    eta: float = 1.05
     """nonlinear: η, the factor on the per-axis nonlinear shift Δl (1 = the exact Zhao shift).
-    Provisional default until the sweep on `sequences` (seed 0) runs."""
+    1.05 from the sweep on `sequences` seed 0 (tools/sweep_eta_gamma.py, tools/sweep_eta_gamma.md):
+    within 0.05 % of the best score, η ≈ 1.05 at γ = 0 ties with η = 1 at γ ≈ 0.2 m (both add the
+    parallax of the camera's 0.1 m lever arm); the simpler γ = 0 is kept."""
     gamma: float = 0.0
     """nonlinear: γ of the depth scaling S(D), in metres (S is 1 + γ·(1/D − 1/D_max)); 0 = no
-    depth scaling. Provisional default until the sweep on `sequences` (seed 0) runs."""
+    depth scaling, the exact per-axis warp (no depth needed). 0 from the same sweep."""
     depth_min_m: float = 0.5
     """S(D): depths are clipped to [depth_min_m, depth_max_m] (m)."""
     depth_max_m: float = 18.0
@@ -166,7 +168,7 @@ class ThresholdConfig:
 
     method: str = "adaptive"
     """`adaptive` (the paper), `fixed` (τ = fixed_b) or `falanga` (τ = falanga_a·‖ω‖ + falanga_b)."""
-    k_sigma: float = 1.0
+    k_sigma: float = 1.5
     """adaptive: weight of σ_ρ, the spatial standard deviation of ρ over active pixels."""
     k_omega_s_rad: float = 0.05
     """adaptive: weight of the angular speed ‖ω‖, per rad/s."""
@@ -262,9 +264,14 @@ class ScoringConfig:
 
 @dataclass
 class DetectionConfig:
-    """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring."""
+    """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring.
 
-    smoothing_sigma_px: float = 1.0
+    Defaults of smoothing, k_sigma and min area: sweep on simulator training logs (ball seeds 7, 8,
+    static seeds 11, 12; 4 s each; nonlinear): the setting with ≤ 0.5 false detections/s on both
+    static logs and the most ball detections (docs in the README's detection section).
+    """
+
+    smoothing_sigma_px: float = 2.5
     """Gaussian smoothing of ρ (px, standard deviation; pixels without events count as ρ = 0);
     0 disables it. Averages out the scatter of ρ at pixels with few events."""
     open_px: int = 0
@@ -273,7 +280,7 @@ class DetectionConfig:
     thin leading crescents of moving obstacles (synthetic windows: hit rate 1.0 → 0.65)."""
     close_px: int = 5
     """Side of the square structuring element of the closing (px); below 2 disables it."""
-    min_area_px: int = 10
+    min_area_px: int = 15
     """Connected components smaller than this (px, after morphology) are dropped."""
     max_detections: int = 20
     """Only the largest components are kept, at most this many per window."""

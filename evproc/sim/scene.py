@@ -117,8 +117,14 @@ class Scene:
 
     def illumination(self, y_m: np.ndarray, t_s: float) -> np.ndarray:
         """Illumination factor (dimensionless, ~0.2–1.2) at positions `y_m` at time `t_s`."""
-        yy = np.mod(y_m, self.geometry.period_m)
-        out = np.interp(yy, self.illum_y_m, self.illum).astype(np.float32)
+        step = np.float32(self.illum_y_m[1] - self.illum_y_m[0])
+        n = self.illum.shape[0] - 1  # samples over one period (the last equals the first)
+        a = y_m.astype(np.float32) / step
+        a -= np.floor(a / np.float32(n)) * np.float32(n)
+        i0 = np.minimum(a.astype(np.intp), n - 1)
+        frac = a - i0
+        lut = self.illum
+        out = lut.take(i0) * (np.float32(1) - frac) + lut.take(i0 + 1) * frac
         if self.flicker_amplitude:
             out *= np.float32(1.0 + self.flicker_amplitude * np.sin(2 * np.pi * self.flicker_hz * t_s))
         return out
@@ -199,7 +205,7 @@ def build_scene(geometry: AisleGeometry, seed: int, balls: list[Ball] | None = N
         _rect(ceiling, y - 0.6, g.half_width_m - 0.12, y + 0.6, g.half_width_m + 0.12, 1.0 if on else 0.35)
 
     # illumination along y: ambient + lamps that are on (bright zones under them, shade between)
-    ys = np.arange(0.0, g.period_m + 0.01, 0.02)
+    ys = np.linspace(0.0, g.period_m, int(round(g.period_m / 0.02)) + 1)
     illum = np.full(ys.shape, 0.22)
     for y, on in zip(lamp_y, lamp_on):
         if on:
