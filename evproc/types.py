@@ -47,14 +47,47 @@ class Events:
 
 
 @dataclass(frozen=True, slots=True)
+class Triggers:
+    """External-trigger events on the log clock: `t_ns` int64, `id` channel uint16, `polarity` int8
+    (+1 edge bit 1, Metavision's rising edge; -1 edge bit 0)."""
+
+    t_ns: np.ndarray
+    id: np.ndarray
+    polarity: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @staticmethod
+    def empty() -> Triggers:
+        return Triggers(np.empty(0, np.int64), np.empty(0, np.uint16), np.empty(0, np.int8))
+
+    @staticmethod
+    def concat(parts: list[Triggers]) -> Triggers:
+        if not parts:
+            return Triggers.empty()
+        if len(parts) == 1:
+            return parts[0]
+        return Triggers(
+            np.concatenate([t.t_ns for t in parts]),
+            np.concatenate([t.id for t in parts]),
+            np.concatenate([t.polarity for t in parts]),
+        )
+
+
+@dataclass(frozen=True, slots=True)
 class EventChunk:
-    """Events of one message with the message's metadata (size may be 0 where unknown)."""
+    """Events of one message with the message's metadata (size may be 0 where unknown).
+
+    `triggers`: external-trigger events of the message (driver packet formats), else None.
+    """
 
     stamp_ns: int
     frame_id: str
     width: int
     height: int
     events: Events
+    triggers: Triggers | None = None
 
 
 @dataclass(frozen=True, slots=True)

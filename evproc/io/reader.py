@@ -23,6 +23,7 @@ from evproc.errors import InputError, StreamMissingError
 from evproc.io import event_codecs, messages
 from evproc.io.backends import Backend, TopicInfo, open_backend
 from evproc.io.errors import DecodeError, LogFormatError
+from evproc.io.packet_codecs import PACKET_TYPES, EventPacketMsg, PacketDecoder, parse_event_packet
 from evproc.io.typestore import ROS1_STORE, ROS2_STORE, add_missing, bundled_types, register_embedded
 from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
 
@@ -89,6 +90,8 @@ class ReadStats:
     """Dropped: x ≥ width or y ≥ height of the sensor."""
     events_unsorted_messages: int = 0
     """Messages whose events were out of time order (sorted, stable)."""
+    triggers: int = 0
+    """External-trigger events delivered beside the change events (driver packets)."""
     undecodable_messages: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, object]:
@@ -111,6 +114,7 @@ class Log:
         """What of a damaged container could not be read (also logged as a warning), or None."""
         self.stats = ReadStats()
         self._label_index: dict[int, np.ndarray] = {}
+        self._decoders: dict[str, PacketDecoder] = {}
         self.typestore = self._build_typestore()
         self._event_fast = self._event_layout_is_known()
         self.streams: dict[str, str | None] = dict.fromkeys(STREAM_KINDS)
@@ -135,18 +139,16 @@ class Log:
         return store
 
     def _event_layout_is_known(self) -> dict[str, bool]:
-        """Per event type: does the log's definition equal the bundled dvs layout (fast path)?"""
+        """Per event type: does the log's definition equal the bundled one (numpy fast path)?"""
         bundled = bundled_types()
         result = {}
-        for msgtype in EVENT_TYPES:
-            pkg = msgtype.split("/")[0]
-            ok = True
-            for name in (msgtype, f"{pkg}/msg/Event"):
-                mine = bundled.get(name)
-                theirs = self.typestore.fielddefs.get(name)
-                if theirs is None or mine is None or _fieldnames(theirs) != _fieldnames(mine):
-                    ok = False
-            result[msgtype] = ok
+        for msgtype in (*EVENT_TYPES, *PACKET_TYPES):
+            names = [msgtype] if msgtype in PACKET_TYPES else [msgtype, f"{msgtype.split('/')[0]}/msg/Event"]
+            result[msgtype] = all(
+                name in bundled and name in self.typestore.fielddefs
+                and _fieldnames(self.typestore.fielddefs[name]) == _fieldnames(bundled[name])
+                for name in names
+            )  # fmt: skip
         return result
 
     def _topics_of(self, *msgtypes: str) -> list[str]:
@@ -173,7 +175,8 @@ class Log:
 
     def _find_streams(self) -> None:
         cfg, s = self.io_config, self.streams
-        s["events"] = self._choose("events", cfg.events_topic, self._topics_of(*EVENT_TYPES), ("event",))
+        candidates = self._topics_of(*EVENT_TYPES, *PACKET_TYPES)
+        s["events"] = self._choose("events", cfg.events_topic, candidates, ("event",))
         if s["events"] is not None:
             self._peek_events(s["events"])
         s["imu"] = self._choose("IMU", cfg.imu_topic, self._topics_of("sensor_msgs/msg/Imu"), ("dvs", "event", "imu"))
@@ -202,14 +205,24 @@ class Log:
                         self.tf.add(tf)
 
     def _peek_events(self, topic: str) -> None:
+        """Frame id and sensor size from the first decodable events message (nothing decoded)."""
+        packets = self.topics[topic].msgtype in PACKET_TYPES
         for _topic, _t, raw in self._raw_messages([topic]):
             try:
-                chunk = self.decode_events(topic, raw)
+                if packets:
+                    pk = self._packet(topic, raw)
+                    frame_id, width, height = pk.frame_id, pk.width, pk.height
+                elif self._event_fast.get(self.topics[topic].msgtype):
+                    head = event_codecs.event_array_header(raw, self.cdr)[1]
+                    frame_id, width, height = head.frame_id, head.width, head.height
+                else:
+                    msg = self.deserialize(topic, raw)
+                    frame_id, width, height = msg.header.frame_id, int(msg.width), int(msg.height)
             except DecodeError:
                 continue
-            self.events_frame = chunk.frame_id.lstrip("/")
-            if chunk.width and chunk.height:
-                self.events_size = (chunk.width, chunk.height)
+            self.events_frame = frame_id.lstrip("/")
+            if width and height:
+                self.events_size = (width, height)
             return
 
     def _is_depth(self, topic: str) -> bool:
@@ -277,9 +290,45 @@ class Log:
         except Exception as exc:  # rosbags raises assorted classes on corrupt bytes
             raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc}", self.path) from None
 
-    def decode_events(self, topic: str, raw: bytes | memoryview) -> EventChunk:
-        """One events message → `EventChunk` (events in message order)."""
+    def _packet(self, topic: str, raw: bytes | memoryview) -> EventPacketMsg:
+        """The fields of an `EventPacket` message: fast parser for the known layout, else rosbags
+        with the log's own definition (a fork may reuse the names with another layout)."""
         msgtype = self.topics[topic].msgtype
+        if self._event_fast.get(msgtype):
+            try:
+                return parse_event_packet(raw, self.cdr)
+            except DecodeError as exc:
+                raise DecodeError(f"{topic}: {exc.message}", self.path) from None
+        msg = self.deserialize(topic, raw)
+        try:
+            return EventPacketMsg(
+                messages.stamp_ns(msg.header), msg.header.frame_id, int(msg.height), int(msg.width), int(msg.seq),
+                int(msg.time_base), str(msg.encoding), bool(msg.is_bigendian),
+                memoryview(np.ascontiguousarray(msg.events, dtype=np.uint8)),
+            )  # fmt: skip
+        except AttributeError as exc:
+            raise DecodeError(f"{topic}: {msgtype} lacks a field evproc needs: {exc}", self.path) from None
+
+    def decode_events(self, topic: str, raw: bytes | memoryview, decoders: dict[str, PacketDecoder] | None = None) -> EventChunk:
+        """One events message → `EventChunk` (events in message order).
+
+        Driver packets (`EventPacket`) are decoded with the stateful decoder of `decoders[topic]`,
+        created at the topic's first message: pass the same dict for one pass over the log.
+        """
+        msgtype = self.topics[topic].msgtype
+        if msgtype in PACKET_TYPES:
+            pk = self._packet(topic, raw)
+            decoders = {} if decoders is None else decoders
+            dec = decoders.get(topic)
+            if dec is None:
+                dec = decoders[topic] = PacketDecoder(pk.encoding, pk.width, pk.height)
+            elif pk.encoding != dec.encoding:
+                raise DecodeError(f"{topic}: encoding changed from {dec.encoding} to {pk.encoding}", self.path)
+            try:
+                events, triggers = dec.decode(pk.events, pk.time_base, pk.stamp_ns, pk.is_bigendian)
+            except DecodeError as exc:
+                raise DecodeError(f"{topic}: {exc.message}", self.path) from None
+            return EventChunk(pk.stamp_ns, pk.frame_id, pk.width, pk.height, events, triggers)
         if self._event_fast.get(msgtype):
             try:
                 head, events = event_codecs.decode_event_array(raw, self.cdr)
@@ -298,25 +347,60 @@ class Log:
         return EventChunk(messages.stamp_ns(msg.header), msg.header.frame_id, int(msg.width), int(msg.height), events)
 
     def count_events(self) -> int:
-        """Exact number of events in the decodable events messages (reads only the counts where possible)."""
+        """Exact number of change events in the decodable events messages."""
+        return self.count_events_and_triggers()[0]
+
+    def count_events_and_triggers(self) -> tuple[int, int]:
+        """(change events, external triggers) of the events stream; dvs messages are counted from
+        their headers, driver packets decoded in batches (their decoders carry state)."""
         topic = self.streams["events"]
         if topic is None:
-            return 0
-        total = 0
-        fast = self._event_fast.get(self.topics[topic].msgtype)
+            return 0, 0
+        msgtype = self.topics[topic].msgtype
+        events = triggers = 0
+        if msgtype in PACKET_TYPES:
+            decoder: PacketDecoder | None = None
+            batch: list[tuple[memoryview, int, int, bool]] = []
+
+            def flush() -> None:
+                nonlocal events, triggers
+                if decoder is not None and batch:
+                    try:
+                        for ev, tr in decoder.decode_batch(batch):
+                            events += len(ev)
+                            triggers += len(tr)
+                    except DecodeError:  # counted by iter_streams when the events are read
+                        pass
+                batch.clear()
+
+            for _topic, _t, raw in self._raw_messages([topic]):
+                try:
+                    pk = self._packet(topic, raw)
+                    if decoder is None:
+                        decoder = PacketDecoder(pk.encoding, pk.width, pk.height)
+                except DecodeError:
+                    continue
+                if pk.encoding != decoder.encoding:
+                    continue
+                batch.append((pk.events, pk.time_base, pk.stamp_ns, pk.is_bigendian))
+                if len(batch) >= 64:
+                    flush()
+            flush()
+            return events, triggers
+        fast = self._event_fast.get(msgtype)
         for _topic, _t, raw in self._raw_messages([topic]):
             try:
                 if fast:
-                    total += event_codecs.event_array_header(raw, self.cdr)[1].count
+                    events += event_codecs.event_array_header(raw, self.cdr)[1].count
                 else:
-                    total += len(self.decode_events(topic, raw).events)
+                    events += len(self.decode_events(topic, raw).events)
             except DecodeError:
                 continue  # counted by iter_streams when the events are read
-        return total
+        return events, triggers
 
     def _convert(self, kind: str, topic: str, t_ns: int, raw: bytes | memoryview) -> Any:
         if kind == "events":
-            return self._clean_events(self.decode_events(topic, raw))
+            return self._clean_events(self.decode_events(topic, raw, self._decoders))
         if kind == "event_labels":
             stamp, _frame, labels = event_codecs.decode_labels(raw, self.cdr)
             index = self._label_index.pop(stamp, None)
@@ -367,7 +451,9 @@ class Log:
             while len(self._label_index) > 1024:  # labels that never came: keep the map bounded
                 self._label_index.pop(next(iter(self._label_index)))
         st.events += len(ev)
-        return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev)
+        if chunk.triggers is not None:
+            st.triggers += len(chunk.triggers)
+        return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev, chunk.triggers)
 
     def sensor_size(self, chunk: EventChunk | None = None) -> tuple[int, int]:
         """(width, height) of the event sensor: CameraInfo, else the events messages, else (0, 0)."""
@@ -393,6 +479,7 @@ class Log:
                 by_topic.setdefault(topic, []).append(kind)
         if not by_topic:
             return
+        self._decoders = {}  # driver-packet decoder state: one pass, from the log's start
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             for kind in by_topic[topic]:
                 try:
