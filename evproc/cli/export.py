@@ -28,13 +28,16 @@ def export(log: Path, out: Path, relative: bool, force: bool, **kwargs: object) 
         raise UsageError(f"{out}: output must end in .npz or .txt")
     with open_log(log, io_config_from(kwargs)) as opened:
         opened.require("events")
-        chunks = (item.events for _kind, item in opened.iter_streams(["events"]))
+        chunks = (item for _kind, item in opened.iter_streams(["events"]))
         with atomic_output(out, overwrite=force) as tmp:
+            triggers = 0
             if suffix == ".npz":
-                written = exporter.write_npz(tmp, chunks)
+                written, triggers = exporter.write_npz(tmp, chunks)
             else:
                 written = exporter.write_txt(tmp, chunks, relative=relative)
+                triggers = opened.stats.triggers
         notes = read_report(opened)
-    click.echo(f"wrote {written} events to {out}", err=True)
+    kept = "written as trigger_* arrays" if suffix == ".npz" else "not written to .txt (use .npz)"
+    click.echo(f"wrote {written} events to {out}" + (f"; {triggers} external triggers {kept}" if triggers else ""), err=True)
     for line in notes:
         click.echo(f"  {line}", err=True)

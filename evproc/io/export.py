@@ -1,4 +1,5 @@
-"""Write decoded events to `.npz` (arrays `t_ns` int64, `x`, `y` uint16, `p` int8) or `.txt`
+"""Write decoded events to `.npz` (arrays `t_ns` int64, `x`, `y` uint16, `p` int8, and `trigger_*`
+arrays where the log has external triggers) or `.txt`
 (Event Camera Dataset layout: `t_seconds x y polarity01` per line), streaming: memory stays
 bounded by one message whatever the log's length.
 """
@@ -13,33 +14,45 @@ from typing import BinaryIO
 
 import numpy as np
 
-from evproc.types import EVENT_DTYPES, Events
+from evproc.types import EVENT_DTYPES, EventChunk, Events
 
 NS = 1_000_000_000
 
 
-def write_npz(path: Path, chunks: Iterable[Events]) -> int:
-    """Stream events into an uncompressed `.npz`, one `.npy` member per array; returns the count.
+TRIGGER_DTYPES = {"trigger_t_ns": np.int64, "trigger_id": np.uint16, "trigger_polarity": np.int8}
 
-    The arrays are spooled to one temporary file each (the `.npy` headers need the final length),
-    then copied into the zip in blocks.
+
+def write_npz(path: Path, chunks: Iterable[EventChunk]) -> tuple[int, int]:
+    """Stream events into an uncompressed `.npz`, one `.npy` member per array.
+
+    Arrays `t_ns, x, y, p`; plus `trigger_t_ns, trigger_id, trigger_polarity` when the log has
+    external-trigger events. The arrays are spooled to one temporary file each (the `.npy` headers
+    need the final length), then copied into the zip in blocks. Returns (events, triggers).
     """
-    spool = {name: path.with_name(f"{path.name}.{name}.raw") for name in EVENT_DTYPES}
+    columns = {**EVENT_DTYPES, **TRIGGER_DTYPES}
+    spool = {name: path.with_name(f"{path.name}.{name}.raw") for name in columns}
     handles: dict[str, BinaryIO] = {}
-    written = 0
+    counts = {"events": 0, "triggers": 0}
     try:
-        for name in EVENT_DTYPES:
+        for name in columns:
             handles[name] = spool[name].open("wb")
-        for ev in chunks:
-            for name, dtype in EVENT_DTYPES.items():
-                handles[name].write(np.ascontiguousarray(getattr(ev, name), dtype=dtype).tobytes())
-            written += len(ev)
+        for chunk in chunks:
+            parts = [(chunk.events, EVENT_DTYPES, "events", "")]
+            if chunk.triggers is not None and len(chunk.triggers):
+                parts.append((chunk.triggers, TRIGGER_DTYPES, "triggers", "trigger_"))
+            for source, dtypes, key, prefix in parts:
+                for name, dtype in dtypes.items():
+                    column = getattr(source, name[len(prefix) :])
+                    handles[name].write(np.ascontiguousarray(column, dtype=dtype).tobytes())
+                counts[key] += len(source)
         for handle in handles.values():
             handle.close()
+        members = dict(EVENT_DTYPES) | (TRIGGER_DTYPES if counts["triggers"] else {})
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for name, dtype in EVENT_DTYPES.items():
+            for name, dtype in members.items():
+                n = counts["triggers" if name.startswith("trigger_") else "events"]
                 with zf.open(f"{name}.npy", "w", force_zip64=True) as member, spool[name].open("rb") as raw:
-                    header = {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": (written,)}
+                    header = {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": (n,)}
                     np.lib.format.write_array_header_1_0(member, header)
                     shutil.copyfileobj(raw, member, 1 << 20)
     finally:
@@ -47,7 +60,7 @@ def write_npz(path: Path, chunks: Iterable[Events]) -> int:
             handle.close()
         for file in spool.values():
             file.unlink(missing_ok=True)
-    return written
+    return counts["events"], counts["triggers"]
 
 
 def format_txt(ev: Events, offset_ns: int = 0) -> str:
@@ -59,12 +72,14 @@ def format_txt(ev: Events, offset_ns: int = 0) -> str:
     return "".join("%d.%09d %d %d %d\n" % tuple(row) for row in table.tolist())
 
 
-def write_txt(path: Path, chunks: Iterable[Events], relative: bool = False) -> int:
-    """Stream events to a text file; `relative` subtracts the first event's time."""
+def write_txt(path: Path, chunks: Iterable[EventChunk], relative: bool = False) -> int:
+    """Stream change events to a text file (triggers are not written); `relative` subtracts the
+    first event's time."""
     written = 0
     offset = None
     with path.open("w") as fh:
-        for ev in chunks:
+        for chunk in chunks:
+            ev = chunk.events
             if len(ev) == 0:
                 continue
             if offset is None:

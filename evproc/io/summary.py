@@ -12,14 +12,14 @@ def log_summary(log: Log) -> dict[str, Any]:
     duration_s = max(log.end_ns - log.start_ns, 0) / 1e9
     events = None
     if log.streams["events"] is not None:
-        count = log.count_events()
+        count, triggers = log.count_events_and_triggers()
         width, height = log.events_size or ((log.camera.width, log.camera.height) if log.camera else (None, None))
         events = {
             "count": count,
             "width": width,
             "height": height,
             "rate_ev_s": count / duration_s if duration_s > 0 else None,
-            "triggers": 0,
+            "triggers": triggers,
         }
     camera = None
     if log.camera is not None:

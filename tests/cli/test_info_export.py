@@ -141,3 +141,30 @@ def test_console_script_exit_code(tmp_path):
         [sys.executable, "-m", "evproc.cli.main", "info", str(tmp_path / "nope.mcap")], capture_output=True, text=True
     )
     assert proc.returncode == 3 and proc.stderr.startswith("evproc: error:") and "Traceback" not in proc.stderr
+
+
+SHARED = __import__("pathlib").Path(__file__).resolve().parents[2].parent / "shared" / "data" / "event_camera_py"
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="shared recordings not present")
+@pytest.mark.parametrize(
+    ("name", "size", "off", "on", "triggers"),
+    [("test_events_1.bag", (640, 480), 218_291, 125_183, 4_157), ("test_events_2", (346, 260), 360_223, 211_043, 0)],
+)
+def test_shared_recordings_info_and_export(tmp_path, name, size, off, on, triggers):
+    """Upstream's counts (event_camera_py's tests) through `info` and `export`."""
+    code, out, err = run("info", SHARED / name, "--json")
+    assert code == 0, err
+    ev = json.loads(out)["events"]
+    assert (ev["width"], ev["height"]) == size
+    assert ev["count"] == off + on and ev["triggers"] == triggers
+    code, _, err = run("export", SHARED / name, "--out", tmp_path / "e.npz")
+    assert code == 0, err
+    data = np.load(tmp_path / "e.npz")
+    assert int((data["p"] < 0).sum()) == off and int((data["p"] > 0).sum()) == on
+    assert bool(np.all(np.diff(data["t_ns"]) >= 0))
+    if triggers:
+        assert data["trigger_t_ns"].shape == (triggers,)
+        assert sorted(set(data["trigger_polarity"].tolist())) == [-1, 1]
+    else:
+        assert "trigger_t_ns" not in data
