@@ -391,7 +391,7 @@ def simulate(scenario: str, writer: Writer, duration_s: float | None = None, see
                 if progress is not None and (msg_end // period_ns) % 50 == 0:
                     progress(msg_end / end_ns)
     finally:
-        for proc, conn in procs:
+        for _proc, conn in procs:
             with contextlib.suppress(OSError, BrokenPipeError):
                 conn.send(None)
         for proc, conn in procs:

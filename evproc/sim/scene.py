@@ -215,7 +215,7 @@ def build_scene(geometry: AisleGeometry, seed: int, balls: list[Ball] | None = N
 
     present = rng.random((2, n_bays, g.levels)) > 0.15
     fronts, backs = [], []
-    for side in range(2):
+    for _side in range(2):
         h = g.ceiling_height_m
         front = 0.3 + _fbm(rng, _shape(g.period_m, h), (0.5, 0.1), (0.03, 0.02))
         back = 0.2 + _fbm(rng, _shape(g.period_m, h), (0.6, 0.15), (0.03, 0.02))

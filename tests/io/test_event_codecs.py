@@ -87,7 +87,7 @@ def test_big_endian_cdr_decodes():
     for off in (head.offset - 12, head.offset - 8, head.offset - 4):
         struct.pack_into(">I", big, off, struct.unpack_from("<I", little, off)[0])
     base = head.offset
-    for k, rel in ((0, (0, 2, 4, 8)), (1, (14, 16, 20, 24))):
+    for rel in ((0, 2, 4, 8), (14, 16, 20, 24)):
         for j, fmt in zip(rel, ("H", "H", "i", "I"), strict=True):
             struct.pack_into(">" + fmt, big, base + j, struct.unpack_from("<" + fmt, little, base + j)[0])
     head_b, decoded = event_codecs.decode_event_array(bytes(big), cdr=True)

@@ -59,7 +59,6 @@ def test_values_round_trip(written, content):
     got: dict[str, list] = {}
     with open_log(path) as log:
         kinds = ["events", "imu", "depth", "odometry", "obstacles", "event_labels", "segments"]
-        last_t = None
         for kind, item in log.iter_streams(kinds):
             got.setdefault(kind, []).append(item)
     ev = [c.events for c in got["events"]]
