@@ -499,6 +499,11 @@ def camera_velocity(
     return v
 
 
+def _rotated_rays(rays: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rr = (rays @ R.T).astype(np.float32)
+    return np.ascontiguousarray(rr[:, 0]), np.ascontiguousarray(rr[:, 1]), np.ascontiguousarray(rr[:, 2])
+
+
 @dataclass(frozen=True)
 class DepthRegistration:
     """Maps a depth camera's image into the event camera's raw pixel grid (precomputed rays)."""
@@ -509,6 +514,8 @@ class DepthRegistration:
     R_event_depth: np.ndarray
     t_event_depth_m: np.ndarray
     event_camera: CameraModel
+    rays_event: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """The rays rotated into the event camera, `R_event_depth · ray`, per axis (float32)."""
 
     @staticmethod
     def create(
@@ -530,6 +537,7 @@ class DepthRegistration:
             R_event_depth=np.asarray(R_event_depth, dtype=np.float64),
             t_event_depth_m=np.asarray(t_event_depth_m, dtype=np.float64).reshape(3),
             event_camera=event_camera,
+            rays_event=_rotated_rays(rays, np.asarray(R_event_depth, dtype=np.float64)),
         )
 
     def register(self, depth_m: np.ndarray, fill_holes: bool = True) -> np.ndarray:
@@ -537,27 +545,38 @@ class DepthRegistration:
         (distorted) pixel grid, float32 (H, W), NaN where unknown. Forward-maps every depth
         pixel, keeps the nearest point per event pixel (z-buffer), then fills one-pixel cracks
         with the nearest valid depth of the 3×3 neighbourhood when `fill_holes`."""
-        d = np.asarray(depth_m, dtype=np.float64)
+        d = np.asarray(depth_m, dtype=np.float32)
         if d.shape != self.depth_shape:
             raise InputError(f"depth image is {d.shape[1]}x{d.shape[0]}, camera info says "
                              f"{self.depth_shape[1]}x{self.depth_shape[0]}")
         flat = d.ravel()
         ok = np.isfinite(flat) & (flat > 0)
-        P = self.rays[ok] * flat[ok, None]
-        P = P @ self.R_event_depth.T + self.t_event_depth_m
+        rx, ry, rz = self.rays_event if self.rays_event is not None else _rotated_rays(self.rays, self.R_event_depth)
+        t = self.t_event_depth_m.astype(np.float32)
+        if not ok.all():
+            flat, rx, ry, rz = flat[ok], rx[ok], ry[ok], rz[ok]
+        # P_event = D (R ray) + t, per coordinate in float32
+        z = rz * flat
+        z += t[2]
+        front = z > 0
+        if not front.all():
+            flat, rx, ry, z = flat[front], rx[front], ry[front], z[front]
+        x = rx * flat
+        x += t[0]
+        x /= z
+        y = ry * flat
+        y += t[1]
+        y /= z
         cam = self.event_camera
         W, H = cam.width, cam.height
-        z = P[:, 2]
-        front = z > 0
-        P, z = P[front], z[front]
-        xd, yd = distort_normalized(P[:, 0] / z, P[:, 1] / z, cam.D)
-        xp = np.floor(cam.fx * xd + cam.cx + 0.5)
-        yp = np.floor(cam.fy * yd + cam.cy + 0.5)
+        xd, yd = distort_normalized(x, y, cam.D)
+        xp = np.floor(np.float32(cam.fx) * xd + np.float32(cam.cx + 0.5))
+        yp = np.floor(np.float32(cam.fy) * yd + np.float32(cam.cy + 0.5))
         inside = (xp >= 0) & (xp < W) & (yp >= 0) & (yp < H)
         idx = (yp[inside] * W + xp[inside]).astype(np.intp)
-        out = np.full(W * H, np.inf)
+        out = np.full(W * H, np.inf, dtype=np.float32)
         np.minimum.at(out, idx, z[inside])
-        img = out.reshape(H, W).astype(np.float32)
+        img = out.reshape(H, W)
         if fill_holes:
             import cv2
 
@@ -604,6 +623,20 @@ class WindowCompensation:
     notes: tuple[str, ...]
 
 
+@dataclass(frozen=True)
+class WindowInputs:
+    """One window's prepared events and motion: rotations (None without IMU), mean camera rate
+    (rad/s in C), per-event registered depth (m, NaN unknown; None without depth) and camera
+    velocity in C (m/s; None without a pose stream), plus notes on what was missing."""
+
+    prep: Prepared
+    rot: EventRotations | None
+    omega_cam: np.ndarray | None
+    depth_event_m: np.ndarray | None
+    v_cam_m_s: np.ndarray | None
+    notes: tuple[str, ...]
+
+
 class Compensator:
     """Runs the configured methods on `sync.Window`s. Keeps the last registered depth frame."""
 
@@ -634,7 +667,8 @@ class Compensator:
             self._depth_key = key
         return self._depth_flat
 
-    def __call__(self, window: Window) -> WindowCompensation:
+    def inputs(self, window: Window) -> WindowInputs:
+        """Everything the warps need for `window`, computed once (the η/γ sweep reuses it)."""
         cfg, cal, model = self.cfg, self.calib, self.calib.model
         t_ref = int(window.t_end_ns)
         prep = prepare(model, window.events, t_ref)
@@ -657,26 +691,41 @@ class Compensator:
         if odo is not None and odo.v_world_m_s is not None and cal.R_body_cam is not None:
             t_bc = cal.t_body_cam_m if cal.t_body_cam_m is not None else np.zeros(3)
             v_cam = camera_velocity(odo.R_world_body, odo.v_world_m_s, cal.R_body_cam, t_bc, omega_mean)
+        return WindowInputs(prep, rot, omega_mean, depth_event, v_cam, tuple(notes))
+
+    def scale_for(self, inputs: WindowInputs, gamma: float) -> tuple[np.ndarray | None, str | None]:
+        """`S(D)` per event for `gamma` (None when γ = 0 or without depth, with a note then)."""
+        cfg = self.cfg
+        if gamma == 0.0:
+            return None, None
+        if inputs.depth_event_m is None:
+            return None, "nonlinear: no depth, S(D) = 1"
+        return depth_scale(inputs.depth_event_m, gamma, cfg.depth_min_m, cfg.depth_max_m, cfg.depth_eps_m), None
+
+    def __call__(self, window: Window, inputs: WindowInputs | None = None) -> WindowCompensation:
+        cfg, model = self.cfg, self.calib.model
+        inp = self.inputs(window) if inputs is None else inputs
+        prep, rot, depth_event = inp.prep, inp.rot, inp.depth_event_m
+        notes = list(inp.notes)
         scale = None
-        if "nonlinear" in cfg.methods and cfg.gamma != 0.0:
-            if depth_event is not None:
-                scale = depth_scale(depth_event, cfg.gamma, cfg.depth_min_m, cfg.depth_max_m, cfg.depth_eps_m)
-            else:
-                notes.append("nonlinear: no depth, S(D) = 1")
+        if "nonlinear" in cfg.methods:
+            scale, note = self.scale_for(inp, cfg.gamma)
+            if note:
+                notes.append(note)
         results: dict[str, tuple[WarpResult, DensityMetrics]] = {}
         for m in cfg.methods:
             res = warp(m, prep, rot, model, eta=cfg.eta, scale=scale, depth_event_m=depth_event,
-                       v_cam_m_s=v_cam)
+                       v_cam_m_s=inp.v_cam_m_s)
             if res.note and rot is not None:
                 notes.append(res.note)
             results[m] = (res, density_metrics(res.x, res.y, model.width, model.height))
         return WindowCompensation(
             index=window.index,
             t_start_ns=window.t_start_ns,
-            t_end_ns=t_ref,
+            t_end_ns=int(window.t_end_ns),
             segment=window.segment,
-            omega_cam=omega_mean,
-            v_cam_m_s=v_cam,
+            omega_cam=inp.omega_cam,
+            v_cam_m_s=inp.v_cam_m_s,
             depth_used=depth_event is not None,
             depth_event_fraction=(
                 float(np.count_nonzero(np.isfinite(depth_event))) / max(len(prep), 1)

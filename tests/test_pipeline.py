@@ -1,0 +1,247 @@
+"""The pipeline: log → windows → compensation, on small synthetic logs with known motion."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evproc.config import CompensationConfig
+from evproc.errors import InputError, StreamMissingError, UsageError
+from evproc.geometry import so3_exp, so3_log
+from evproc.io.reader import open_log
+from evproc.io.writer import LogWriter
+from evproc.pipeline import R_CAM_FLU, CompensationPipeline, classify_motion, parse_imu_to_camera
+from evproc.types import DepthFrame, Events, ImuSample, Odometry, Segment, Transform
+from tests.synthetic import paper_camera, rotating_events
+
+MS = 1_000_000
+T0 = 1_700_000_000 * 1_000_000_000
+CAM = paper_camera()
+DEPTH_CAM = dataclasses.replace(CAM, width=80, height=60, K=np.array([[70.0, 0, 39.5], [0, 70.0, 29.5], [0, 0, 1]]),
+                                D=np.zeros(5), frame_id="depth_optical")
+R_BASE_OPTICAL = R_CAM_FLU.T
+R_BASE_IMU = so3_exp(np.array([0.2, -0.4, 1.1]))  # an IMU mounted at an odd angle
+R_CAM_IMU = R_BASE_OPTICAL.T @ R_BASE_IMU
+OMEGA_SPIN = np.array([2.0, -6.0, 3.0])  # rad/s in C
+STILL, SPIN = 3, 4  # windows of 10 ms
+
+
+def write_spin_log(
+    path: Path, *, imu: bool = True, tf: bool = True, depth: bool = True, odometry: bool = True,
+    segments: bool = True, labels: bool = False, imu_gap_ms: tuple[float, float] | None = None,
+    v_world: tuple[float, float, float] = (0.0, 0.0, 0.0), omega_spin: np.ndarray = OMEGA_SPIN,
+    events_per_window: int = 3000, seed: int = 0, fmt: str = "mcap",
+) -> Path:
+    """`STILL` windows of a static point scene with a still camera, then `SPIN` windows under a constant
+    rate `omega_spin` (C). IMU 1 kHz in `imu_link` (mounted at an odd angle, /tf_static), depth 4 m
+    at 60 Hz from a separate depth camera, odometry 200 Hz (yaw 90°, velocity `v_world`), segments
+    `still`/`spin`. With `labels`, every 10th event is labelled obstacle 1 and every 10th+1 noise."""
+    rng = np.random.default_rng(seed)
+    items: list[tuple[int, int, str, object]] = []
+    n_win = STILL + SPIN
+    spin_from = T0 + STILL * 10 * MS
+    for k in range(n_win):
+        w = np.zeros(3) if k < STILL else np.asarray(omega_spin, float)
+        ev, _ = rotating_events(CAM, w, rng, n_points=300, n_events=events_per_window, t0_ns=T0 + k * 10 * MS)
+        if k == 0:
+            ev.t_ns[0] = T0  # windows tile time from the first event
+        for half in range(2):  # two messages per window
+            lo, hi = T0 + k * 10 * MS + half * 5 * MS, T0 + k * 10 * MS + (half + 1) * 5 * MS
+            part = ev.select(np.flatnonzero((ev.t_ns >= lo) & (ev.t_ns < hi)))
+            lab = np.zeros(len(part), np.uint16)
+            lab[::10] = 1
+            lab[1::10] = 65535
+            items.append((hi, 5, "events", (hi, part, lab)))
+    end = T0 + n_win * 10 * MS
+    if imu:
+        for t in range(T0 - 20 * MS, end + 20 * MS + 1, MS):
+            if imu_gap_ms and T0 + imu_gap_ms[0] * MS < t < T0 + imu_gap_ms[1] * MS:
+                continue
+            w_cam = np.asarray(omega_spin, float) if t > spin_from else np.zeros(3)
+            items.append((t, 1, "imu", ImuSample(t, "imu_link", R_CAM_IMU.T @ w_cam, np.array([0, 0, 9.81]))))
+    if depth:
+        for t in range(T0 - 5 * MS, end + 20 * MS, 16_666_667):
+            items.append((t, 2, "depth", DepthFrame(t, "depth_optical", np.full((60, 80), 4.0, np.float32))))
+    if odometry:
+        R_wb = so3_exp(np.array([0.0, 0.0, math.pi / 2]))
+        for t in range(T0 - 20 * MS, end + 20 * MS + 1, 5 * MS):
+            items.append((t, 3, "odom", Odometry(t, np.zeros(3), R_wb, np.array(v_world, float), np.zeros(3))))
+    if segments:
+        items.append((T0, 0, "seg", Segment(T0, "still")))
+        # published just after the still part's last window ends (a window takes the segment active at its end)
+        items.append((spin_from + 1000, 0, "seg", Segment(spin_from + 1000, "spin")))
+    with LogWriter(path, fmt) as wr:
+        if tf:
+            wr.write_tf_static(T0 - 30 * MS, [
+                Transform("base_link", "dvs_optical", R_BASE_OPTICAL, np.array([0.1, 0.0, 0.0])),
+                Transform("base_link", "depth_optical", R_BASE_OPTICAL, np.array([0.1, 0.0, -0.03])),
+                Transform("base_link", "imu_link", R_BASE_IMU, np.zeros(3)),
+            ])
+        wr.write_camera_info("/dvs/camera_info", T0 - 30 * MS, CAM)
+        if depth:
+            wr.write_camera_info("/camera/depth/camera_info", T0 - 30 * MS, DEPTH_CAM)
+        for t, _, kind, item in sorted(items, key=lambda i: (i[0], i[1])):
+            if kind == "events":
+                stamp, part, lab = item  # type: ignore[misc]
+                wr.write_events("/dvs/events", stamp, "dvs_optical", CAM.width, CAM.height, part)
+                if labels:
+                    wr.write_labels("/ground_truth/event_labels", stamp, "dvs_optical", lab)
+            elif kind == "imu":
+                wr.write_imu("/dvs/imu", item)  # type: ignore[arg-type]
+            elif kind == "depth":
+                wr.write_depth("/camera/depth/image_rect_raw", item)  # type: ignore[arg-type]
+            elif kind == "odom":
+                wr.write_odometry("/ground_truth/odometry", item)  # type: ignore[arg-type]
+            else:
+                wr.write_segment("/ground_truth/segment", item)  # type: ignore[arg-type]
+    return path
+
+
+@pytest.fixture(scope="module")
+def spin_log(tmp_path_factory) -> Path:
+    return write_spin_log(tmp_path_factory.mktemp("pipe") / "spin.mcap")
+
+
+def run(path: Path, **cfg) -> tuple[list, CompensationPipeline]:
+    with open_log(path) as log:
+        pipe = CompensationPipeline(log, CompensationConfig(**cfg))
+        return list(pipe), pipe
+
+
+def test_pipeline_compensates_the_spin_and_leaves_the_still_part(spin_log):
+    results, pipe = run(spin_log)
+    np.testing.assert_allclose(pipe.setup.calibration.R_cam_imu, R_CAM_IMU, atol=1e-9)
+    assert [r.segment for r in results] == ["still"] * STILL + ["spin"] * SPIN
+    assert all(r.compensation is not None for r in results)
+    assert pipe.stats.windows == STILL + SPIN and pipe.stats.windows_skipped_imu_gap == 0
+    assert pipe.stats.windows_without_depth == 0 and pipe.stats.windows_rigid_degraded == 0
+    for r in results:
+        d = {m: met.density for m, (_, met) in r.compensation.results.items()}
+        if r.segment == "still":
+            assert d["none"] == pytest.approx(d["linear"]) == pytest.approx(d["rigid"])
+            np.testing.assert_allclose(r.compensation.omega_cam, 0.0, atol=1e-12)
+        else:
+            np.testing.assert_allclose(r.compensation.omega_cam, OMEGA_SPIN, atol=1e-9)  # gyro rotated into C
+            assert d["rigid"] > 2 * d["none"]
+            assert d["nonlinear"] > d["linear"] > 1.5 * d["none"]
+            assert r.compensation.depth_used and r.compensation.depth_event_fraction > 0.5
+    rows = results[-1].rows()
+    assert [r["method"] for r in rows] == ["none", "linear", "nonlinear", "rigid"]
+    assert rows[0]["segment"] == "spin" and rows[0]["t_end_ns"] == T0 + 70 * MS
+    s = pipe.summary()
+    assert s["imu_to_camera"].startswith("/tf_static") and s["segments_from"] == "log"
+    assert s["sync"]["windows"] == STILL + SPIN and s["reader"]["events"] == pipe.stats.events
+
+
+def test_camera_velocity_from_odometry_and_tf(tmp_path):
+    # yaw 90°: world +y is body forward = camera +z; the camera sits 0.1 m ahead of base_link
+    path = write_spin_log(tmp_path / "v.mcap", v_world=(0.0, 2.0, 0.0), events_per_window=300)
+    results, _ = run(path, methods=("none", "rigid"))
+    still = results[1].compensation
+    np.testing.assert_allclose(still.v_cam_m_s, [0.0, 0.0, 2.0], atol=1e-9)
+    spin = results[-1].compensation
+    lever = np.cross(OMEGA_SPIN, [0.0, 0.0, 0.1])  # ω_C × (R_CB t_BC)
+    np.testing.assert_allclose(spin.v_cam_m_s, np.array([0.0, 0.0, 2.0]) + lever, atol=1e-6)
+    assert results[-1].speed_m_s == pytest.approx(2.0)
+
+
+def test_imu_gap_windows_are_skipped_and_counted(tmp_path):
+    path = write_spin_log(tmp_path / "gap.mcap", imu_gap_ms=(41.5, 58.5), events_per_window=500)
+    results, pipe = run(path)
+    skipped = [r.window.index for r in results if r.skipped]
+    assert skipped == [4, 5]  # [40, 50) and [50, 60) ms lack samples for > 10 ms
+    assert all(r.rows() == [] for r in results if r.skipped)
+    assert pipe.stats.windows_skipped_imu_gap == 2 and pipe.stats.windows_compensated == STILL + SPIN - 2
+
+
+def test_without_imu_only_none_runs(tmp_path):
+    path = write_spin_log(tmp_path / "noimu.mcap", imu=False, events_per_window=500)
+    results, pipe = run(path)
+    assert pipe.cfg.methods == ("none",)
+    assert set(pipe.setup.skipped_methods) == {"linear", "nonlinear", "rigid"}
+    assert all(list(r.compensation.results) == ["none"] for r in results)
+    assert pipe.stats.windows_skipped_imu_gap == 0  # no IMU at all is not a gap
+
+
+def test_without_tf_the_imu_rotation_must_be_given(tmp_path):
+    path = write_spin_log(tmp_path / "notf.mcap", tf=False, depth=False, events_per_window=2000)
+    with pytest.raises(InputError, match="--imu-to-camera"):
+        run(path)
+    rv = ",".join(f"{v:.12f}" for v in so3_log(R_CAM_IMU))
+    results, pipe = run(path, imu_to_camera=rv)
+    assert pipe.setup.imu_to_camera_source == f"override {rv}"
+    assert any("rigid" in n and "no transform" in n for n in pipe.setup.notes)
+    spin = results[-1].compensation.results
+    assert spin["rigid"][0].degraded  # no translation without the camera pose in base_link
+    assert spin["rigid"][1].density > 1.5 * spin["none"][1].density
+    # the wrong override compensates much worse
+    bad, _ = run(path, imu_to_camera="identity")
+    assert bad[-1].compensation.results["rigid"][1].density < 0.7 * spin["rigid"][1].density
+
+
+def test_segments_classified_from_the_imu_without_a_segment_stream(tmp_path):
+    path = write_spin_log(tmp_path / "noseg.mcap", segments=False, events_per_window=300)
+    results, pipe = run(path)
+    assert pipe.setup.segments_from == "imu"
+    # ‖ω‖ = 7 rad/s ≥ 3: aggressive; still with a zero-velocity pose: hover
+    assert [r.segment for r in results] == ["hover"] * STILL + ["aggressive"] * SPIN
+    slow = write_spin_log(tmp_path / "slow.mcap", segments=False, odometry=False, omega_spin=np.array([0.0, 0.5, 0.0]),
+                          events_per_window=300)
+    results, _ = run(slow)
+    assert [r.segment for r in results] == ["low_rotation"] * STILL + ["rotation"] * SPIN
+
+
+def test_classify_motion_thresholds():
+    cfg = CompensationConfig()
+    assert classify_motion(0.1, 0.0, cfg) == "hover"
+    assert classify_motion(0.1, 3.0, cfg) == "translation"
+    assert classify_motion(0.1, math.nan, cfg) == "low_rotation"
+    assert classify_motion(0.3, 3.0, cfg) == "rotation"
+    assert classify_motion(2.99, 0.0, cfg) == "rotation"
+    assert classify_motion(3.0, 0.0, cfg) == "aggressive"
+    assert classify_motion(math.nan, 0.0, cfg) == "unknown"
+
+
+def test_static_only_keeps_static_scene_events(tmp_path):
+    path = write_spin_log(tmp_path / "lab.mcap", labels=True, events_per_window=1000)
+    full, _ = run(path)
+    static, pipe = run(path, static_only=True)
+    n_full = sum(len(r.window.events) for r in full)
+    n_static = sum(len(r.window.events) for r in static)
+    assert pipe.stats.events_dropped_not_static == n_full - n_static
+    assert 0.75 * n_full < n_static < 0.85 * n_full  # 2 in 10 are obstacle or noise
+    assert all((r.window.labels == 0).all() for r in static)
+    with pytest.raises(StreamMissingError, match="labels"):
+        run(write_spin_log(tmp_path / "nolab.mcap", events_per_window=100), static_only=True)
+
+
+def test_parse_imu_to_camera():
+    np.testing.assert_array_equal(parse_imu_to_camera("identity"), np.eye(3))
+    # flu: IMU x forward = camera z, IMU y left = camera −x, IMU z up = camera −y
+    np.testing.assert_allclose(parse_imu_to_camera("FLU") @ [1, 0, 0], [0, 0, 1])
+    np.testing.assert_allclose(parse_imu_to_camera("flu") @ [0, 1, 0], [-1, 0, 0])
+    np.testing.assert_allclose(parse_imu_to_camera("0,0,1.5707963267948966") @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    for bad in ("", "1,2", "a,b,c", "nan,0,0", "upside-down"):
+        with pytest.raises(UsageError):
+            parse_imu_to_camera(bad)
+
+
+def test_events_written_in_two_messages_per_window_make_one_window(spin_log):
+    with open_log(spin_log) as log:
+        pipe = CompensationPipeline(log, CompensationConfig(methods=("none",), window_ms=20.0))
+        results = list(pipe)
+    assert [r.window.t_end_ns - T0 for r in results] == [20 * MS, 40 * MS, 60 * MS, 80 * MS]
+    assert sum(len(r.window.events) for r in results) == pipe.sync.stats.events
+    assert isinstance(results[0].window.events, Events)
+
+
+@pytest.mark.parametrize("fmt", ["rosbag1", "rosbag2"])
+def test_same_result_from_ros1_and_ros2_bags(spin_log, tmp_path, fmt):
+    path = write_spin_log(tmp_path / ("spin.bag" if fmt == "rosbag1" else "spin_bag2"), fmt=fmt)
+    ref, _ = run(spin_log, methods=("none", "nonlinear"))
+    got, _ = run(path, methods=("none", "nonlinear"))
+    assert [r.rows() for r in got] == [r.rows() for r in ref]
