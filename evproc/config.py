@@ -176,7 +176,7 @@ class ThresholdConfig:
     """adaptive: weight of the UAV speed ‖v‖, per m/s."""
     bias: float = 0.05
     """adaptive: constant b added to τ."""
-    tau_min: float = 0.1
+    tau_min: float = 0.12
     """adaptive: lower clip of τ."""
     tau_max: float = 0.45
     """adaptive: upper clip of τ (ρ of a single late event is at most about 0.5)."""
@@ -207,8 +207,9 @@ class DepthLookupConfig:
     mode_min_pixels: int = 4
     """... and at least this many pixels."""
     centre_offset_factor: float = 0.71
-    """Centre = surface point + factor·r along the bearing. The surface point is the median depth of
-    the nearest mode; for a sphere that median lies √½·r in front of the centre, hence 0.71."""
+    """Centre = surface point + factor·r along the bearing. The surface point is at the median depth
+    of the silhouette (or of the nearest mode); for a sphere that median lies √½·r in front of the
+    centre, hence 0.71."""
     centre_from_depth: bool = True
     """Grow the depth mode into the obstacle's silhouette in depth and take the centre, radius and
     depth from it rather than from the rectangle, which may cover only the leading crescent."""
@@ -266,9 +267,9 @@ class ScoringConfig:
 class DetectionConfig:
     """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring.
 
-    Defaults of smoothing, k_sigma and min area: sweep on simulator training logs (ball seeds 7, 8,
-    static seeds 11, 12; 4 s each; nonlinear): the setting with ≤ 0.5 false detections/s on both
-    static logs and the most ball detections (docs in the README's detection section).
+    Defaults of smoothing, k_sigma, tau_min and min area: sweep on simulator training logs (ball
+    seeds 7, 8 (4 s), 9 (10 s); static seeds 11, 12 (4 s), 13 (10 s); nonlinear): the setting with
+    ≤ 0.5 false detections/s on every static log and the most ball detections (README, detection).
     """
 
     smoothing_sigma_px: float = 2.5
@@ -285,10 +286,15 @@ class DetectionConfig:
     max_detections: int = 20
     """Only the largest components are kept, at most this many per window."""
     threshold: ThresholdConfig = field(default_factory=ThresholdConfig)
+    """Threshold on ρ (SPEC §5.3)."""
     depth: DepthLookupConfig = field(default_factory=DepthLookupConfig)
+    """Depth and 3D of a detection (SPEC §5.6)."""
     tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    """Tracker in the world frame (SPEC §5.7)."""
     collision: CollisionConfig = field(default_factory=CollisionConfig)
+    """Collision prediction (SPEC §5.8)."""
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    """Ground-truth metrics (simulator logs)."""
 
 
 # --- end section: detection ---

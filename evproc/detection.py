@@ -20,6 +20,7 @@ from evproc.errors import UsageError
 log = logging.getLogger(__name__)
 
 THRESHOLD_METHODS = ("adaptive", "fixed", "falanga")
+_PACK = 1 << 20  # see _mean_timestamp
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,22 +55,6 @@ class Detection:
         half_w = 0.5 * (self.width_px * scale + pad_px)
         half_h = 0.5 * (self.height_px * scale + pad_px)
         return (np.abs(u) <= half_w) & (np.abs(w) <= half_h)
-
-    def pixel_bounds(
-        self, width: int, height: int, scale: float = 1.0, pad_px: float = 0.0
-    ) -> tuple[int, int, int, int]:
-        """(x0, y0, x1, y1), x1/y1 exclusive: pixel box holding the scaled and padded rectangle."""
-        th = np.deg2rad(self.angle_deg)
-        c, s = abs(np.cos(th)), abs(np.sin(th))
-        w = self.width_px * scale + pad_px
-        h = self.height_px * scale + pad_px
-        ex = 0.5 * (w * c + h * s)
-        ey = 0.5 * (w * s + h * c)
-        x0 = max(0, int(np.floor(self.cx_px - ex)))
-        y0 = max(0, int(np.floor(self.cy_px - ey)))
-        x1 = min(width, int(np.ceil(self.cx_px + ex)) + 1)
-        y1 = min(height, int(np.ceil(self.cy_px + ey)) + 1)
-        return x0, y0, x1, y1
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,8 +105,8 @@ def mean_timestamp_image(
     """Normalised mean-timestamp image (SPEC §5.1, Falanga et al. 2020).
 
     T̄(x) = mean(t_i − t_start) over the events at pixel x; ρ(x) = (T̄(x) − mean_active T̄)/Δt with
-    Δt = t_end − t_start. Returns (ρ float32 H×W, 0 at pixels without events; counts int64 H×W).
-    Events outside the image are ignored.
+    Δt = t_end − t_start. Returns (ρ float32 H×W, 0 at pixels without events; counts int32 H×W).
+    Events outside the image are ignored; times outside the window are clipped to its bounds.
     """
     rho, counts, _ = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
     return rho, counts
@@ -150,13 +135,21 @@ def _mean_timestamp(
         idx = idx[inside]
         t_ns = np.asarray(t_ns)[inside]
     rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns)
-    counts = np.bincount(idx, minlength=n_pix)
-    sums = np.bincount(idx, weights=rel, minlength=n_pix)
-    active_idx = np.flatnonzero(counts)
+    np.clip(rel, 0.0, 1.0, out=rel)  # events outside the window count at its bounds
+    # One scatter for counts and sums: each event adds _PACK + rel, rel in [0, 1], so a pixel
+    # holds _PACK·count + Σrel with Σrel ≤ count < _PACK: floor(·/_PACK) is the count, and T̄ is
+    # accurate to ~1e-7 Δt for any realistic count (float64).
+    rel += _PACK
+    packed = np.bincount(idx, weights=rel, minlength=n_pix)
+    active_idx = np.flatnonzero(packed > 0)  # nonzero of a bool array is much faster
+    sums = packed[active_idx]
+    counts_active = np.floor(sums * (1.0 / _PACK))
+    tbar = (sums - counts_active * _PACK) / counts_active
     rho = np.zeros(n_pix, dtype=np.float32)
+    counts = np.zeros(n_pix, dtype=np.int32)
     if active_idx.size:
-        tbar = sums[active_idx] / counts[active_idx]
         rho[active_idx] = tbar - tbar.mean()
+        counts[active_idx] = counts_active
     return rho.reshape(height, width), counts.reshape(height, width), active_idx
 
 

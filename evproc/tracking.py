@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from evproc.config import CollisionConfig, DepthLookupConfig, TrackerConfig
-from evproc.detection import Detection
+from evproc.config import CollisionConfig, DepthLookupConfig, DetectionConfig, TrackerConfig
+from evproc.detection import Detection, DetectionResult, detect
 from evproc.errors import InputError
 from evproc.geometry import pinhole_rays, project_points
 from evproc.types import CameraModel
@@ -52,6 +52,27 @@ def depth_on_undistorted_grid(
                      borderValue=float("nan"))
 
 
+def _depth_mode(
+    depths_m: np.ndarray, cfg: DepthLookupConfig
+) -> tuple[float, float, np.ndarray] | None:
+    """(lower, upper bound (m), member depths) of the nearest significant depth mode."""
+    d = depths_m[(depths_m >= cfg.min_m) & (depths_m <= cfg.max_m)]  # NaN compares False
+    if d.size < cfg.mode_min_pixels:
+        return None
+    bins = ((d - cfg.min_m) * (1.0 / cfg.bin_m)).astype(np.int64)
+    hist = np.bincount(bins)
+    need = max(cfg.mode_min_pixels, cfg.mode_min_fraction * d.size)
+    significant = np.flatnonzero(hist >= need)
+    if significant.size == 0:
+        return None
+    k = int(significant[0])
+    while k + 1 < hist.size and hist[k + 1] > hist[k]:
+        k += 1
+    lo = cfg.min_m + (k - 1) * cfg.bin_m
+    hi = cfg.min_m + (k + 2) * cfg.bin_m
+    return lo, hi, d[np.abs(bins - k) <= 1]
+
+
 def nearest_depth_mode(depths_m: np.ndarray, cfg: DepthLookupConfig) -> float | None:
     """Depth (m) of the nearest significant mode of `depths_m` (as FAST-Dynamic-Vision does).
 
@@ -61,43 +82,116 @@ def nearest_depth_mode(depths_m: np.ndarray, cfg: DepthLookupConfig) -> float | 
     peak form the mode, whose median is returned. None when no bin is significant. A plain mean
     would mix in the background behind the obstacle.
     """
-    d = depths_m[np.isfinite(depths_m)]
-    d = d[(d >= cfg.min_m) & (d <= cfg.max_m)]
-    if d.size < cfg.mode_min_pixels:
+    found = _depth_mode(np.asarray(depths_m, dtype=np.float64).ravel(), cfg)
+    return None if found is None else float(np.median(found[2]))
+
+
+@dataclass(frozen=True, slots=True)
+class DepthMode:
+    """A detection's depth: median z-depth (m) of the nearest significant mode in its ROI, and
+    the obstacle's silhouette in depth when found (pixel count, centroid in undistorted px)."""
+
+    depth_m: float
+    n_pixels: int = 0
+    u_px: float | None = None
+    v_px: float | None = None
+
+
+def _silhouette(
+    depth_m: np.ndarray, lo: float, hi: float, inside_roi: np.ndarray,
+    roi_box: tuple[int, int, int, int], f_px: float, z: float, cfg: DepthLookupConfig,
+) -> DepthMode | None:
+    """The connected pixels with depth in [lo, hi) that touch the mode's pixels in the ROI.
+
+    Searched in the ROI's box grown on each side by the diameter of an obstacle of
+    `max_obstacle_radius_m` at depth z (at least by the ROI's size); None when the silhouette is
+    wider than such an obstacle or reaches the search box's edge inside the image (background).
+    """
+    h, w = depth_m.shape
+    x0, y0, x1, y1 = roi_box
+    grow = int(max(x1 - x0, y1 - y0, 2.0 * f_px * cfg.max_obstacle_radius_m / z)) + 1
+    sx0, sy0, sx1, sy1 = max(0, x0 - grow), max(0, y0 - grow), min(w, x1 + grow), min(h, y1 + grow)
+    win = depth_m[sy0:sy1, sx0:sx1]
+    with np.errstate(invalid="ignore"):
+        band = ((win >= lo) & (win < hi)).view(np.uint8)
+    # (connectedComponentsWithStats costs ~6x more than the plain labelling here)
+    _, labels = cv2.connectedComponents(band, connectivity=8, ltype=cv2.CV_32S)
+    seeds = labels[y0 - sy0:y1 - sy0, x0 - sx0:x1 - sx0][inside_roi]
+    seeds = seeds[seeds > 0]
+    if seeds.size == 0:
         return None
-    bins = ((d - cfg.min_m) / cfg.bin_m).astype(np.int64)
-    hist = np.bincount(bins)
-    need = max(cfg.mode_min_pixels, cfg.mode_min_fraction * d.size)
-    significant = np.flatnonzero(hist >= need)
-    if significant.size == 0:
+    if not (seeds == seeds[0]).all():  # usually one component: skip the sort
+        seeds = np.unique(seeds)
+    member = (labels == seeds[0] if seeds.size == 1 else np.isin(labels, seeds)).view(np.uint8)
+    bx, by, bw, bh = cv2.boundingRect(member)
+    bx0, by0, bx1, by1 = bx + sx0, by + sy0, bx + bw + sx0, by + bh + sy0
+    if ((bx0 == sx0 and sx0 > 0) or (by0 == sy0 and sy0 > 0) or (bx1 == sx1 and sx1 < w)
+            or (by1 == sy1 and sy1 < h)):
         return None
-    k = int(significant[0])
-    while k + 1 < hist.size and hist[k + 1] > hist[k]:
-        k += 1
-    in_mode = np.abs(bins - k) <= 1
-    return float(np.median(d[in_mode]))
+    pts = cv2.findNonZero(member).reshape(-1, 2)
+    xs, ys = pts[:, 0], pts[:, 1]
+    n = int(xs.size)
+    if np.sqrt(n / np.pi) > f_px * cfg.max_obstacle_radius_m / z:
+        return None
+    return DepthMode(float(np.median(win[ys, xs])), n, float(xs.mean() + sx0),
+                     float(ys.mean() + sy0))
+
+
+def _roi_mask(
+    det: Detection, width: int, height: int, cfg: DepthLookupConfig
+) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """The depth ROI as a uint8 mask over its pixel box (x0, y0, x1, y1): the detection's
+    rectangle, oriented as detected, both sides = roi_scale·(long side) + roi_pad_px."""
+    side = cfg.roi_scale * det.width_px + cfg.roi_pad_px
+    box = cv2.boxPoints(((det.cx_px, det.cy_px), (side, side), det.angle_deg))
+    x0 = max(0, int(np.floor(box[:, 0].min())))
+    y0 = max(0, int(np.floor(box[:, 1].min())))
+    x1 = min(width, int(np.ceil(box[:, 0].max())) + 1)
+    y1 = min(height, int(np.ceil(box[:, 1].max())) + 1)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+    pts = np.rint((box - (x0, y0)) * 16).astype(np.int32)  # 4 fractional bits
+    cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
+    return mask, (x0, y0, x1, y1)
 
 
 def detection_depth(
-    depth_m: np.ndarray, det: Detection, cfg: DepthLookupConfig
-) -> float | None:
-    """Nearest significant depth mode (m) inside the detection's enlarged oriented rectangle.
+    depth_m: np.ndarray, det: Detection, cfg: DepthLookupConfig, f_px: float | None = None
+) -> DepthMode | None:
+    """Depth of a detection from the registered depth image (SPEC §5.6).
 
-    `depth_m`: H×W z-depth in metres registered into the event camera, NaN invalid.
+    The nearest significant depth mode inside the enlarged rectangle: the detection's rectangle,
+    oriented as detected, with both sides set to `roi_scale`·(long side) + `roi_pad_px` (the
+    detected region is often only the leading crescent of a moving obstacle: its long side spans
+    the obstacle, its short side does not). With `centre_from_depth` and the focal length `f_px`,
+    the mode's pixels are grown into the obstacle's whole silhouette in depth (`_silhouette`),
+    whose median depth, area and centroid are returned. `depth_m`: H×W z-depth (m) on the
+    undistorted grid, NaN invalid.
     """
     h, w = depth_m.shape
-    x0, y0, x1, y1 = det.pixel_bounds(w, h, cfg.roi_scale, cfg.roi_pad_px)
-    if x1 <= x0 or y1 <= y0:
+    roi = _roi_mask(det, w, h, cfg)
+    if roi is None:
         return None
-    roi = depth_m[y0:y1, x0:x1]
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    inside = det.contains(xx, yy, cfg.roi_scale, cfg.roi_pad_px)
-    return nearest_depth_mode(roi[inside], cfg)
+    mask, (x0, y0, x1, y1) = roi
+    inside = mask.view(bool)
+    found = _depth_mode(depth_m[y0:y1, x0:x1][inside], cfg)
+    if found is None:
+        return None
+    lo, hi, members = found
+    if cfg.centre_from_depth and f_px is not None:
+        z_guess = 0.5 * (lo + hi)
+        sil = _silhouette(depth_m, lo, hi, inside, (x0, y0, x1, y1), f_px, z_guess, cfg)
+        if sil is not None:
+            return sil
+    return DepthMode(float(np.median(members)))
 
 
 def bearing(u_px: float, v_px: float, K: np.ndarray) -> np.ndarray:
-    """K⁻¹ [u, v, 1]: the ray through an undistorted pixel, in C, scaled to z = 1."""
-    return np.linalg.solve(np.asarray(K, dtype=np.float64), np.array([u_px, v_px, 1.0]))
+    """K⁻¹ [u, v, 1]: the ray through an undistorted pixel, in C, scaled to z = 1 (K upper
+    triangular, skew allowed)."""
+    yn = (v_px - K[1, 2]) / K[1, 1]
+    return np.array([(u_px - K[0, 2] - K[0, 1] * yn) / K[0, 0], yn, 1.0])
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,18 +214,24 @@ def locate(
 ) -> Located | None:
     """The obstacle's centre in C and W from a detection and the registered depth (SPEC §5.6).
 
-    z = nearest significant depth mode in the enlarged rectangle; surface point P_s = z·K⁻¹[c, 1]
-    (c = rectangle centre); radius r = z·(width/2)/f (width = long side, f = mean focal length);
-    centre P_C = P_s + factor·r·b̂, b̂ the unit bearing; P_W = R_world_cam P_C + p_world_cam.
-    None without a depth mode.
+    z, image centre c and radius r_px: from the obstacle's silhouette in depth when
+    `detection_depth` finds it (median depth, centroid, √(n/π): whole even when only part of the
+    obstacle made events), else the nearest mode's median depth, the rectangle's centre and half
+    its long side. Surface point P_s = z·K⁻¹[c, 1];
+    r = z·r_px/f (f = mean focal length); centre P_C = P_s + factor·r·b̂, b̂ the unit bearing;
+    P_W = R_world_cam P_C + p_world_cam. None without a depth mode.
     """
-    z = detection_depth(depth_m, det, cfg)
-    if z is None:
-        return None
     K = np.asarray(K, dtype=np.float64)
     f = 0.5 * (K[0, 0] + K[1, 1])
-    ray = bearing(det.cx_px, det.cy_px, K)
-    radius = z * 0.5 * det.width_px / f
+    mode = detection_depth(depth_m, det, cfg, f_px=f)
+    if mode is None:
+        return None
+    z = mode.depth_m
+    u, v, r_px = det.cx_px, det.cy_px, 0.5 * det.width_px
+    if mode.u_px is not None and mode.v_px is not None:
+        u, v, r_px = mode.u_px, mode.v_px, float(np.sqrt(mode.n_pixels / np.pi))
+    ray = bearing(u, v, K)
+    radius = z * r_px / f
     p_cam = z * ray + cfg.centre_offset_factor * radius * ray / np.linalg.norm(ray)
     p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam,
                                                                             dtype=np.float64)
@@ -220,9 +320,8 @@ class Tracker:
         tr.P = F @ tr.P @ F.T + Q
         tr.t_ns = t_ns
 
-    def _correct(self, tr: _Track, z: np.ndarray) -> None:
-        S = _H @ tr.P @ _H.T + self._R
-        G = tr.P @ _H.T @ np.linalg.inv(S)
+    def _correct(self, tr: _Track, z: np.ndarray, S_inv: np.ndarray) -> None:
+        G = tr.P[:, :3] @ S_inv  # P Hᵀ S⁻¹ with H = [I 0]
         tr.x = tr.x + G @ (z - tr.x[:3])
         A = np.eye(6) - G @ _H
         tr.P = A @ tr.P @ A.T + G @ self._R @ G.T  # Joseph form
@@ -246,8 +345,10 @@ class Tracker:
 
         # Gated candidate pairs, then greedy global nearest neighbour.
         pairs = []
+        S_invs = []
         for i, tr in enumerate(self._tracks):
-            S_inv = np.linalg.inv(_H @ tr.P @ _H.T + self._R)
+            S_inv = np.linalg.inv(tr.P[:3, :3] + self._R)  # H P Hᵀ + R
+            S_invs.append(S_inv)
             for j, (z, _) in enumerate(meas):
                 y = z - tr.x[:3]
                 d2 = float(y @ S_inv @ y)
@@ -266,7 +367,7 @@ class Tracker:
         for i, tr in enumerate(self._tracks):
             j = track_det.get(i)
             if j is not None:
-                self._correct(tr, meas[j][0])
+                self._correct(tr, meas[j][0], S_invs[i])
                 tr.hits += 1
                 tr.misses = 0
                 tr.radius_sum += meas[j][1]
@@ -333,3 +434,135 @@ def predict_collision(
     return CollisionPrediction(
         t_star, miss, miss < radius_obstacle_m + cfg.uav_radius_m + cfg.margin_m
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# One window, all stages; the rows of detections.csv and tracks.csv (SPEC §8)
+
+DETECTION_COLUMNS = ("t_ns", "window", "det_id", "track_id", "cx_px", "cy_px", "width_px",
+                     "height_px", "angle_deg", "area_px", "depth_m", "x_c_m", "y_c_m", "z_c_m",
+                     "x_w_m", "y_w_m", "z_w_m")
+TRACK_COLUMNS = ("t_ns", "window", "track_id", "x_w_m", "y_w_m", "z_w_m", "vx_w_m_s", "vy_w_m_s",
+                 "vz_w_m_s", "radius_m", "hits", "misses", "ttc_s", "miss_distance_m",
+                 "collision")
+
+
+@dataclass(frozen=True)
+class WindowPerception:
+    """One window's perception: detector output, 3D per detection (None without depth), the
+    confirmed tracks, one collision prediction per track, `tracker_inputs[j]` = index in
+    `result.detections` of the tracker's j-th input, and the detections merged into another
+    (`duplicate_of[i]` = the kept one)."""
+
+    window: int
+    t_ns: int
+    result: DetectionResult
+    located: list[Located | None]
+    tracks: list[TrackState]
+    collisions: list[CollisionPrediction]
+    tracker_inputs: list[int]
+    duplicate_of: dict[int, int]
+
+    def detection_rows(self) -> list[dict[str, object]]:
+        """`detections.csv` rows (SPEC §8); `t_ns` = window end; empty 3D fields are None."""
+        track_of = {self.tracker_inputs[s.detection_index]: s.track_id
+                    for s in self.tracks if s.detection_index is not None}
+        for i, j in self.duplicate_of.items():
+            if j in track_of:
+                track_of[i] = track_of[j]
+        rows = []
+        for i, (d, loc) in enumerate(zip(self.result.detections, self.located, strict=True)):
+            pc = loc.p_cam_m if loc is not None else (None, None, None)
+            pw = loc.p_world_m if loc is not None else (None, None, None)
+            rows.append(dict(zip(DETECTION_COLUMNS, (
+                self.t_ns, self.window, i, track_of.get(i), d.cx_px, d.cy_px, d.width_px,
+                d.height_px, d.angle_deg, d.area_px, loc.depth_m if loc is not None else None,
+                *(None if v is None else float(v) for v in pc),
+                *(None if v is None else float(v) for v in pw)), strict=True)))
+        return rows
+
+    def track_rows(self) -> list[dict[str, object]]:
+        """`tracks.csv` rows (SPEC §8): position and velocity in W, `ttc_s` = time of closest
+        approach t* (s), miss distance (m), collision flag."""
+        return [dict(zip(TRACK_COLUMNS, (
+            self.t_ns, self.window, s.track_id, *map(float, s.position_m),
+            *map(float, s.velocity_m_s), s.radius_m, s.hits, s.misses, c.t_closest_s,
+            c.miss_distance_m, c.collision), strict=True))
+            for s, c in zip(self.tracks, self.collisions, strict=True)]
+
+
+def tum_line(state: TrackState) -> str:
+    """One TUM trajectory line `t x y z 0 0 0 1` (seconds, metres in W) for `evo_ape`."""
+    x, y, z = (float(v) for v in state.position_m)
+    return f"{state.t_ns * 1e-9:.9f} {x:.6f} {y:.6f} {z:.6f} 0 0 0 1"
+
+
+class Perception:
+    """Detection → 3D → tracking → collision test over consecutive windows (SPEC §5).
+
+    `K`: the ideal pinhole of the compensated events. Stateful only through its tracker.
+    """
+
+    def __init__(self, cfg: DetectionConfig, K: np.ndarray) -> None:
+        self.cfg = cfg
+        self.K = np.asarray(K, dtype=np.float64)
+        self.tracker = Tracker(cfg.tracking)
+
+    def process(
+        self,
+        *,
+        window: int,
+        x: np.ndarray,
+        y: np.ndarray,
+        t_ns: np.ndarray,
+        t_start_ns: int,
+        t_end_ns: int,
+        width: int,
+        height: int,
+        omega_norm_rad_s: float,
+        v_norm_m_s: float,
+        depth_m: np.ndarray | None,
+        R_world_cam: np.ndarray,
+        p_world_cam: np.ndarray,
+        p_uav_world_m: np.ndarray,
+        v_uav_world_m_s: np.ndarray,
+    ) -> WindowPerception:
+        """One window. `x, y, t_ns`: compensated events (undistorted px); `depth_m`: z-depth on
+        the undistorted grid (None: no depth for this window, so no 3D and the tracks coast);
+        pose of C in W at the window end; UAV position and velocity in W for the collision test.
+        """
+        result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
+                        v_norm_m_s, self.cfg)
+        located: list[Located | None] = [None] * len(result.detections)
+        if depth_m is not None:
+            located = [locate(d, depth_m, self.K, R_world_cam, p_world_cam, self.cfg.depth)
+                       for d in result.detections]
+        inputs, duplicate_of = merge_duplicates(result.detections, located)
+        tracks = self.tracker.update(
+            t_end_ns, [(located[i].p_world_m, located[i].radius_m) for i in inputs])
+        collisions = [predict_collision(s.position_m, s.velocity_m_s, s.radius_m, p_uav_world_m,
+                                        v_uav_world_m_s, self.cfg.collision) for s in tracks]
+        return WindowPerception(window, int(t_end_ns), result, located, tracks, collisions,
+                                inputs, duplicate_of)
+
+
+def merge_duplicates(
+    detections: Sequence[Detection], located: Sequence[Located | None]
+) -> tuple[list[int], dict[int, int]]:
+    """Fragments of one obstacle (a crescent split in two) locate to about the same centre: keep
+    the largest detection of each group of overlapping spheres (centres closer than r_i + r_j).
+
+    Returns (indices of the kept located detections, ascending; {dropped index: kept index}).
+    """
+    order = sorted(((i, loc) for i, loc in enumerate(located) if loc is not None),
+                   key=lambda item: (-detections[item[0]].area_px, item[0]))
+    kept: list[tuple[int, Located]] = []
+    duplicate_of: dict[int, int] = {}
+    for i, li in order:
+        for j, lj in kept:
+            if np.linalg.norm(li.p_world_m - lj.p_world_m) < li.radius_m + lj.radius_m:
+                duplicate_of[i] = j
+                break
+        else:
+            kept.append((i, li))
+    return sorted(i for i, _ in kept), duplicate_of

@@ -5,6 +5,7 @@ thresholding and segmentation of a 15,000-event batch. Windows are synthetic: a 
 background (events on fixed texture pixels, spread over the whole window, with a small residual
 jitter) and one moving textured disc, at realistic event counts (2,000–20,000 per window).
 The reference is a plain `np.add.at` accumulation of the same events, timed in the same process.
+Times are the best of three runs of `repeats` calls, with the allocator warmed (`_warm_allocator`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ import numpy as np
 
 from evproc.bench import BenchRow
 from evproc.config import DetectionConfig
-from evproc.detection import detect
+from evproc.detection import components, detect
+from evproc.tracking import Perception, Tracker, locate, predict_collision
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,29 @@ def synthetic_window(
                            disc_end_px, disc_radius_px)
 
 
+def sphere_depth_image(
+    K: np.ndarray, width: int, height: int, centre_cam_m: np.ndarray, radius_m: float,
+    background_m: float = 15.0,
+) -> np.ndarray:
+    """z-depth image (m, float32) of a sphere (centre in C) before a fronto-parallel wall."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    d = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+    c = np.asarray(centre_cam_m, dtype=np.float64)
+    dd = (d * d).sum(-1)
+    dc = d @ c
+    disc = dc ** 2 - dd * (c @ c - radius_m ** 2)
+    s = (dc - np.sqrt(np.maximum(disc, 0.0))) / dd
+    return np.where(disc > 0, s, background_m).astype(np.float32)
+
+
+def _warm_allocator() -> None:
+    """Free one large array, as every window of a pipeline does (event messages, depth
+    registration): glibc then serves the detector's 100–350 kB images from the heap instead of
+    fresh pages. Cold, the first such images cost up to ~0.5 ms of page faults per window."""
+    big = np.ones(1 << 20)
+    del big
+
+
 def _time_per_call(fn, repeats: int) -> float:
     fn()
     best = np.inf
@@ -90,6 +115,7 @@ def run(quick: bool) -> list[BenchRow]:
     """Time `detect` per window at 2,000, 8,000 and 20,000 events (240×180)."""
     cfg = DetectionConfig()
     rng = np.random.default_rng(1)
+    _warm_allocator()
     repeats = 20 if quick else 200
     rows = []
     for n_events in (2000, 8000, 20000):
@@ -116,4 +142,58 @@ def run(quick: bool) -> list[BenchRow]:
             ratio=t_det / t_ref, target="<= 1 ms per 10 ms window at 240x180",
             paper="0.1 s thresholding and segmentation per 15,000-event batch",
         ))
+    rows.extend(_bench_3d(cfg, repeats))
     return rows
+
+
+def _bench_3d(cfg: DetectionConfig, repeats: int) -> list[BenchRow]:
+    """Depth lookup + back-projection per detection, tracker update and collision test."""
+    K = np.array([[199.37, 0.0, 133.75], [0.0, 199.37, 113.99], [0.0, 0.0, 1.0]])
+    centre = np.array([0.5, -0.2, 6.0])
+    depth = sphere_depth_image(K, 240, 180, centre, 0.3)
+    u, v = K[0, 0] * centre[0] / centre[2] + K[0, 2], K[1, 1] * centre[1] / centre[2] + K[1, 2]
+    ys, xs = np.mgrid[0:180, 0:240]
+    r_px = K[0, 0] * 0.3 / centre[2]
+    _, dets = components(((xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2).astype(np.uint8), 1, 1)
+    det = dets[0]
+    tracker = Tracker(cfg.tracking)
+    step = [0]
+
+    def run_track() -> None:
+        step[0] += 1
+        p = np.array([0.0, 10.0 - 0.1 * step[0], 1.0])
+        for tr in tracker.update(step[0] * 10_000_000, [(p, 0.3)]):
+            predict_collision(tr.position_m, tr.velocity_m_s, tr.radius_m, np.zeros(3),
+                              np.array([0.0, 3.0, 0.0]), cfg.collision)
+
+    t_loc = _time_per_call(lambda: locate(det, depth, K, np.eye(3), np.zeros(3), cfg.depth),
+                           repeats)
+    t_trk = _time_per_call(run_track, repeats)
+
+    # the whole per-window chain on a ball (r = 0.3 m at 6 m) moving 5 px over the window
+    perception = Perception(cfg, K)
+    win = synthetic_window(np.random.default_rng(2), n_background=7000, n_disc=1000,
+                           disc_radius_px=r_px, disc_start_px=(u - 5.0, v), disc_end_px=(u, v))
+    step_w = [0]
+
+    def run_window() -> None:
+        step_w[0] += 1
+        dt = step_w[0] * 10_000_000
+        perception.process(window=step_w[0], x=win.x, y=win.y, t_ns=win.t_ns + dt,
+                           t_start_ns=win.t_start_ns + dt, t_end_ns=win.t_end_ns + dt,
+                           width=240, height=180, omega_norm_rad_s=0.5, v_norm_m_s=2.0,
+                           depth_m=depth, R_world_cam=np.eye(3), p_world_cam=np.zeros(3),
+                           p_uav_world_m=np.zeros(3), v_uav_world_m_s=np.array([0.0, 0.0, 3.0]))
+
+    t_win = _time_per_call(run_window, repeats)
+    return [
+        BenchRow(stage="detection", name="locate_ms_per_detection", value=t_loc * 1e3,
+                 unit="ms", target="part of the 10x real-time budget of evproc detect"),
+        BenchRow(stage="detection", name="track_and_collision_ms_per_window_1_track",
+                 value=t_trk * 1e3, unit="ms",
+                 target="part of the 10x real-time budget of evproc detect"),
+        BenchRow(stage="detection", name="perception_ms_per_window_8000ev_1_ball",
+                 value=t_win * 1e3, unit="ms",
+                 target="detect + 3D + tracking + collision; 10x real time leaves 1 ms per 10 ms "
+                        "window for the whole of evproc detect"),
+    ]

@@ -8,7 +8,7 @@ import json
 
 import click
 
-STAGES = ("decode", "sim", "compensation", "detection", "planning")
+STAGES = ("decode", "packets", "sim", "compensation", "detection", "planning")
 
 
 def _format_value(value: float, unit: str) -> str:

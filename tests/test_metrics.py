@@ -1,0 +1,140 @@
+"""Ground-truth scoring (SPEC §5, ground-truth metrics) on hand-made windows."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from evproc.config import ScoringConfig
+from evproc.detection import Detection
+from evproc.metrics import GroundTruthScorer, event_confusion, match_detections, present_obstacles
+from evproc.tracking import CollisionPrediction, Located, TrackState
+from evproc.types import LABEL_NOISE, Obstacle
+
+NOISE = LABEL_NOISE
+MS = 1_000_000
+
+
+def _det(cx, cy, w, h, label=1):
+    return Detection(cx, cy, w, h, 0.0, int(w * h), label, (int(cx - w / 2), int(cy - h / 2),
+                                                             int(w), int(h)))
+
+
+def test_event_confusion_by_hand():
+    dynamic = np.zeros((4, 6), bool)
+    dynamic[1, 2] = dynamic[1, 3] = True
+    x = np.array([2.0, 3.2, 2.0, 0.0, 5.0, 2.0, 9.0, 3.0])
+    y = np.array([1.0, 0.9, 1.0, 0.0, 3.0, 1.0, 1.0, 1.0])
+    lab = np.array([1, 1, 0, 1, 0, NOISE, 2, 2], dtype=np.uint16)
+    # dynamic events: idx 0 (obst, TP), 1 (obst, TP), 2 (static, FP), 5 (noise, excluded), 7 (TP)
+    # obstacle events off dynamic pixels: idx 3 (FN), idx 6 outside the image (FN)
+    assert event_confusion(x, y, lab, dynamic) == (3, 1, 2)
+
+
+def test_present_obstacles_threshold():
+    lab = np.array([3] * 20 + [4] * 19 + [0] * 50 + [NOISE] * 30, dtype=np.uint16)
+    assert present_obstacles(lab, 20) == {3: 20}
+    assert present_obstacles(lab, 19) == {3: 20, 4: 19}
+
+
+def test_match_detections_majority():
+    # 6 obstacle-1 events and 4 static inside the first rectangle; 4 vs 6 in the second
+    xa = np.full(10, 10.0)
+    xb = np.full(10, 50.0)
+    x = np.concatenate([xa, xb, [10.0] * 5, [90.0] * 3, [70.0] * 4])
+    y = np.full(x.size, 20.0)
+    lab = np.concatenate([[1] * 6 + [0] * 4, [2] * 4 + [0] * 6, [NOISE] * 5, [NOISE] * 3,
+                          [5] * 2 + [0] * 2]).astype(np.uint16)
+    dets = [_det(10, 20, 4, 4), _det(50, 20, 4, 4), _det(90, 20, 4, 4), _det(70, 20, 4, 4),
+            _det(130, 20, 4, 4)]
+    # noise is left out of the count; exactly 50 % matches; an empty rectangle does not
+    assert match_detections(x, y, lab, dets, 0.5) == [1, None, None, 5, None]
+    assert match_detections(x, y, lab, dets, 0.6) == [1, None, None, None, None]
+
+
+def _track(tid, p, v, det_index, misses=0):
+    return TrackState(tid, 0, np.asarray(p, float), np.asarray(v, float), 0.2, 3, misses,
+                      det_index, np.eye(6))
+
+
+def _window_events(n_ball, ball_xy, n_static=100, seed=0):
+    rng = np.random.default_rng(seed)
+    sx, sy = rng.uniform(0, 100, n_static), rng.uniform(60, 80, n_static)  # static rows 60–80
+    bx = np.full(n_ball, float(ball_xy[0]))
+    by = np.full(n_ball, float(ball_xy[1]))
+    lab = np.concatenate([np.zeros(n_static), np.ones(n_ball)]).astype(np.uint16)
+    return np.concatenate([sx, bx]), np.concatenate([sy, by]), lab
+
+
+def test_scorer_end_to_end():
+    cfg = ScoringConfig(presence_min_events=20, majority_fraction=0.5, range_m=12.0)
+    sc = GroundTruthScorer(cfg)
+    dyn = np.zeros((100, 120), bool)
+    dyn[18:23, 28:33] = True
+    cam = np.zeros(3)
+    # obstacle 1 moves -y at 10 m/s from 20 m; camera static at the origin
+    def obst(t_s):
+        return [Obstacle(1, np.array([0.0, 20.0 - 10.0 * t_s, 0.0]), 0.2)]
+
+    # w0 (t = 0.01 s, range 19.9 m): ball present (30 events), one detection on it + one FP
+    x, y, lab = _window_events(30, (30, 20))
+    dets = [_det(30, 20, 5, 5), _det(50, 70, 6, 6)]
+    locs = [Located(19.0, 0.2, np.zeros(3), np.array([0.0, 19.8, 0.0])), None]
+    sc.add_window(t_end_ns=10 * MS, duration_ns=10 * MS, x=x, y=y, labels=lab, dynamic=dyn,
+                  detections=dets, obstacles=obst(0.01), p_world_cam=cam, located=locs)
+    # w1 (t = 0.81 s, range 11.9 m): present, detected, confirmed track with a collision warning
+    x, y, lab = _window_events(30, (30, 20), seed=1)
+    dets = [_det(30, 20, 5, 5)]
+    locs = [Located(11.0, 0.2, np.zeros(3), np.array([0.0, 11.8, 0.0]))]
+    tracks = [_track(1, [0.0, 12.0, 0.0], [0.0, -9.0, 0.0], 0)]
+    col = [CollisionPrediction(1.2, 0.1, True)]
+    sc.add_window(t_end_ns=810 * MS, duration_ns=10 * MS, x=x, y=y, labels=lab, dynamic=dyn,
+                  detections=dets, obstacles=obst(0.81), p_world_cam=cam, located=locs,
+                  tracks=tracks, collisions=col)
+    # w2 (t = 0.82 s, range 11.8 m): present, missed; the track coasts (error 0.3 m)
+    x, y, lab = _window_events(30, (30, 20), seed=2)
+    tracks = [_track(1, [0.0, 11.5, 0.0], [0.0, -9.5, 0.0], None, misses=1)]
+    sc.add_window(t_end_ns=820 * MS, duration_ns=10 * MS, x=x, y=y, labels=lab,
+                  dynamic=np.zeros_like(dyn), detections=[], obstacles=obst(0.82),
+                  p_world_cam=cam, tracks=tracks, collisions=[CollisionPrediction(1.1, 0.1, True)])
+    # w3 (t = 1.9 s, range 1.0 m: closest): only 10 events, not present; a static FP
+    x, y, lab = _window_events(10, (30, 20), seed=3)
+    sc.add_window(t_end_ns=1900 * MS, duration_ns=10 * MS, x=x, y=y, labels=lab, dynamic=dyn,
+                  detections=[_det(50, 70, 6, 6)], obstacles=obst(1.9), p_world_cam=cam)
+
+    r = sc.result()
+    json.dumps(r)  # JSON-ready
+    assert r["windows"] == 4 and r["duration_s"] == pytest.approx(0.04)
+    o = r["object"]
+    assert (o["detections"], o["matched"], o["present"], o["detected"]) == (4, 2, 3, 2)
+    assert o["precision"] == pytest.approx(0.5) and o["recall"] == pytest.approx(2 / 3)
+    assert o["false_per_s"] == pytest.approx(2 / 0.04)
+    near = r["object_within_range"]  # windows w1, w2, w3 (range <= 12 m)
+    assert near["windows"] == 3 and near["range_m"] == 12.0
+    assert (near["detections"], near["matched"], near["present"], near["detected"]) == (2, 1, 2, 1)
+    # track errors: w1 ‖(0, 12, 0) − (0, 11.9, 0)‖ = 0.1, w2 ‖11.5 − 11.8‖ = 0.3
+    assert r["position_error_m"]["n"] == 2
+    assert r["position_error_m"]["median"] == pytest.approx(0.2)
+    assert r["position_error_m"]["p90"] == pytest.approx(0.28)
+    # obstacle speed (finite differences) is 10 m/s: errors |9 − 10|, |9.5 − 10|
+    assert r["speed_error_m_s"]["median"] == pytest.approx(0.75)
+    # detection errors: 19.9 − 19.8 and 11.9 − 11.8
+    assert r["detection_position_error_m"]["median"] == pytest.approx(0.1)
+    ob = r["per_obstacle"]["1"]
+    assert ob["closest_range_m"] == pytest.approx(1.0)
+    assert r["first_detection_range_m"] == pytest.approx(11.9)
+    assert ob["first_detection_time_before_closest_approach_s"] == pytest.approx(1.09)
+    assert ob["collision_warning_time_before_closest_approach_s"] == pytest.approx(1.09)
+    # event level: each window's 30 ball events at (30, 20) are on dynamic pixels except in w2
+    e = r["event"]
+    assert (e["tp"], e["fn"]) == (70, 30)
+    assert e["recall"] == pytest.approx(0.7)
+
+
+def test_scorer_empty_is_null_not_nan():
+    r = GroundTruthScorer(ScoringConfig()).result()
+    assert r["event"]["precision"] is None and r["object"]["recall"] is None
+    assert r["position_error_m"]["median"] is None and r["first_detection_range_m"] is None
+    json.dumps(r)

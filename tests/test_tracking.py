@@ -1,0 +1,315 @@
+"""3D from depth, Kalman tracking, prediction and collision test (SPEC §5.6–5.8)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evproc.config import CollisionConfig, DepthLookupConfig, TrackerConfig
+from evproc.detection import Detection, components
+from evproc.errors import InputError
+from evproc.geometry import undistort_points
+from evproc.tracking import (
+    Tracker,
+    bearing,
+    depth_on_undistorted_grid,
+    detection_depth,
+    locate,
+    nearest_depth_mode,
+    predict_collision,
+    raw_pixel_map,
+)
+from evproc.types import CameraModel
+
+W, H = 240, 180
+K = np.array([[199.37, 0.0, 133.75], [0.0, 199.37, 113.99], [0.0, 0.0, 1.0]])
+MS = 1_000_000
+
+
+def _sphere_depth(centre, radius, background_m=15.0):
+    """z-depth image of a sphere (centre in C, m) in front of a fronto-parallel wall."""
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    d = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+    c = np.asarray(centre, dtype=np.float64)
+    dd = (d * d).sum(-1)
+    dc = d @ c
+    disc = dc ** 2 - dd * (c @ c - radius ** 2)
+    s = (dc - np.sqrt(np.maximum(disc, 0.0))) / dd  # ray parameter = z-depth (d has z = 1)
+    return np.where(disc > 0, s, background_m).astype(np.float32)
+
+
+def _disc_detection(centre, radius):
+    """The detection of the sphere's full silhouette (a disc in the image)."""
+    u, v = K[0, 0] * centre[0] / centre[2] + K[0, 2], K[1, 1] * centre[1] / centre[2] + K[1, 2]
+    r_px = K[0, 0] * radius / centre[2]
+    ys, xs = np.mgrid[0:H, 0:W]
+    mask = ((xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2).astype(np.uint8)
+    _, dets = components(mask, 1, 5)
+    assert len(dets) == 1
+    return dets[0]
+
+
+def test_nearest_depth_mode_ignores_background_and_specks():
+    cfg = DepthLookupConfig()
+    rng = np.random.default_rng(0)
+    ball = rng.normal(5.0, 0.03, 40)
+    wall = rng.normal(12.0, 0.05, 200)  # larger, farther mode: a mean would give ~10.8 m
+    specks = np.array([1.0, 2.2])  # too few to be significant
+    d = np.concatenate([wall, ball, specks, [np.nan] * 10, [30.0, 0.1]])
+    assert nearest_depth_mode(d, cfg) == pytest.approx(5.0, abs=0.03)
+    assert nearest_depth_mode(wall, cfg) == pytest.approx(12.0, abs=0.03)
+    assert nearest_depth_mode(np.array([np.nan, np.nan]), cfg) is None
+    assert nearest_depth_mode(np.full(50, 25.0), cfg) is None  # out of range
+
+
+def test_locate_sphere_centre_from_depth():
+    cfg = DepthLookupConfig()
+    for centre, radius in (((0.5, -0.2, 6.0), 0.3), ((-0.8, 0.4, 10.0), 0.25),
+                           ((0.0, 0.0, 3.0), 0.2)):
+        depth = _sphere_depth(centre, radius)
+        det = _disc_detection(centre, radius)
+        # median z-depth of the visible disc lies about √½·r in front of the centre
+        z_expect = centre[2] - 0.71 * radius
+        assert detection_depth(depth, det, cfg).depth_m == pytest.approx(z_expect, abs=0.05)
+        mode = detection_depth(depth, det, cfg, f_px=K[0, 0])
+        assert mode.depth_m == pytest.approx(z_expect, abs=0.05)
+        assert mode.n_pixels == pytest.approx(det.area_px, rel=0.1)
+        assert (mode.u_px, mode.v_px) == pytest.approx((det.cx_px, det.cy_px), abs=0.5)
+        loc = locate(det, depth, K, np.eye(3), np.zeros(3), cfg)
+        assert loc is not None
+        assert loc.radius_m == pytest.approx(radius, rel=0.15)
+        assert np.linalg.norm(loc.p_cam_m - np.asarray(centre)) < 0.06
+        np.testing.assert_allclose(loc.p_world_m, loc.p_cam_m)
+
+
+def test_locate_from_a_leading_crescent_uses_the_depth_silhouette():
+    """Events often mark only the leading crescent of a moving ball: the rectangle's centre is
+    then off by about half a radius; the depth mode's centroid and area recover the centre."""
+    centre, radius = np.array([0.4, 0.1, 6.0]), 0.3
+    depth = _sphere_depth(centre, radius)
+    u, v = K[0, 0] * centre[0] / centre[2] + K[0, 2], K[1, 1] * centre[1] / centre[2] + K[1, 2]
+    r_px = K[0, 0] * radius / centre[2]
+    ys, xs = np.mgrid[0:H, 0:W]
+    disc = (xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2
+    crescent = (disc & (xs > u + 0.4 * r_px)).astype(np.uint8)  # ball moving to +x
+    _, dets = components(crescent, 1, 5)
+    det = dets[0]
+    assert det.cx_px - u > 0.5 * r_px  # the rectangle alone is biased forward
+    cfg = DepthLookupConfig()
+    loc = locate(det, depth, K, np.eye(3), np.zeros(3), cfg)
+    assert np.linalg.norm(loc.p_cam_m - centre) < 0.06
+    assert loc.radius_m == pytest.approx(radius, rel=0.1)
+    plain = locate(det, depth, K, np.eye(3), np.zeros(3),
+                   DepthLookupConfig(centre_from_depth=False))
+    assert np.linalg.norm(plain.p_cam_m - centre) > 0.1
+    # a mode much larger than the detection (a wall at the obstacle's depth) is not trusted
+    wall = np.full((H, W), 6.0, np.float32)
+    loc = locate(det, wall, K, np.eye(3), np.zeros(3), cfg)
+    ray = np.array([(det.cx_px - K[0, 2]) / K[0, 0], (det.cy_px - K[1, 2]) / K[1, 1], 1.0])
+    np.testing.assert_allclose(loc.p_cam_m / np.linalg.norm(loc.p_cam_m),
+                               ray / np.linalg.norm(ray), atol=1e-9)
+
+
+def test_locate_transforms_into_the_world():
+    # camera looking along world +y (optical z = world y, x = world x, y down = world -z)
+    R_world_cam = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    p_world_cam = np.array([1.0, 2.0, 1.5])
+    centre = (0.3, -0.1, 7.0)
+    depth = _sphere_depth(centre, 0.3)
+    det = _disc_detection(centre, 0.3)
+    loc = locate(det, depth, K, R_world_cam, p_world_cam, DepthLookupConfig())
+    np.testing.assert_allclose(loc.p_world_m, R_world_cam @ loc.p_cam_m + p_world_cam)
+    assert np.linalg.norm(loc.p_world_m - np.array([1.3, 9.0, 1.6])) < 0.06
+
+
+def test_locate_without_depth_is_none():
+    det = Detection(100.0, 80.0, 10.0, 10.0, 0.0, 80, 1, (95, 75, 10, 10))
+    depth = np.full((H, W), np.nan, np.float32)
+    assert locate(det, depth, K, np.eye(3), np.zeros(3), DepthLookupConfig()) is None
+
+
+def test_bearing_is_inverse_of_projection():
+    b = bearing(150.0, 90.0, K)
+    assert b[2] == 1.0
+    assert K[0, 0] * b[0] + K[0, 2] == pytest.approx(150.0)
+    assert K[1, 1] * b[1] + K[1, 2] == pytest.approx(90.0)
+
+
+def test_raw_pixel_map_identity_without_distortion_and_inverse_of_undistortion():
+    cam0 = CameraModel(W, H, K, np.zeros(5))
+    mx, my = raw_pixel_map(cam0)
+    ys, xs = np.mgrid[0:H, 0:W]
+    np.testing.assert_allclose(mx, xs, atol=1e-3)
+    np.testing.assert_allclose(my, ys, atol=1e-3)
+    cam = CameraModel(W, H, K, np.array([-0.383, 0.189, -0.001, -0.001, 0.0]))
+    mx, my = raw_pixel_map(cam)
+    pts = [(20, 20), (120, 100), (230, 170)]
+    ux, uy = undistort_points(cam, np.array([mx[v, u] for u, v in pts]),
+                              np.array([my[v, u] for u, v in pts]))
+    np.testing.assert_allclose(ux, [p[0] for p in pts], atol=1e-3)
+    np.testing.assert_allclose(uy, [p[1] for p in pts], atol=1e-3)
+    raw = np.arange(W * H, dtype=np.float32).reshape(H, W)
+    und = depth_on_undistorted_grid(raw, (mx, my))
+    u, v = 120, 100
+    assert und[v, u] == raw[int(round(float(my[v, u]))), int(round(float(mx[v, u])))]
+
+
+def _run_cv(seed, n=100, sigma=0.1):
+    rng = np.random.default_rng(seed)
+    cfg = TrackerConfig(meas_sigma_m=sigma)
+    tr = Tracker(cfg)
+    p0, v = np.array([0.5, 12.0, 1.0]), np.array([0.4, -10.0, 0.2])
+    out = []
+    for k in range(n):
+        t = k * 10 * MS
+        p = p0 + v * (t * 1e-9)
+        out.append(tr.update(t, [(p + rng.normal(0, sigma, 3), 0.2)]))
+    return out, p0 + v * ((n - 1) * 0.01), v
+
+
+def test_kalman_converges_on_constant_velocity_target():
+    states, p_true, v_true = _run_cv(1)
+    last = states[-1]
+    assert len(last) == 1 and last[0].track_id == 1 and last[0].hits == 100
+    assert np.linalg.norm(last[0].velocity_m_s - v_true) < 0.6
+    assert np.linalg.norm(last[0].position_m - p_true) < 0.1
+    assert last[0].radius_m == pytest.approx(0.2)
+    s = last[0]
+    np.testing.assert_allclose(s.predict(0.5), s.position_m + 0.5 * s.velocity_m_s)
+    taus = np.array([0.0, 0.1])
+    np.testing.assert_allclose(last[0].predict_many(taus)[1], last[0].predict(0.1))
+
+
+def test_tracker_is_deterministic():
+    a, _, _ = _run_cv(2, n=20)
+    b, _, _ = _run_cv(2, n=20)
+    np.testing.assert_array_equal(a[-1][0].position_m, b[-1][0].position_m)
+
+
+def test_birth_after_two_hits_and_death_after_misses():
+    cfg = TrackerConfig(birth_hits=2, death_misses=3, tentative_max_misses=1)
+    tr = Tracker(cfg)
+    p = np.array([0.0, 5.0, 1.0])
+    assert tr.update(0, [(p, 0.2)]) == []  # tentative
+    s = tr.update(10 * MS, [(p, 0.2)])
+    assert [x.track_id for x in s] == [1] and s[0].detection_index == 0 and s[0].misses == 0
+    s = tr.update(20 * MS, [])
+    assert len(s) == 1 and s[0].misses == 1 and s[0].detection_index is None
+    assert len(tr.update(30 * MS, [])) == 1
+    assert tr.update(40 * MS, []) == []  # third consecutive miss: gone
+    # a tentative track dies after one miss, and ids count confirmed tracks only
+    assert tr.update(50 * MS, [(p, 0.2)]) == []
+    assert tr.update(60 * MS, []) == []
+    assert tr.update(70 * MS, [(p, 0.2)]) == []
+    assert [x.track_id for x in tr.update(80 * MS, [(p, 0.2)])] == [2]
+
+
+def test_gating_and_two_targets():
+    tr = Tracker(TrackerConfig())
+    a, b = np.array([0.0, 8.0, 1.0]), np.array([3.0, 8.0, 1.0])
+    va, vb = np.array([0.0, -5.0, 0.0]), np.array([0.0, -8.0, 0.0])
+    for k in range(10):
+        t = k * 0.01
+        dets = [(b + vb * t, 0.3), (a + va * t, 0.2)]  # order must not matter
+        if k % 2:
+            dets.reverse()
+        states = tr.update(k * 10 * MS, dets)
+    assert [s.track_id for s in states] == [1, 2]
+    by_x = sorted(states, key=lambda s: s.position_m[0])
+    assert by_x[0].radius_m == pytest.approx(0.2) and by_x[1].radius_m == pytest.approx(0.3)
+    assert by_x[0].velocity_m_s[1] == pytest.approx(-5.0, abs=1.0)
+    assert by_x[1].velocity_m_s[1] == pytest.approx(-8.0, abs=1.0)
+    # a detection 5 m away updates neither track (gate), both coast
+    states = tr.update(100 * MS, [(np.array([10.0, 8.0, 1.0]), 0.2)])
+    assert all(s.misses == 1 for s in states)
+    with pytest.raises(InputError):
+        tr.update(50 * MS, [])
+
+
+def test_collision_prediction_analytic():
+    cfg = CollisionConfig(uav_radius_m=0.3, margin_m=0.3, horizon_s=3.0)
+    # UAV along +y at 3 m/s, ball 20 m ahead at 0.5 m lateral offset coming at 10 m/s
+    c = predict_collision([0.5, 20.0, 1.0], [0.0, -10.0, 0.0], 0.2,
+                          [0.0, 0.0, 1.0], [0.0, 3.0, 0.0], cfg)
+    assert c.t_closest_s == pytest.approx(20.0 / 13.0)
+    assert c.miss_distance_m == pytest.approx(0.5)
+    assert c.collision  # 0.5 < 0.2 + 0.3 + 0.3
+    c = predict_collision([2.0, 20.0, 1.0], [0.0, -10.0, 0.0], 0.2,
+                          [0.0, 0.0, 1.0], [0.0, 3.0, 0.0], cfg)
+    assert c.miss_distance_m == pytest.approx(2.0) and not c.collision
+    # oblique: Δp = (4, 0, 0), Δv = (−1, 1, 0): t* = 2 s, miss = ‖(2, 2, 0)‖
+    c = predict_collision([4.0, 0.0, 0.0], [-1.0, 1.0, 0.0], 0.1, [0, 0, 0], [0, 0, 0], cfg)
+    assert c.t_closest_s == pytest.approx(2.0)
+    assert c.miss_distance_m == pytest.approx(np.sqrt(8.0))
+    # receding: t* clipped to 0; far and slow: clipped to the horizon
+    c = predict_collision([0.0, 5.0, 0.0], [0.0, 1.0, 0.0], 0.2, [0, 0, 0], [0, 0, 0], cfg)
+    assert c.t_closest_s == 0.0 and c.miss_distance_m == pytest.approx(5.0)
+    c = predict_collision([0.0, 50.0, 0.0], [0.0, -1.0, 0.0], 0.2, [0, 0, 0], [0, 0, 0], cfg)
+    assert c.t_closest_s == 3.0 and c.miss_distance_m == pytest.approx(47.0)
+    # same velocity: no relative motion, the current distance
+    c = predict_collision([0.3, 0.0, 0.0], [1.0, 1.0, 0.0], 0.2, [0, 0, 0], [1.0, 1.0, 0.0], cfg)
+    assert c.t_closest_s == 0.0 and c.miss_distance_m == pytest.approx(0.3) and c.collision
+
+
+def test_perception_on_a_crossing_ball():
+    """A ball (r = 0.25 m) crossing 3.5 m in front of a static camera at 10 m/s (≈ 5.7 px per
+    10 ms window): detections → 3D → one confirmed track whose position, velocity and time of
+    closest approach match the truth; rows carry the SPEC §8 columns."""
+    from evproc.bench.detection import synthetic_window
+    from evproc.config import DetectionConfig, ThresholdConfig
+    from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS, Perception, tum_line
+
+    # light smoothing for the synthetic windows (the tuned defaults smooth more, for real logs)
+    cfg = DetectionConfig(smoothing_sigma_px=1.0, min_area_px=10,
+                          threshold=ThresholdConfig(k_sigma=1.0))
+    perc = Perception(cfg, K)
+    radius, v = 0.25, np.array([10.0, 0.0, 0.0])
+
+    def ball(t_s):
+        return np.array([-1.0, 0.1, 3.5]) + v * t_s
+
+    def px(p):
+        return K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+
+    out = []
+    for k in range(12):
+        t0, t1 = k * 10 * MS, (k + 1) * 10 * MS
+        p_end = ball(t1 * 1e-9)
+        w = synthetic_window(np.random.default_rng(k), t_start_ns=t0, n_background=15000,
+                             n_texture_px=1500, jitter_px=0.2, n_disc=1500,
+                             disc_radius_px=K[0, 0] * radius / p_end[2],
+                             disc_start_px=px(ball(t0 * 1e-9)), disc_end_px=px(p_end))
+        depth = _sphere_depth(p_end, radius)
+        depth *= 1 + 0.01 * np.random.default_rng(100 + k).standard_normal(depth.shape)  # ±1 %
+        out.append(perc.process(window=k, x=w.x, y=w.y, t_ns=w.t_ns, t_start_ns=t0, t_end_ns=t1,
+                                width=W, height=H, omega_norm_rad_s=0.0, v_norm_m_s=0.0,
+                                depth_m=depth, R_world_cam=np.eye(3), p_world_cam=np.zeros(3),
+                                p_uav_world_m=np.zeros(3), v_uav_world_m_s=np.zeros(3)))
+    assert all(o.result.detections for o in out)
+    # the crescent often splits in two: the fragments locate to one centre and are merged
+    assert sum(len(o.duplicate_of) for o in out) >= 3
+    assert all(len(o.tracker_inputs) == 1 for o in out)
+    errs = [np.linalg.norm(loc.p_world_m - ball(o.t_ns * 1e-9))
+            for o in out for loc in o.located if loc is not None]
+    assert np.median(errs) < 0.06
+    last = out[-1]
+    assert [s.track_id for s in last.tracks] == [1]
+    s = last.tracks[0]
+    assert np.linalg.norm(s.position_m - ball(last.t_ns * 1e-9)) < 0.08
+    assert np.linalg.norm(s.velocity_m_s - v) < 1.0
+    # Δp = (x, 0.1, 3.5), Δv = v: t* = −x/10 s, miss ≈ 3.5 m, no collision
+    c = last.collisions[0]
+    assert c.t_closest_s == pytest.approx(-ball(last.t_ns * 1e-9)[0] / 10.0, abs=0.05)
+    assert c.miss_distance_m == pytest.approx(3.5, abs=0.2) and not c.collision
+    det_rows, trk_rows = last.detection_rows(), last.track_rows()
+    assert tuple(det_rows[0]) == DETECTION_COLUMNS and tuple(trk_rows[0]) == TRACK_COLUMNS
+    assert det_rows[0]["track_id"] == 1 and det_rows[0]["t_ns"] == 120 * MS
+    assert trk_rows[0]["collision"] is False and trk_rows[0]["ttc_s"] == c.t_closest_s
+    assert tum_line(s).split()[0] == "0.120000000" and tum_line(s).endswith(" 0 0 0 1")
+    # without depth: detections but no 3D, the track coasts
+    o = perc.process(window=12, x=w.x, y=w.y, t_ns=w.t_ns + 10 * MS, t_start_ns=120 * MS,
+                     t_end_ns=130 * MS, width=W, height=H, omega_norm_rad_s=0.0, v_norm_m_s=0.0,
+                     depth_m=None, R_world_cam=np.eye(3), p_world_cam=np.zeros(3),
+                     p_uav_world_m=np.zeros(3), v_uav_world_m_s=np.zeros(3))
+    assert o.located == [None] * len(o.result.detections)
+    assert o.tracks[0].misses == 1 and o.detection_rows()[0]["depth_m"] is None
