@@ -839,6 +839,24 @@ def _visible(p: np.ndarray, seen: list[tuple[int, np.ndarray, np.ndarray, float]
     return out
 
 
+def benchmark(
+    scenarios: Sequence[str], planners: Sequence[str], seeds: int, cfg: PlanningConfig
+) -> tuple[list[dict[str, object]], dict[str, tuple[Scenario, list[RunResult]]]]:
+    """Closed-loop runs of every scenario × seed (0..seeds-1) × planner: the metrics rows, and for
+    seed 0 of each scenario the scenario and its results (for the trajectory figures)."""
+    rows: list[dict[str, object]] = []
+    examples: dict[str, tuple[Scenario, list[RunResult]]] = {}
+    for scen in scenarios:
+        for seed in range(seeds):
+            sc = make_scenario(scen, seed, cfg)
+            for pl in planners:
+                res = run_scenario(sc, pl, cfg)
+                rows.append(res.metrics())
+                if seed == 0:
+                    examples.setdefault(scen, (sc, []))[1].append(res)
+    return rows, examples
+
+
 def summarize(rows: Sequence[dict[str, object]]) -> list[dict[str, object]]:
     """Per planner and scenario: runs, success rate, collisions, min and median clearance, median time."""
     groups: dict[tuple[str, str], list[dict[str, object]]] = {}

@@ -95,7 +95,7 @@ def test_row_no_camera_info_names_the_fix(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("width: 346\nheight: 260\nK: [1, 2]\n")
     code, _, err = run("info", path, "--camera", bad)
-    assert code == 3 and str(bad) in err and "9 numbers" in err
+    assert code == 3 and str(bad) in err and "9 finite numbers" in err
 
 
 def _depth_log(tmp_path, name, encoding, data):

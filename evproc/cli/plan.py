@@ -126,7 +126,7 @@ def _check_outputs(paths: list[Path], force: bool) -> None:
 @click.option("--seeds", type=click.IntRange(min=1), default=10, show_default=True,
               help="Closed loop: seeds 0..N-1 per planner and scenario.")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
-              help="Output folder (open loop: default the tracks' folder; closed loop: plan-bench).")
+              help="Output folder (open loop: default the tracks' folder; closed loop: reports/plan-bench).")
 @click.option("--config", "config_path", type=click.Path(path_type=Path), default=None,
               help="YAML configuration (the `planning` section is used).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
@@ -145,7 +145,7 @@ def plan(log: Path | None, tracks: Path | None, goal: str | None, planner: str |
     if scenario is not None:
         if tracks is not None or goal is not None:
             raise UsageError("--tracks and --goal belong to the open-loop replay, not to --scenario")
-        out = out or Path("plan-bench")
+        out = out or Path("reports") / "plan-bench"
         _closed_loop(cfg, scenario, planner or "all", seeds, out, no_figures, force)
     else:
         if tracks is None:
@@ -182,7 +182,7 @@ def _open_loop(cfg, log: Path, tracks_path: Path, goal: str | None, planner: str
 def _closed_loop(cfg, scenario: str, planner: str, seeds: int, out: Path, no_figures: bool, force: bool) -> None:
     import pandas as pd
 
-    from evproc.planning import make_scenario, run_scenario, summarize, summary_markdown
+    from evproc.planning import benchmark, summarize, summary_markdown
 
     scenarios = list(SCENARIOS) if scenario == "all" else [scenario]
     planners = list(PLANNERS) if planner == "all" else [planner]
@@ -190,15 +190,7 @@ def _closed_loop(cfg, scenario: str, planner: str, seeds: int, out: Path, no_fig
     if not no_figures:
         outputs += [out / f"trajectories_{s}.png" for s in scenarios]
     _check_outputs(outputs, force)
-    rows, examples = [], {}
-    for scen in scenarios:
-        for seed in range(seeds):
-            sc = make_scenario(scen, seed, cfg.planning)
-            for pl in planners:
-                res = run_scenario(sc, pl, cfg.planning)
-                rows.append(res.metrics())
-                if seed == 0:
-                    examples.setdefault(scen, (sc, []))[1].append(res)
+    rows, examples = benchmark(scenarios, planners, seeds, cfg.planning)
     summary = summarize(rows)
     uc, sc_cfg = cfg.planning.uav, cfg.planning.scenario
     head = (

@@ -7,26 +7,9 @@ from pathlib import Path
 
 import click
 
-from evproc.errors import InputError, UsageError
+from evproc.errors import UsageError
 
 _FORMAT_SUFFIX = {"mcap": ".mcap", "rosbag1": ".bag", "rosbag2": ""}
-
-
-def _load_camera(path: str):  # -> CameraModel
-    import yaml
-
-    from evproc.sim.camera import camera_from_mapping
-
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except OSError as exc:
-        raise InputError(f"cannot read camera file: {exc.strerror}", path) from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"not valid YAML: {str(exc).splitlines()[0]}", path) from None
-    try:
-        return camera_from_mapping(data)
-    except InputError as exc:
-        raise InputError(exc.message, path) from None
 
 
 @click.command("simulate")
@@ -57,7 +40,13 @@ def simulate(scenario: str | None, list_: bool, duration: float | None, seed: in
     from evproc.config import Config, load_yaml
 
     cfg = load_yaml(config_file, Config).sim if config_file else Config().sim
-    camera = _load_camera(camera_file) if camera_file else None
+    if camera_file:
+        from evproc.io.camera_file import load_camera_yaml
+        from evproc.sim.camera import EVENT_FRAME
+
+        camera = load_camera_yaml(camera_file, frame_id=EVENT_FRAME)
+    else:
+        camera = None
     path = Path(out) if out else Path("datasets") / f"{spec.name}_s{seed}{_FORMAT_SUFFIX[fmt]}"
     from evproc.io.atomic import check_writable
     from evproc.io.writer import LogWriter

@@ -38,14 +38,18 @@ def camera_from_dict(data: Any, frame_id: str = "") -> CameraModel:
         raise InputError(f"camera file lacks {exc.args[0]!r}") from None
     except (TypeError, ValueError) as exc:
         raise InputError(f"camera file has a malformed value: {exc}") from None
-    if K.size != 9:
-        raise InputError(f"camera K must have 9 numbers, has {K.size}")
-    if D.ndim != 1 or D.size not in (0, 4, 5, 8):
-        raise InputError(f"camera D must have 4, 5 or 8 numbers (plumb_bob / rational), has {D.size}")
+    if K.size != 9 or not np.all(np.isfinite(K)):
+        raise InputError(f"camera K must have 9 finite numbers, has {K.size}")
+    if D.ndim != 1 or D.size not in (0, 4, 5, 8) or not np.all(np.isfinite(D)):
+        raise InputError(f"camera D must have 4, 5 or 8 finite numbers (plumb_bob / rational), has {D.size}")
     K = K.reshape(3, 3)
-    if width <= 0 or height <= 0 or not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise InputError("camera file needs a positive size and focal length")
-    if D.size == 4:
+    if not (8 <= width <= 4096 and 8 <= height <= 4096):
+        raise InputError(f"camera size {width}x{height} is out of range 8..4096")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or K[1, 0] or K[2, 0] or K[2, 1]:
+        raise InputError("camera K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    if D.size == 0:
+        D = np.zeros(5)
+    elif D.size == 4:
         D = np.append(D, 0.0)
     return CameraModel(width, height, K, D, str(model), str(data.get("frame_id", frame_id)))
 

@@ -8,7 +8,6 @@ Newton steps so that re-distorting it lands on the pixel centre within 1e-6 px).
 
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 
@@ -42,30 +41,6 @@ def paper_camera(frame_id: str = EVENT_FRAME) -> CameraModel:
 def depth_camera_for(event_camera: CameraModel, frame_id: str = DEPTH_FRAME) -> CameraModel:
     """The depth camera: same size and K as the event camera, rectified (no distortion, `image_rect_raw`)."""
     return CameraModel(event_camera.width, event_camera.height, event_camera.K.copy(), np.zeros(5), "plumb_bob", frame_id)
-
-
-def camera_from_mapping(data: Any, frame_id: str = EVENT_FRAME, where: str = "camera") -> CameraModel:
-    """A camera from a mapping `{width, height, K (3x3 or 9 numbers), D (4, 5 or 8 numbers)}`."""
-    if not isinstance(data, dict):
-        raise InputError(f"{where}: expected a mapping with width, height, K, D")
-    missing = [k for k in ("width", "height", "K", "D") if k not in data]
-    if missing:
-        raise InputError(f"{where}: missing key(s) {', '.join(missing)}")
-    try:
-        width, height = int(data["width"]), int(data["height"])
-        K = np.asarray(data["K"], dtype=float).reshape(3, 3)
-        D = np.asarray(data["D"], dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: width/height must be integers, K 9 numbers, D a list of numbers") from None
-    if width < 8 or height < 8 or width > 4096 or height > 4096:
-        raise InputError(f"{where}: image size {width}x{height} out of range 8..4096")
-    if D.size not in (4, 5, 8) or not np.all(np.isfinite(D)):
-        raise InputError(f"{where}: D must have 4, 5 or 8 finite coefficients, got {D.size}")
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or K[1, 0] or K[2, 0] or K[2, 1]:
-        raise InputError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
-    if D.size == 4:
-        D = np.concatenate([D, [0.0]])
-    return CameraModel(width, height, K, D, "plumb_bob", frame_id)
 
 
 def distort_normalised(xy: np.ndarray, D: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evproc.sim.camera import R_BASE_OPTICAL, camera_from_mapping, paper_camera, pixel_rays, project
+from evproc.sim.camera import R_BASE_OPTICAL, paper_camera, pixel_rays, project
 from evproc.sim.render import Renderer
 from evproc.sim.scene import AisleGeometry, Ball, build_scene
 from evproc.errors import InputError
@@ -93,10 +93,3 @@ def test_render_outputs_are_finite_and_in_range(scene) -> None:
     assert out.depth_m.max() == pytest.approx(scene.geometry.end_y_m - 0.0, rel=0.2)  # the end wall
 
 
-def test_camera_from_mapping_validates() -> None:
-    cam = camera_from_mapping({"width": 64, "height": 48, "K": [50, 0, 32, 0, 50, 24, 0, 0, 1], "D": [0.1, 0, 0, 0]})
-    assert cam.D.shape == (5,) and cam.fx == 50
-    with pytest.raises(InputError):
-        camera_from_mapping({"width": 64, "height": 48, "K": [1, 2, 3], "D": [0]})
-    with pytest.raises(InputError):
-        camera_from_mapping({"width": 64})
