@@ -19,8 +19,7 @@ bench: $(STAMP)
 	$(VENV)/bin/evproc bench
 
 demo: $(STAMP)
-	$(VENV)/bin/evproc simulate --scenario ball --duration 4 --out datasets/ball.mcap --force
-	$(VENV)/bin/evproc info datasets/ball.mcap
+	$(VENV)/bin/evproc demo --force
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -23,7 +23,10 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "export": ("evproc.cli.export", "export", "Write a log's decoded events to .npz or .txt."),
     "simulate": ("evproc.cli.simulate", "simulate", "Generate a warehouse flight log with ground truth."),
     "compensate": ("evproc.cli.compensate", "compensate", "Ego-motion compensation and density tables."),
+    "detect": ("evproc.cli.detect", "detect", "Detect and track dynamic obstacles; ground-truth metrics."),
     "plan": ("evproc.cli.plan", "plan", "APF planner: open-loop replay or closed-loop benchmark."),
+    "report": ("evproc.cli.report", "report", "Run every stage on logs; tables, figures, HTML report."),
+    "demo": ("evproc.cli.demo", "demo", "Simulate demo logs and report on them (make demo)."),
     "bench": ("evproc.cli.bench", "bench", "Measure each stage's throughput against references."),
 }
 
