@@ -9,12 +9,11 @@ plain `np.bincount` accumulation of the raw pixel indices (the cheapest possible
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 
 from evproc import compensation as comp
-from evproc.bench import BenchRow
+from evproc.bench import BenchRow, best_seconds
 from evproc.geometry import so3_exp
 from evproc.types import CameraModel, Events
 
@@ -50,17 +49,6 @@ def _batch(camera: CameraModel, omega_cam: np.ndarray, seed: int = 0) -> tuple[E
     return ev, t_ref
 
 
-def _best_seconds(func, budget_s: float) -> float:
-    best = float("inf")
-    runs, start = 0, time.perf_counter()
-    while runs < 5 or time.perf_counter() - start < budget_s:
-        t0 = time.perf_counter()
-        func()
-        best = min(best, time.perf_counter() - t0)
-        runs += 1
-    return best
-
-
 def run(quick: bool = False) -> list[BenchRow]:
     camera = _camera()
     model = comp.WarpModel.from_camera(camera)
@@ -80,7 +68,7 @@ def run(quick: bool = False) -> list[BenchRow]:
         idx += events.x
         np.bincount(idx, minlength=W * H)
 
-    ref_s = _best_seconds(reference, budget)
+    ref_s = best_seconds(reference, budget)
     ref_rate = n / ref_s
     rows = [
         BenchRow("compensation", "reference: np.bincount accumulation, 15k events", ref_rate, "ev/s",
@@ -100,7 +88,7 @@ def run(quick: bool = False) -> list[BenchRow]:
 
     cases = [(m, "mean10") for m in comp.METHODS] + [("rigid", "integrate")]
     for method, mode in cases:
-        sec = _best_seconds(method_run(method, mode), budget)
+        sec = best_seconds(method_run(method, mode), budget)
         rate = n / sec
         label = f"{method} ({mode}), 15k-event batch"
         ref = f"np.bincount accumulation ({ref_rate / 1e6:.1f} Mev/s)"

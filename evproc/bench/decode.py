@@ -7,12 +7,11 @@ whole read path (MCAP file → reader → time-sorted `EventChunk`s).
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-from evproc.bench import BenchRow
+from evproc.bench import BenchRow, best_seconds
 from evproc.io import event_codecs
 from evproc.io.typestore import ros1_typestore, ros2_typestore
 from evproc.types import Events
@@ -29,18 +28,6 @@ def _events(n: int, seed: int = 0) -> Events:
     )  # fmt: skip
 
 
-def _best_rate(func, n_events: int, seconds: float) -> float:
-    """Events/s of the fastest of repeated runs within `seconds` (at least 3 runs)."""
-    best = float("inf")
-    runs, start = 0, time.perf_counter()
-    while runs < 3 or time.perf_counter() - start < seconds:
-        t0 = time.perf_counter()
-        func()
-        best = min(best, time.perf_counter() - t0)
-        runs += 1
-    return n_events / best
-
-
 def run(quick: bool = False) -> list[BenchRow]:
     n = EVENTS_PER_MESSAGE
     events = _events(n)
@@ -48,9 +35,9 @@ def run(quick: bool = False) -> list[BenchRow]:
     rows = []
     for cdr, store, label in ((True, ros2_typestore(), "CDR"), (False, ros1_typestore(), "ROS 1")):
         raw = event_codecs.encode_event_array(1, "cam", 180, 240, events, cdr)
-        ours = _best_rate(lambda raw=raw, cdr=cdr: event_codecs.decode_event_array(raw, cdr), n, budget)
+        ours = n / best_seconds(lambda raw=raw, cdr=cdr: event_codecs.decode_event_array(raw, cdr), budget)
         deser = store.deserialize_cdr if cdr else store.deserialize_ros1
-        ref = _best_rate(lambda raw=raw, deser=deser: deser(raw, "dvs_msgs/msg/EventArray"), n, budget)
+        ref = n / best_seconds(lambda raw=raw, deser=deser: deser(raw, "dvs_msgs/msg/EventArray"), budget)
         rows.append(
             BenchRow(
                 "decode", f"dvs_msgs/EventArray {label}, 15k events/msg", ours, "ev/s",
@@ -79,5 +66,5 @@ def _read_path(events: Events, budget: float) -> BenchRow:
                 for _ in log.iter_streams(["events"]):
                     pass
 
-            rate = _best_rate(read, messages_n * len(events), budget)
+            rate = messages_n * len(events) / best_seconds(read, budget)
     return BenchRow("decode", "MCAP (zstd) raw messages -> reader -> EventChunk", rate, "ev/s", target=">= 20 Mev/s")

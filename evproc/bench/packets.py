@@ -9,13 +9,12 @@ the same process as the reference (ratio), so the figures can be judged on a loa
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from evproc.bench import BenchRow
+from evproc.bench import BenchRow, best_seconds
 from evproc.io.packet_codecs import PacketDecoder, parse_event_packet
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "event_camera_py"
@@ -23,17 +22,6 @@ TOPIC = "/event_camera/events"
 TARGET = ">= 20 Mev/s"
 BATCH = 64
 """Messages per `decode_batch` call in the batched figures."""
-
-
-def _best(func: Callable[[], object], seconds: float) -> float:
-    """Fastest of repeated runs within `seconds` (at least 3), in seconds."""
-    best, runs, start = float("inf"), 0, time.perf_counter()
-    while runs < 3 or time.perf_counter() - start < seconds:
-        t0 = time.perf_counter()
-        func()
-        best = min(best, time.perf_counter() - t0)
-        runs += 1
-    return best
 
 
 def _raws(path: Path) -> tuple[list[bytes], bool] | None:
@@ -120,10 +108,10 @@ def run(quick: bool = False) -> list[BenchRow]:
     if bag1 is not None:
         raws, cdr = bag1
         n = _per_message(raws, cdr)
-        feed = _best(_evt3_feed(raws, cdr), budget)
+        feed = best_seconds(_evt3_feed(raws, cdr), budget)
         evt3_ref = n / feed
         for label, func in (("batched (64 msgs)", _batched), ("per message", _per_message)):
-            rate = n / _best(lambda func=func: func(raws, cdr), budget)
+            rate = n / best_seconds(lambda func=func: func(raws, cdr), budget)
             rows.append(BenchRow(
                 "packets", f"evt3 {label}: test_events_1.bag raw messages -> Events+Triggers", rate, "ev/s",
                 reference=f"evt3 package Decoder.feed alone ({evt3_ref / 1e6:.1f} Mev/s)", ratio=rate / evt3_ref,
@@ -133,7 +121,7 @@ def run(quick: bool = False) -> list[BenchRow]:
     if bag2 is not None:
         raws, cdr = bag2
         n = _per_message(raws, cdr)
-        rate = n / _best(lambda: _per_message(raws, cdr), budget)
+        rate = n / best_seconds(lambda: _per_message(raws, cdr), budget)
         rows.append(BenchRow(
             "packets", "libcaer_cmp: test_events_2 raw messages -> Events", rate, "ev/s",
             reference=None if evt3_ref is None else f"evt3 package alone ({evt3_ref / 1e6:.1f} Mev/s)",
@@ -142,7 +130,7 @@ def run(quick: bool = False) -> list[BenchRow]:
     for encoding in ("libcaer", "mono", "trigger"):
         raws = _synthetic(encoding, messages=10 if quick else 50)
         n = _per_message(raws, False)
-        rate = n / _best(lambda raws=raws: _per_message(raws, False), budget)
+        rate = n / best_seconds(lambda raws=raws: _per_message(raws, False), budget)
         rows.append(BenchRow(
             "packets", f"{encoding} (synthetic, 20k/msg): raw messages -> {'Triggers' if encoding == 'trigger' else 'Events'}",
             rate, "ev/s", target=TARGET,

@@ -13,6 +13,7 @@ import numpy as np
 from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
+from evproc.geometry import matrix_to_quat, quat_to_matrix
 from evproc.io.errors import DecodeError
 from evproc.types import (
     CameraModel,
@@ -34,40 +35,6 @@ _NUMPY = {
 MARKER_SPHERE = 2
 MARKER_ADD = 0
 OBSTACLE_NS = "obstacle"
-
-
-# --- rotations (ROS quaternion order x, y, z, w) -------------------------------------------------
-def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) → 3×3 rotation matrix (normalised first)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """3×3 rotation matrix → unit quaternion (x, y, z, w) with w ≥ 0 (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
 
 
 # --- generic builder ----------------------------------------------------------------------------
@@ -181,7 +148,7 @@ def transforms_from_msg(msg: Any) -> list[Transform]:
             Transform(
                 parent=tf.header.frame_id.lstrip("/"),
                 child=tf.child_frame_id.lstrip("/"),
-                R=quat_xyzw_to_matrix(np.array([r.x, r.y, r.z, r.w])),
+                R=quat_to_matrix(np.array([r.x, r.y, r.z, r.w])),
                 t=_vec3(tf.transform.translation),
             )
         )
@@ -192,7 +159,7 @@ def odometry_from_msg(msg: Any) -> Odometry:
     """`nav_msgs/Odometry` (twist in child frame, ROS convention) or `geometry_msgs/PoseStamped`."""
     pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
     o = pose.orientation
-    R = quat_xyzw_to_matrix(np.array([o.x, o.y, o.z, o.w]))
+    R = quat_to_matrix(np.array([o.x, o.y, o.z, o.w]))
     v_world = omega_body = None
     if hasattr(msg, "twist"):
         v_body = _vec3(msg.twist.twist.linear)
@@ -226,7 +193,7 @@ def _point(store: Typestore, v: np.ndarray) -> Any:
 
 
 def _quat(store: Typestore, R: np.ndarray) -> Any:
-    x, y, z, w = matrix_to_quat_xyzw(R)
+    x, y, z, w = matrix_to_quat(R)
     return make(store, "geometry_msgs/msg/Quaternion", x=x, y=y, z=z, w=w)
 
 

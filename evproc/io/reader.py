@@ -201,7 +201,11 @@ class Log:
         for name in self._topics_of("tf2_msgs/msg/TFMessage"):
             if name.rstrip("/").endswith("tf_static"):
                 for _topic, _t, raw in self._raw_messages([name]):
-                    for tf in messages.transforms_from_msg(self.deserialize(name, raw)):
+                    try:
+                        transforms = messages.transforms_from_msg(self.deserialize(name, raw))
+                    except InputError as exc:
+                        raise DecodeError(f"unusable transform on {name}: {exc.message}", self.path) from None
+                    for tf in transforms:
                         self.tf.add(tf)
 
     def _peek_events(self, topic: str) -> None:
@@ -484,7 +488,7 @@ class Log:
             for kind in by_topic[topic]:
                 try:
                     item = self._convert(kind, topic, t_ns, raw)
-                except DecodeError as exc:
+                except InputError as exc:  # a message that cannot be used (DecodeError, bad quaternion, ...)
                     bad = self.stats.undecodable_messages
                     if topic not in bad:
                         logger.warning("%s: skipping undecodable messages on %s: %s", self.path, topic, exc.message)
