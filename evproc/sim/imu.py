@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evproc.config import SimConfig
+
 from evproc.sim.trajectory import TrajectoryState
 
 GRAVITY_W = np.array([0.0, 0.0, -9.81])
@@ -20,19 +22,20 @@ GRAVITY_W = np.array([0.0, 0.0, -9.81])
 
 @dataclass
 class ImuParams:
-    gyro_noise_density: float = 1.0e-4
-    """rad/s/√Hz (white noise)."""
-    gyro_bias_sigma: float = 0.005
-    """rad/s, std of the initial (constant) bias per axis."""
-    gyro_bias_walk: float = 2.0e-5
-    """rad/s²/√Hz, bias random walk."""
-    accel_noise_density: float = 2.0e-3
-    """m/s²/√Hz."""
-    accel_bias_sigma: float = 0.05
-    """m/s², initial bias per axis."""
-    accel_bias_walk: float = 3.0e-4
-    """m/s³/√Hz."""
-    rate_hz: float = 1000.0
+    """IMU noise model; values and units documented in `SimConfig` (`from_config`)."""
+
+    gyro_noise_density: float
+    gyro_bias_sigma: float
+    gyro_bias_walk: float
+    accel_noise_density: float
+    accel_bias_sigma: float
+    accel_bias_walk: float
+    rate_hz: float
+
+    @staticmethod
+    def from_config(cfg: SimConfig) -> ImuParams:
+        return ImuParams(cfg.gyro_noise_density, cfg.gyro_bias_sigma, cfg.gyro_bias_walk, cfg.accel_noise_density,
+                         cfg.accel_bias_sigma, cfg.accel_bias_walk, cfg.imu_rate_hz)  # fmt: skip
 
 
 class ImuSimulator:

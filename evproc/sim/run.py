@@ -304,8 +304,7 @@ def simulate(scenario: str, writer: Writer, duration_s: float | None = None, see
                         cfg.noise_rate_hz)
     c_pos, c_neg = contrast_thresholds(cam.width * cam.height, params, rng_esim)
     edges = np.linspace(0, cam.height, N_BANDS + 1).round().astype(int)
-    imu = ImuSimulator(ImuParams(cfg.gyro_noise_density, cfg.gyro_bias_sigma, cfg.gyro_bias_walk,
-                                 cfg.accel_noise_density, cfg.accel_bias_sigma, cfg.accel_bias_walk, cfg.imu_rate_hz), rng_imu)
+    imu = ImuSimulator(ImuParams.from_config(cfg), rng_imu)
     summary = SimSummary(scenario, seed, duration, ball_radii_m=[b.radius_m for b in scene.balls])
     base = int(cfg.start_time_ns)
     end_ns = int(round(duration * 1e9))

@@ -43,7 +43,7 @@ def test_body_rate_is_in_the_body_frame() -> None:
 
 def test_accelerometer_reads_plus_g_up_at_rest_and_specific_force_in_flight() -> None:
     params = ImuParams(gyro_noise_density=0, gyro_bias_sigma=0, gyro_bias_walk=0, accel_noise_density=0,
-                       accel_bias_sigma=0, accel_bias_walk=0)
+                       accel_bias_sigma=0, accel_bias_walk=0, rate_hz=1000.0)
     imu = ImuSimulator(params, np.random.default_rng(0))
     rest = Trajectory(_const([1, 2, 1]), _const([0, 0, 1.0]))
     om, acc = imu.measure(rest.state(np.arange(5) * 1e-3))
@@ -59,7 +59,7 @@ def test_integrated_gyro_matches_ground_truth_orientation_within_noise() -> None
     """`sequences`' hover-yaw segment: integrate the noisy gyro on SO(3) against R_world_body."""
     setup = SCENARIOS["sequences"].build(0, 12.0, SimConfig())
     traj = setup.trajectory
-    params = ImuParams()
+    params = ImuParams.from_config(SimConfig())
     imu = ImuSimulator(params, np.random.default_rng(1))
     t = np.arange(0, 2001) * 1e-3
     st = traj.state(t)
