@@ -484,17 +484,58 @@ class Log:
         if not by_topic:
             return
         self._decoders = {}  # driver-packet decoder state: one pass, from the log's start
+        (only_topic, only_kinds), *others = by_topic.items()
+        if not others and only_kinds == ["events"] and self.topics[only_topic].msgtype in PACKET_TYPES:
+            yield from self._iter_packets_batched(only_topic)  # nothing to interleave: decode in batches
+            return
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             for kind in by_topic[topic]:
                 try:
                     item = self._convert(kind, topic, t_ns, raw)
                 except InputError as exc:  # a message that cannot be used (DecodeError, bad quaternion, ...)
-                    bad = self.stats.undecodable_messages
-                    if topic not in bad:
-                        logger.warning("%s: skipping undecodable messages on %s: %s", self.path, topic, exc.message)
-                    bad[topic] = bad.get(topic, 0) + 1
+                    self._skip(topic, exc)
                     continue
                 yield kind, item
+
+    def _skip(self, topic: str, exc: InputError, n: int = 1) -> None:
+        bad = self.stats.undecodable_messages
+        if topic not in bad:
+            logger.warning("%s: skipping undecodable messages on %s: %s", self.path, topic, exc.message)
+        bad[topic] = bad.get(topic, 0) + n
+
+    def _iter_packets_batched(self, topic: str, batch_size: int = 64) -> Iterator[tuple[str, EventChunk]]:
+        """An events-only pass over driver packets: `decode_batch` on groups of messages (the same
+        events as message by message, at one call's fixed cost; EVT 3.0 packets are often tiny)."""
+        batch: list[EventPacketMsg] = []
+        decoder: PacketDecoder | None = None
+
+        def flush() -> Iterator[tuple[str, EventChunk]]:
+            if not batch or decoder is None:
+                return
+            try:
+                decoded = decoder.decode_batch([(pk.events, pk.time_base, pk.stamp_ns, pk.is_bigendian) for pk in batch])
+            except DecodeError as exc:
+                self._skip(topic, DecodeError(f"{topic}: {exc.message}", self.path), len(batch))
+                batch.clear()
+                return
+            for pk, (events, triggers) in zip(batch, decoded, strict=True):
+                yield "events", self._clean_events(EventChunk(pk.stamp_ns, pk.frame_id, pk.width, pk.height, events, triggers))
+            batch.clear()
+
+        for _topic, _t, raw in self._raw_messages([topic]):
+            try:
+                pk = self._packet(topic, raw)
+                if decoder is None:
+                    decoder = PacketDecoder(pk.encoding, pk.width, pk.height)
+                elif pk.encoding != decoder.encoding:
+                    raise DecodeError(f"{topic}: encoding changed from {decoder.encoding} to {pk.encoding}", self.path)
+            except InputError as exc:
+                self._skip(topic, exc)
+                continue
+            batch.append(pk)
+            if len(batch) >= batch_size:
+                yield from flush()
+        yield from flush()
 
     def _raw_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         """The backend's messages; damage found while reading ends the stream with a warning."""
