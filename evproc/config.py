@@ -180,12 +180,17 @@ class ThresholdConfig:
     """adaptive: lower clip of τ."""
     tau_max: float = 0.45
     """adaptive: upper clip of τ (ρ of a single late event is at most about 0.5)."""
-    fixed_b: float = 0.2
-    """fixed: τ = fixed_b."""
-    falanga_a: float = 0.5
-    """falanga: a in τ = a·‖ω‖ + b, per rad/s (their released configuration)."""
-    falanga_b: float = 0.2
-    """falanga: b in τ = a·‖ω‖ + b."""
+    fixed_b: float = 0.12
+    """fixed: τ = fixed_b. Falanga's released b = 0.2 is for unsmoothed ρ and detects almost
+    nothing after the σ = 2.5 px smoothing; 0.12 is the lowest b (steps of 0.02) with ≤ 0.5 false
+    detections/s on the training log static seed 13 with nonlinear (0.10: 0.9/s, 0.12: 0.0/s;
+    tools/compare_detection.py, README detection section), the rule the adaptive one was tuned by."""
+    falanga_a: float = 0.2
+    """falanga: a in τ = a·‖ω‖ + b, per rad/s. Their released (a, b) = (0.5, 0.2), scaled by 0.4:
+    the lowest factor (steps of 0.1) with ≤ 0.5 false detections/s on static seed 13 with nonlinear
+    (0.3: 2.6/s, 0.4: 0.1/s), keeping their ratio a/b = 2.5 s/rad."""
+    falanga_b: float = 0.08
+    """falanga: b in τ = a·‖ω‖ + b (see falanga_a)."""
 
 
 @dataclass

@@ -12,15 +12,17 @@ yields one `WindowResult` per window in a stream. What it had to skip or degrade
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from evproc.compensation import (
+    METHODS,
     Calibration,
     Compensator,
     DepthRegistration,
@@ -28,11 +30,19 @@ from evproc.compensation import (
     WindowCompensation,
     density_rows,
 )
-from evproc.config import CompensationConfig
+from evproc.config import CompensationConfig, DetectionConfig
+from evproc.detection import THRESHOLD_METHODS
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import so3_exp
-from evproc.sync import SyncParams, Synchronizer, Window
-from evproc.types import LABEL_STATIC
+from evproc.metrics import GroundTruthScorer, WindowScore
+from evproc.sync import LABEL_MISSING, Synchronizer, SyncParams, Window
+from evproc.tracking import (
+    Perception,
+    WindowPerception,
+    depth_on_undistorted_grid,
+    raw_pixel_map,
+)
+from evproc.types import LABEL_NOISE, LABEL_STATIC
 
 if TYPE_CHECKING:
     from evproc.io.reader import Log, TfTree
@@ -105,6 +115,9 @@ class PipelineSetup:
     imu_to_camera_source: str | None = None
     segments_from: str = "log"
     """`log` (/ground_truth/segment) or `imu` (classified per window)."""
+    depth: DepthRegistration | None = None
+    """The depth camera's registration when depth is read (also for a later stage that asked for
+    it); `calibration.depth` holds it only when a method compensates with depth."""
 
 
 def _lookup(tf: TfTree, target: str, source: str) -> Transform | None:
@@ -120,8 +133,13 @@ def _camera_frame(log_: Log) -> str:
     return (cam.frame_id or log_.events_frame or "").lstrip("/")
 
 
-def build_setup(L: Log, cfg: CompensationConfig) -> PipelineSetup:
-    """Resolve calibration and streams of an opened log (`evproc.io.reader.Log`) for `cfg`."""
+def build_setup(L: Log, cfg: CompensationConfig, *, with_depth: bool = False, odometry: bool = False,
+                ground_truth: bool = False) -> PipelineSetup:
+    """Resolve calibration and streams of an opened log (`evproc.io.reader.Log`) for `cfg`.
+
+    A later stage may ask for more than compensation needs: `with_depth` (register the depth camera
+    whatever the methods), `odometry` (read the pose stream) and `ground_truth` (read the event
+    labels and obstacles, when the log has them)."""
     L.require("events", "camera_info")
     camera = L.camera
     assert camera is not None  # required above
@@ -173,17 +191,18 @@ def build_setup(L: Log, cfg: CompensationConfig) -> PipelineSetup:
                              "(rotation homography only)")
             else:
                 R_body_cam, t_body_cam = T.R, T.t
-    if has_odom and ("rigid" in methods or streams.get("segments") is None):
+    if has_odom and (odometry or "rigid" in methods or streams.get("segments") is None):
         kinds.add("odometry")
 
     # depth registration (rigid, or nonlinear with γ ≠ 0)
     depth = None
-    wants_depth = "rigid" in methods or ("nonlinear" in methods and cfg.gamma != 0.0)
+    wants_depth = with_depth or "rigid" in methods or ("nonlinear" in methods and cfg.gamma != 0.0)
     if wants_depth:
         dcam = L.depth_camera
         if streams.get("depth") is None:
             who = [m for m in ("rigid",) if m in methods] + (["nonlinear S(D)"] if "nonlinear" in methods and cfg.gamma else [])
-            notes.append(f"no depth stream: {' and '.join(who)} without depth (rigid: rotation only; S(D) = 1)")
+            if who:
+                notes.append(f"no depth stream: {' and '.join(who)} without depth (rigid: rotation only; S(D) = 1)")
         elif dcam is None:
             notes.append("depth: no CameraInfo for the depth camera, depth not used")
         else:
@@ -199,12 +218,17 @@ def build_setup(L: Log, cfg: CompensationConfig) -> PipelineSetup:
         if streams.get("event_labels") is None:
             raise StreamMissingError("static-only needs the event labels (/ground_truth/event_labels)", L.path)
         kinds.add("event_labels")
+    if ground_truth:
+        kinds.update(k for k in ("event_labels", "obstacles") if streams.get(k) is not None)
 
     used = dataclasses.replace(cfg, methods=methods)
-    calib = Calibration(model, R_cam_imu, R_body_cam, t_body_cam, depth)
+    # the compensator registers depth per frame only when a method uses it
+    comp_depth = depth if "rigid" in methods or ("nonlinear" in methods and cfg.gamma != 0.0) else None
+    calib = Calibration(model, R_cam_imu, R_body_cam, t_body_cam, comp_depth)
     return PipelineSetup(
         calibration=calib, cfg=used, kinds=kinds, skipped_methods=skipped, notes=notes,
         imu_to_camera_source=source, segments_from="log" if streams.get("segments") is not None else "imu",
+        depth=depth,
     )
 
 
@@ -268,18 +292,21 @@ class PipelineStats:
 class CompensationPipeline:
     """Log → windows → compensation. Iterate it once for `WindowResult`s."""
 
-    def __init__(self, log_: Log, cfg: CompensationConfig) -> None:
+    def __init__(self, log_: Log, cfg: CompensationConfig, *, with_depth: bool = False, odometry: bool = False,
+                 ground_truth: bool = False) -> None:
+        """`with_depth`, `odometry`, `ground_truth`: streams a later stage needs too (`build_setup`)."""
         self.log = log_
-        self.setup = build_setup(log_, cfg)
+        self.setup = build_setup(log_, cfg, with_depth=with_depth, odometry=odometry, ground_truth=ground_truth)
         self.cfg = self.setup.cfg
-        self.sync = Synchronizer(SyncParams.from_config(self.cfg, with_labels=self.cfg.static_only))
+        with_labels = "event_labels" in self.setup.kinds
+        self.sync = Synchronizer(SyncParams.from_config(self.cfg, with_labels=with_labels))
         self.compensator = Compensator(self.setup.calibration, self.cfg)
         self.stats = PipelineStats()
 
     def windows(self) -> Iterator[tuple[Window, str]]:
         """Synchronised windows (static events only with `static_only`) and their segment."""
         L = self.log
-        reg = self.setup.calibration.depth
+        reg = self.setup.depth
         st = self.stats
         for w in self.sync.windows(L.iter_streams(self.setup.kinds)):
             if self.cfg.static_only and w.labels is not None:
@@ -383,3 +410,191 @@ def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[s
                      f"(rotation >= {cfg.segment_rotation_min_rad_s:g} rad/s, aggressive >= "
                      f"{cfg.segment_aggressive_min_rad_s:g} rad/s)")
     return lines
+
+
+# ---------------------------------------------------------------- detection (SPEC §5)
+
+
+@dataclass(frozen=True)
+class DetectionWindowResult:
+    """One window through compensation and perception. `perception` is None when the window was
+    not compensated (`compensation.skipped`); `x, y` are the compensated event positions
+    (undistorted px, None then); `p_world_cam` is the camera position at the window end (W, m),
+    None without a pose; `score` the ground-truth outcome (None without ground truth)."""
+
+    compensation: WindowResult
+    perception: WindowPerception | None
+    x: np.ndarray | None
+    y: np.ndarray | None
+    p_world_cam: np.ndarray | None
+    score: WindowScore | None
+
+
+@dataclass
+class DetectionStats:
+    """Counters of the detection stage (besides `CompensationPipeline.stats`)."""
+
+    windows_detected: int = 0
+    """Windows that went through detection (compensated ones)."""
+    windows_without_pose: int = 0
+    """Windows without an interpolated pose: no 3D, the tracks coast."""
+    windows_without_depth: int = 0
+    """Windows without a registered depth frame: no 3D, the tracks coast."""
+    windows_scored: int = 0
+    """Windows scored against ground truth."""
+    detections: int = 0
+    detections_3d: int = 0
+    """Detections with a 3D position (depth mode found, pose known)."""
+    detections_merged: int = 0
+    """Detections merged into a larger one of the same obstacle (`merge_duplicates`)."""
+    events_unlabelled: int = 0
+    """Scored events whose label message was missing (counted as noise, i.e. not scored)."""
+    tracks_born: int = 0
+    """Confirmed tracks (ids given)."""
+    tracks_died: int = 0
+    """Confirmed tracks dropped after `death_misses` missed windows (not counting those alive at the end)."""
+    collision_windows: int = 0
+    """Windows in which at least one track was flagged on a collision course."""
+
+
+class DetectionPipeline:
+    """Log → windows → compensation with one method → detection, 3D, tracking, collision test
+    (SPEC §5) → optional ground-truth scoring. Iterate it once for `DetectionWindowResult`s.
+
+    Reuses `CompensationPipeline` with `methods = (method,)` and asks it for depth, odometry and
+    ground truth. Without IMU the method falls back to `none` (said in `summary()`); without depth
+    or pose there is no 3D and hence no tracks; without event labels there is no scoring.
+    """
+
+    def __init__(self, log_: Log, cfg: CompensationConfig, det_cfg: DetectionConfig,
+                 method: str = "nonlinear") -> None:
+        if method not in METHODS:
+            raise UsageError(f"unknown compensation method {method!r} (choose from {', '.join(METHODS)})")
+        if det_cfg.threshold.method not in THRESHOLD_METHODS:
+            raise UsageError(f"unknown threshold method {det_cfg.threshold.method!r} "
+                             f"(choose from {', '.join(THRESHOLD_METHODS)})")
+        self.compensation = CompensationPipeline(log_, dataclasses.replace(cfg, methods=(method,)),
+                                                 with_depth=True, odometry=True, ground_truth=True)
+        self.log = log_
+        self.cfg = self.compensation.cfg
+        self.det_cfg = det_cfg
+        self.method = self.cfg.methods[0]
+        setup = self.compensation.setup
+        model = setup.calibration.model
+        self.width, self.height = model.width, model.height
+        self.K = np.array([[model.fx, 0.0, model.cx], [0.0, model.fy, model.cy], [0.0, 0.0, 1.0]])
+        self.perception = Perception(det_cfg, self.K)
+        self.notes: list[str] = []
+        self.stats = DetectionStats()
+        camera = log_.camera
+        assert camera is not None  # build_setup required it
+        self._registration = setup.depth
+        self._maps = raw_pixel_map(camera) if setup.depth is not None else None
+        self._depth_key: int | None = None
+        self._depth_undist: np.ndarray | None = None
+        if "depth" not in setup.kinds:
+            why = "no depth stream" if log_.streams.get("depth") is None else "depth not usable (see notes)"
+            self.notes.append(f"{why}: detections are 2D only, no 3D and no tracks")
+        self.has_pose = "odometry" in setup.kinds
+        if not self.has_pose:
+            self.notes.append("no odometry stream: no camera pose, so no 3D in the world frame and no tracks")
+        T = _lookup(log_.tf, self.cfg.body_frame, _camera_frame(log_))
+        if T is None:
+            self.R_body_cam, self.t_body_cam = setup.calibration.R_cam_imu.T, np.zeros(3)
+            if self.has_pose:
+                self.notes.append(f"no transform {self.cfg.body_frame} <- {_camera_frame(log_)} in /tf_static: "
+                                  "camera pose = body pose rotated by the IMU-to-camera rotation, no lever arm")
+        else:
+            self.R_body_cam, self.t_body_cam = T.R, T.t
+        self.ground_truth = "event_labels" in setup.kinds
+        self.scorer = GroundTruthScorer(det_cfg.scoring) if self.ground_truth else None
+        if not self.ground_truth:
+            self.notes.append("no ground truth (/ground_truth/event_labels): no metrics.json")
+        elif "obstacles" not in setup.kinds:
+            self.notes.append("no /ground_truth/obstacles: every detection is scored as a false positive")
+        self._alive: set[int] = set()
+
+    def _depth_on_grid(self, w: Window) -> np.ndarray | None:
+        """The window's depth frame registered into the event camera, on the undistorted grid.
+        Computed on demand (only windows with detections need it), once per depth frame."""
+        if self._maps is None or self._registration is None or w.depth is None:
+            return None
+        key = int(w.depth.t_ns)
+        if key != self._depth_key:
+            flat = self.compensation.compensator.registered_depth(w)  # cached when it compensates
+            if flat is None:
+                flat = self._registration.register(w.depth.depth_m, fill_holes=self.cfg.depth_fill_holes)
+            self._depth_undist = depth_on_undistorted_grid(flat.reshape(self.height, self.width), self._maps)
+            self._depth_key = key
+        return self._depth_undist
+
+    def __iter__(self) -> Iterator[DetectionWindowResult]:
+        st = self.stats
+        for res in self.compensation:
+            w, comp = res.window, res.compensation
+            if comp is None:
+                yield DetectionWindowResult(res, None, None, None, None, None)
+                continue
+            warped = comp.results[self.method][0]
+            x, y = warped.x, warped.y
+            st.windows_detected += 1
+            odo = w.odometry
+            if odo is not None:
+                R_wc = odo.R_world_body @ self.R_body_cam
+                p_wc = odo.p_world_m + odo.R_world_body @ self.t_body_cam
+                p_uav = odo.p_world_m
+                v_uav = odo.v_world_m_s if odo.v_world_m_s is not None else np.zeros(3)
+            else:
+                R_wc, p_wc, p_uav, v_uav = np.eye(3), None, np.zeros(3), np.zeros(3)
+                st.windows_without_pose += self.has_pose
+            if odo is not None and w.depth is not None and self._maps is not None:
+                depth: Callable[[], np.ndarray | None] | None = functools.partial(self._depth_on_grid, w)
+            else:
+                depth = None
+                st.windows_without_depth += odo is not None
+            omega = res.omega_norm_rad_s if math.isfinite(res.omega_norm_rad_s) else 0.0
+            speed = res.speed_m_s if math.isfinite(res.speed_m_s) else 0.0
+            wp = self.perception.process(
+                window=w.index, x=x, y=y, t_ns=w.events.t_ns, t_start_ns=w.t_start_ns,
+                t_end_ns=w.t_end_ns, width=self.width, height=self.height, omega_norm_rad_s=omega,
+                v_norm_m_s=speed, depth_m=depth, R_world_cam=R_wc,
+                p_world_cam=p_wc if p_wc is not None else np.zeros(3), p_uav_world_m=p_uav,
+                v_uav_world_m_s=v_uav)
+            st.detections += len(wp.result.detections)
+            st.detections_3d += sum(loc is not None for loc in wp.located)
+            st.detections_merged += len(wp.duplicate_of)
+            ids = {s.track_id for s in wp.tracks}
+            st.tracks_born += len(ids - self._alive)
+            st.tracks_died += len(self._alive - ids)
+            self._alive = ids
+            st.collision_windows += any(c.collision for c in wp.collisions)
+            score = None
+            if self.scorer is not None and w.labels is not None:
+                labels = w.labels
+                missing = labels == LABEL_MISSING
+                if missing.any():
+                    st.events_unlabelled += int(np.count_nonzero(missing))
+                    labels = np.where(missing, LABEL_NOISE, labels)
+                obstacles = w.obstacles.obstacles if w.obstacles is not None else ()
+                score = self.scorer.add_window(
+                    t_end_ns=w.t_end_ns, duration_ns=w.t_end_ns - w.t_start_ns, x=x, y=y,
+                    labels=labels, dynamic=wp.result.dynamic, detections=wp.result.detections,
+                    obstacles=obstacles, p_world_cam=p_wc, located=wp.located, tracks=wp.tracks,
+                    tracker_inputs=wp.tracker_inputs, collisions=wp.collisions)
+                st.windows_scored += 1
+            yield DetectionWindowResult(res, wp, x, y, p_wc, score)
+
+    def metrics(self) -> dict[str, object] | None:
+        """`metrics.json` (SPEC §8), None without ground truth."""
+        return self.scorer.result() if self.scorer is not None else None
+
+    def summary(self) -> dict[str, object]:
+        """The compensation summary plus the detection counters and notes."""
+        out = self.compensation.summary()
+        out["method"] = self.method
+        out["threshold"] = self.det_cfg.threshold.method
+        out["notes"] = list(out["notes"]) + self.notes  # type: ignore[arg-type]
+        out["detection"] = dataclasses.asdict(self.stats)
+        out["tracks_alive_at_end"] = len(self._alive)
+        out["ground_truth"] = self.ground_truth
+        return out

@@ -10,7 +10,7 @@ compensated events). Registration of the depth camera into the event camera is d
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -521,19 +521,23 @@ class Perception:
         height: int,
         omega_norm_rad_s: float,
         v_norm_m_s: float,
-        depth_m: np.ndarray | None,
+        depth_m: np.ndarray | Callable[[], np.ndarray | None] | None,
         R_world_cam: np.ndarray,
         p_world_cam: np.ndarray,
         p_uav_world_m: np.ndarray,
         v_uav_world_m_s: np.ndarray,
     ) -> WindowPerception:
         """One window. `x, y, t_ns`: compensated events (undistorted px); `depth_m`: z-depth on
-        the undistorted grid (None: no depth for this window, so no 3D and the tracks coast);
-        pose of C in W at the window end; UAV position and velocity in W for the collision test.
+        the undistorted grid, or a function returning it (called only when there are detections:
+        registering a depth frame costs more than detecting); None: no depth for this window, so
+        no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
+        in W for the collision test.
         """
         result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
                         v_norm_m_s, self.cfg)
         located: list[Located | None] = [None] * len(result.detections)
+        if callable(depth_m):
+            depth_m = depth_m() if result.detections else None
         if depth_m is not None:
             located = [locate(d, depth_m, self.K, R_world_cam, p_world_cam, self.cfg.depth)
                        for d in result.detections]

@@ -1,0 +1,145 @@
+"""`evproc detect` end to end on a small synthetic log with a moving ball: files, columns, values,
+metrics, logs without ground truth or IMU, errors, --force, and the planner reading tracks.csv."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evproc.config import Config, load_yaml
+from tests.cli.run import run
+from tests.test_detect_pipeline import N_WIN, K, ball_cam, ball_world, write_ball_log
+
+DETECTION_COLUMNS = ["t_ns", "window", "det_id", "track_id", "cx_px", "cy_px", "width_px", "height_px",
+                     "angle_deg", "area_px", "depth_m", "x_c_m", "y_c_m", "z_c_m", "x_w_m", "y_w_m", "z_w_m"]
+PLANNER_COLUMNS = ["t_ns", "track_id", "x_w_m", "y_w_m", "z_w_m", "vx_w_m_s", "vy_w_m_s", "vz_w_m_s",
+                   "radius_m", "ttc_s", "miss_distance_m", "collision"]
+
+
+@pytest.fixture(scope="module")
+def ball_log(tmp_path_factory) -> Path:
+    return write_ball_log(tmp_path_factory.mktemp("cli_det") / "ball.mcap")
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_writes_detections_tracks_tum_metrics(ball_log, tmp_path):
+    out = tmp_path / "out"
+    code, stdout, err = run("detect", ball_log, "--out", out)
+    assert code == 0, err
+    assert {p.name for p in out.iterdir()} == {"detections.csv", "tracks.csv", "tracks", "config.yaml",
+                                               "summary.json", "metrics.json"}
+    with open(out / "detections.csv", newline="") as f:
+        assert next(csv.reader(f)) == DETECTION_COLUMNS
+    dets = read_csv(out / "detections.csv")
+    assert len(dets) == N_WIN  # one per window, nothing on the static texture
+    for d in dets[1:]:
+        t = int(d["t_ns"])  # the window's end
+        c = ball_cam(t)
+        assert abs(float(d["cx_px"]) - (K[0, 2] + K[0, 0] * c[0] / c[2])) < 12
+        assert abs(float(d["cy_px"]) - K[1, 2]) < 12
+        assert float(d["depth_m"]) == pytest.approx(3.85, abs=0.3)  # the ball's front
+        p = np.array([float(d[k]) for k in ("x_w_m", "y_w_m", "z_w_m")])
+        assert np.linalg.norm(p - ball_world(t)) < 0.3
+        assert d["track_id"] == "1"
+    tracks = read_csv(out / "tracks.csv")
+    assert set(PLANNER_COLUMNS) <= set(tracks[0]) and {r["track_id"] for r in tracks} == {"1"}
+    assert len(tracks) == N_WIN - 1  # confirmed at the second hit
+    assert all(r["collision"] in ("0", "1") for r in tracks)
+    tum = (out / "tracks" / "track_1.tum").read_text().splitlines()
+    assert len(tum) == N_WIN - 1
+    t_s, x, _, _, *q = tum[-1].split()
+    assert q == ["0", "0", "0", "1"] and float(t_s) == pytest.approx(int(tracks[-1]["t_ns"]) * 1e-9)
+    assert float(x) == pytest.approx(float(tracks[-1]["x_w_m"]), abs=1e-5)
+    m = json.loads((out / "metrics.json").read_text())
+    assert {"event", "object", "position_error_m", "speed_error_m_s", "first_detection_range_m",
+            "windows"} <= set(m)
+    assert set(m["event"]) >= {"precision", "recall", "f1"}
+    assert set(m["object"]) >= {"precision", "recall", "false_per_s"}
+    assert set(m["position_error_m"]) >= {"median", "p90"} and "median" in m["speed_error_m_s"]
+    assert m["object"]["precision"] == 1.0 and m["object"]["false_per_s"] == 0.0
+    assert m["position_error_m"]["median"] < 0.3 and m["windows"] == N_WIN
+    s = json.loads((out / "summary.json").read_text())
+    assert s["detection"]["tracks_born"] == 1 and s["detection"]["windows_without_depth"] == 0
+    assert s["method"] == "nonlinear" and s["threshold"] == "adaptive" and "reader" in s
+    cfg = load_yaml(out / "config.yaml")
+    assert isinstance(cfg, Config) and cfg.compensation.methods == ("nonlinear",)
+    assert "1 tracks born" in err and "object P/R 1.00" in stdout
+
+
+def test_planner_reads_the_tracks(ball_log, tmp_path):
+    out = tmp_path / "out"
+    assert run("detect", ball_log, "--out", out, "--method", "none", "--threshold", "fixed")[0] == 0
+    code, _, err = run("plan", ball_log, "--tracks", out / "tracks.csv", "--no-figures")
+    assert code == 0, err
+    assert len(read_csv(out / "commands.csv")) > 0
+
+
+def test_log_without_ground_truth_or_depth(tmp_path):
+    log = write_ball_log(tmp_path / "bare.mcap", labels=False, depth=False)
+    out = tmp_path / "out"
+    code, _, err = run("detect", log, "--out", out)
+    assert code == 0, err
+    assert not (out / "metrics.json").exists()
+    assert "no ground truth" in err and "no depth stream" in err
+    dets = read_csv(out / "detections.csv")
+    assert len(dets) >= N_WIN - 1 and all(d["depth_m"] == "" for d in dets)
+    assert read_csv(out / "tracks.csv") == []
+
+
+def test_without_imu_says_which_method_cannot_run(tmp_path):
+    log = write_ball_log(tmp_path / "noimu.mcap", imu=False)
+    out = tmp_path / "out"
+    code, _, err = run("detect", log, "--out", out, "--method", "linear")
+    assert code == 0, err
+    assert "skipped method linear: no IMU stream" in err
+    assert json.loads((out / "summary.json").read_text())["method"] == "none"
+    assert len(read_csv(out / "tracks.csv")) > 0
+
+
+def test_existing_output_needs_force(ball_log, tmp_path):
+    out = tmp_path / "o"
+    assert run("detect", ball_log, "--out", out)[0] == 0
+    before = (out / "detections.csv").read_text()
+    code, _, err = run("detect", ball_log, "--out", out)
+    assert code == 3 and "--force" in err and len(err.strip().splitlines()) == 1
+    assert (out / "detections.csv").read_text() == before
+    assert run("detect", ball_log, "--out", out, "--force", "--threshold", "falanga")[0] == 0
+    assert json.loads((out / "summary.json").read_text())["threshold"] == "falanga"
+
+
+@pytest.mark.parametrize(
+    ("args", "code", "words"),
+    [
+        (["--method", "magic"], 2, "magic"),
+        (["--threshold", "otsu"], 2, "otsu"),
+        (["--window-ms", "5", "--batch-events", "100"], 2, "not both"),
+        (["--batch-events", "0"], 2, "must be > 0"),
+        (["--config", "/nonexistent/c.yaml"], 3, "cannot read configuration"),
+    ],
+)
+def test_bad_options_are_one_line_errors(ball_log, tmp_path, args, code, words):
+    got, _, err = run("detect", ball_log, "--out", tmp_path / "out", *args)
+    assert got == code and words in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_logs_are_one_line_errors(tmp_path):
+    code, _, err = run("detect", tmp_path / "missing.mcap", "--out", tmp_path / "o1")
+    assert code == 3 and len(err.strip().splitlines()) == 1
+    from evproc.io.writer import LogWriter
+
+    with LogWriter(tmp_path / "empty.mcap", "mcap") as w:  # no events, no CameraInfo
+        w.write_imu("/dvs/imu", __import__("evproc.types", fromlist=["ImuSample"]).ImuSample(
+            1, "imu", np.zeros(3), np.zeros(3)))
+    code, _, err = run("detect", tmp_path / "empty.mcap", "--out", tmp_path / "o2")
+    assert code == 3 and "no events stream" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o2").exists()

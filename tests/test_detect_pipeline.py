@@ -1,0 +1,206 @@
+"""The detection pipeline: log → compensation → detection, 3D, tracking, scoring, on a small
+synthetic log with a known moving ball."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evproc.bench.detection import sphere_depth_image
+from evproc.config import CompensationConfig, DetectionConfig
+from evproc.errors import UsageError
+from evproc.io.reader import open_log
+from evproc.io.writer import LogWriter
+from evproc.pipeline import R_CAM_FLU, DetectionPipeline, build_setup
+from evproc.types import (
+    CameraModel,
+    DepthFrame,
+    Events,
+    ImuSample,
+    Obstacle,
+    ObstacleSet,
+    Odometry,
+    Transform,
+)
+
+MS = 1_000_000
+T0 = 1_700_000_000 * 1_000_000_000
+W, H = 240, 180
+K = np.array([[200.0, 0.0, 119.5], [0.0, 200.0, 89.5], [0.0, 0.0, 1.0]])
+CAM = CameraModel(W, H, K, np.zeros(5), "plumb_bob", "dvs_optical")
+DEPTH_CAM = CameraModel(W, H, K, np.zeros(5), "plumb_bob", "depth_optical")
+R_BASE_OPTICAL = R_CAM_FLU.T  # optical frame in base_link (camera looks along base x)
+T_BASE_CAM = np.array([0.1, 0.0, 0.0])
+N_WIN = 8
+BALL_R_M = 0.2
+BALL_Z_M = 4.0
+BALL_X0_M, BALL_VX_M_S = -0.8, 16.0  # in C: 8 px per 10 ms window at 4 m (radius 10 px)
+
+
+def ball_cam(t_ns: int | np.ndarray) -> np.ndarray:
+    """Ball centre in C at `t_ns` (moving right at 16 m/s, 4 m ahead)."""
+    s = (np.asarray(t_ns, dtype=np.int64) - T0) * 1e-9
+    return np.stack(np.broadcast_arrays(BALL_X0_M + BALL_VX_M_S * s, 0.0, BALL_Z_M), axis=-1)
+
+
+def ball_world(t_ns: int) -> np.ndarray:
+    return R_BASE_OPTICAL @ ball_cam(t_ns) + T_BASE_CAM  # body = world (still UAV at the origin)
+
+
+def write_ball_log(path: Path, *, labels: bool = True, imu: bool = True, depth: bool = True,
+                   seed: int = 0) -> Path:
+    """`N_WIN` windows of 10 ms: a still camera over a static texture (3,000 events/window on
+    1,500 fixed pixels, uniform in time) and a ball (3,000 events/window on its disc at their time).
+    1 kHz zero-rate IMU, depth of the ball before a 15 m wall every 10 ms, still odometry,
+    obstacles and event labels (ball = id 3)."""
+    rng = np.random.default_rng(seed)
+    tex_x = rng.integers(0, W, 1500)
+    tex_y = rng.integers(0, H, 1500)
+    items: list[tuple[int, int, str, object]] = []
+    for k in range(N_WIN):
+        t_lo = T0 + k * 10 * MS
+        nb, nd = 3000, 3000
+        tb = rng.integers(t_lo, t_lo + 10 * MS, nb)
+        j = rng.integers(0, tex_x.size, nb)
+        td = rng.integers(t_lo, t_lo + 10 * MS, nd)
+        c = ball_cam(td)
+        r_px = K[0, 0] * BALL_R_M / BALL_Z_M
+        rr = r_px * np.sqrt(rng.uniform(0, 1, nd))
+        phi = rng.uniform(0, 2 * np.pi, nd)
+        dx = K[0, 2] + K[0, 0] * c[:, 0] / c[:, 2] + rr * np.cos(phi)
+        dy = K[1, 2] + K[1, 1] * c[:, 1] / c[:, 2] + rr * np.sin(phi)
+        x = np.concatenate([tex_x[j], np.clip(np.rint(dx), 0, W - 1).astype(np.int64)])
+        y = np.concatenate([tex_y[j], np.clip(np.rint(dy), 0, H - 1).astype(np.int64)])
+        t = np.concatenate([tb, td])
+        lab = np.concatenate([np.zeros(nb, np.uint16), np.full(nd, 3, np.uint16)])
+        if k == 0:
+            t[0] = T0
+        order = np.argsort(t, kind="stable")
+        ev = Events(t[order].astype(np.int64), x[order].astype(np.uint16), y[order].astype(np.uint16),
+                    np.where(rng.random(t.size) < 0.5, 1, -1).astype(np.int8))
+        items.append((t_lo + 10 * MS, 5, "events", (ev, lab[order])))
+    end = T0 + N_WIN * 10 * MS
+    if imu:
+        for t in range(T0 - 20 * MS, end + 20 * MS + 1, MS):
+            items.append((t, 1, "imu", ImuSample(t, "imu_link", np.zeros(3), np.array([0.0, 0.0, 9.81]))))
+    if depth:
+        for t in range(T0, end + 20 * MS, 10 * MS):
+            d = sphere_depth_image(K, W, H, ball_cam(t), BALL_R_M)
+            items.append((t, 2, "depth", DepthFrame(t, "depth_optical", d)))
+    for t in range(T0 - 20 * MS, end + 20 * MS + 1, 5 * MS):
+        items.append((t, 3, "odom", Odometry(t, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))))
+        items.append((t, 4, "obs", ObstacleSet(t, (Obstacle(3, ball_world(t), BALL_R_M),))))
+    with LogWriter(path, "mcap") as wr:
+        wr.write_tf_static(T0 - 30 * MS, [
+            Transform("base_link", "dvs_optical", R_BASE_OPTICAL, T_BASE_CAM),
+            Transform("base_link", "depth_optical", R_BASE_OPTICAL, T_BASE_CAM),
+            Transform("base_link", "imu_link", np.eye(3), np.zeros(3)),
+        ])
+        wr.write_camera_info("/dvs/camera_info", T0 - 30 * MS, CAM)
+        if depth:
+            wr.write_camera_info("/camera/depth/camera_info", T0 - 30 * MS, DEPTH_CAM)
+        for t, _, kind, item in sorted(items, key=lambda i: (i[0], i[1])):
+            if kind == "events":
+                ev, lab = item  # type: ignore[misc]
+                wr.write_events("/dvs/events", t, "dvs_optical", W, H, ev)
+                if labels:
+                    wr.write_labels("/ground_truth/event_labels", t, "dvs_optical", lab)
+            elif kind == "imu":
+                wr.write_imu("/dvs/imu", item)  # type: ignore[arg-type]
+            elif kind == "depth":
+                wr.write_depth("/camera/depth/image_rect_raw", item)  # type: ignore[arg-type]
+            elif kind == "odom":
+                wr.write_odometry("/ground_truth/odometry", item)  # type: ignore[arg-type]
+            elif labels:
+                wr.write_obstacles("/ground_truth/obstacles", item)  # type: ignore[arg-type]
+    return path
+
+
+@pytest.fixture(scope="module")
+def ball_log(tmp_path_factory) -> Path:
+    return write_ball_log(tmp_path_factory.mktemp("det") / "ball.mcap")
+
+
+def run(path: Path, method: str = "nonlinear", **det) -> tuple[list, DetectionPipeline]:
+    with open_log(path) as L:
+        pipe = DetectionPipeline(L, CompensationConfig(), DetectionConfig(**det), method)
+        return list(pipe), pipe
+
+
+def test_detects_locates_and_tracks_the_ball(ball_log):
+    results, pipe = run(ball_log)
+    assert len(results) == N_WIN and pipe.method == "nonlinear" and pipe.ground_truth
+    for r in results[1:]:
+        wp = r.perception
+        t = r.compensation.window.t_end_ns
+        c = ball_cam(t)
+        u, v = K[0, 2] + K[0, 0] * c[0] / c[2], K[1, 2] + K[1, 1] * c[1] / c[2]
+        near = [d for d in wp.result.detections if abs(d.cx_px - u) < 15 and abs(d.cy_px - v) < 15]
+        assert near, f"window {r.compensation.window.index}: no detection near ({u:.0f}, {v:.0f})"
+        assert len(wp.result.detections) == 1  # the static texture makes none
+        loc = wp.located[0]
+        assert loc is not None and np.linalg.norm(loc.p_world_m - ball_world(t)) < 0.3
+        assert r.p_world_cam == pytest.approx(T_BASE_CAM)
+    last = results[-1].perception
+    assert [s.track_id for s in last.tracks] == [1]
+    tr = last.tracks[0]
+    assert np.linalg.norm(tr.position_m - ball_world(results[-1].compensation.window.t_end_ns)) < 0.3
+    # the ball moves along -y in W (camera x = -base y) at 16 m/s
+    assert tr.velocity_m_s[1] == pytest.approx(-16.0, abs=4.0)
+    st = pipe.stats
+    assert st.tracks_born == 1 and st.tracks_died == 0 and st.windows_without_depth == 0
+    assert st.windows_scored == N_WIN and st.detections_3d == st.detections
+
+
+def test_scores_against_ground_truth(ball_log):
+    _, pipe = run(ball_log)
+    m = pipe.metrics()
+    assert m is not None
+    assert m["object"]["precision"] == 1.0 and m["object"]["recall"] >= 7 / 8
+    assert m["event"]["precision"] > 0.9 and 0.05 < m["event"]["recall"] < 0.5  # the leading part
+    assert m["position_error_m"]["median"] < 0.3
+    assert m["first_detection_range_m"] == pytest.approx(4.0, abs=0.5)
+    assert m["windows"] == N_WIN
+
+
+def test_depth_is_registered_only_for_detection_when_the_method_does_not_use_it(ball_log):
+    with open_log(ball_log) as L:
+        s = build_setup(L, CompensationConfig(methods=("nonlinear",)), with_depth=True, odometry=True,
+                        ground_truth=True)
+        assert s.depth is not None and s.calibration.depth is None
+        assert {"depth", "odometry", "event_labels", "obstacles"} <= s.kinds
+        s = build_setup(L, CompensationConfig(methods=("rigid",)))
+        assert s.calibration.depth is s.depth is not None
+        s = build_setup(L, CompensationConfig(methods=("nonlinear",)))
+        assert s.depth is None and "event_labels" not in s.kinds
+
+
+def test_without_labels_no_scoring_and_without_depth_no_tracks(tmp_path):
+    log = write_ball_log(tmp_path / "bare.mcap", labels=False, depth=False)
+    results, pipe = run(log)
+    assert pipe.metrics() is None and not pipe.ground_truth
+    assert sum(len(r.perception.result.detections) for r in results) >= N_WIN - 1  # 2D still
+    assert all(not r.perception.tracks for r in results)
+    assert pipe.stats.windows_without_depth == N_WIN
+    notes = pipe.summary()["notes"]
+    assert any("no depth stream" in n for n in notes) and any("no ground truth" in n for n in notes)
+
+
+def test_without_imu_falls_back_to_none(tmp_path):
+    log = write_ball_log(tmp_path / "noimu.mcap", imu=False)
+    results, pipe = run(log, method="rigid")
+    assert pipe.method == "none"
+    assert pipe.summary()["skipped_methods"] == {"rigid": "no IMU stream in the log"}
+    assert results[-1].perception.tracks  # a still camera needs no compensation
+
+
+def test_bad_method_names(ball_log):
+    with open_log(ball_log) as L:
+        with pytest.raises(UsageError, match="compensation method"):
+            DetectionPipeline(L, CompensationConfig(), DetectionConfig(), "magic")
+        cfg = DetectionConfig()
+        cfg.threshold.method = "otsu"
+        with pytest.raises(UsageError, match="threshold method"):
+            DetectionPipeline(L, CompensationConfig(), cfg, "none")
