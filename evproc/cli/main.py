@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "report": ("evproc.cli.report", "report", "Run every stage on logs; tables, figures, HTML report."),
     "demo": ("evproc.cli.demo", "demo", "Simulate demo logs and report on them (make demo)."),
     "bench": ("evproc.cli.bench", "bench", "Measure each stage's throughput against references."),
+    "sweep": ("evproc.cli.sweep", "sweep", "Run grids of stages over logs and parameters on Dask."),
 }
 
 

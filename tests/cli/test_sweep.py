@@ -1,0 +1,197 @@
+"""`evproc sweep` end to end: a local Dask cluster of 2 workers on loopback gives the same rows as the
+tasks run one by one; `--resume` reruns nothing; a failing task is reported and the others complete;
+a worker that dies ends as a failed task; a separately started `dask scheduler` + `dask worker`."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from evproc.sweep import same_results
+from tests.cli.run import run
+from tests.test_pipeline import SPIN, STILL, write_spin_log
+
+DASK = Path(sys.executable).parent / "dask"
+
+
+def read_rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "results.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory) -> Path:
+    """compensate on a small spinning log and a missing one × 2 window lengths, and an η override."""
+    root = tmp_path_factory.mktemp("sweep")
+    write_spin_log(root / "spin.mcap", events_per_window=400)
+    path = root / "grid.yaml"
+    path.write_text(
+        "stage: compensate\n"
+        "logs: [spin.mcap, missing.mcap]\n"
+        "options:\n  methods: none,linear,nonlinear\n  window-ms: [5, 10]\n"
+        "config:\n  compensation.eta: [1.0, 1.2]\n"
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def serial(grid, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("serial") / "out"
+    code, _, err = run("sweep", grid, "--workers", "0", "--out", out)
+    assert code == 1, err  # the tasks on the missing log failed ...
+    assert "4 of 8 tasks failed" in err and "no such file" in err
+    assert "8/8 tasks, 4 failed" in err  # ... counted by the progress bar
+    return out
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    import dask
+    from distributed import LocalCluster
+
+    from evproc.cli.sweep import LOCAL_CLUSTER_CONFIG
+
+    with dask.config.set(LOCAL_CLUSTER_CONFIG), LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as c:
+        yield c
+
+
+def test_serial_rows_values_and_outputs(serial):
+    rows = read_rows(serial)
+    assert len(rows) == 8
+    ok = [r for r in rows if r["status"] == "ok"]
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert len(ok) == 4 and all(r["log"].endswith("spin.mcap") for r in ok)
+    assert all(r["log"].endswith("missing.mcap") and "no such file" in r["error"] for r in failed)
+    by = {(r["window-ms"], r["compensation.eta"]): r for r in ok}
+    assert set(by) == {("5", "1"), ("5", "1.2"), ("10", "1"), ("10", "1.2")}
+    assert int(by[("10", "1")]["windows"]) == STILL + SPIN and int(by[("5", "1")]["windows"]) == 2 * (STILL + SPIN)
+    # η changes the nonlinear density only
+    assert by[("10", "1")]["density_linear"] == by[("10", "1.2")]["density_linear"]
+    assert by[("10", "1")]["density_nonlinear"] != by[("10", "1.2")]["density_nonlinear"]
+    for r in ok:  # each task's outputs, its config and the completion marker
+        run_dir = serial / r["out"]
+        assert {"density_table.csv", "config.yaml", "task.json", "done.json"} <= {p.name for p in run_dir.iterdir()}
+        assert f"eta: {float(r['compensation.eta'])}" in (run_dir / "config.yaml").read_text()
+        assert json.loads((run_dir / "done.json").read_text())["row"]["task"] == r["task"]
+    md = (serial / "summary.md").read_text()
+    assert "## window-ms" in md and "## compensation.eta" in md and "## Failed tasks" in md
+    info = json.loads((serial / "sweep.json").read_text())
+    assert info["tasks"] == 8 and info["failed"] == 4 and info["executor"].startswith("serial")
+
+
+def test_local_cluster_gives_the_serial_results_and_resume_reruns_nothing(grid, serial, cluster, tmp_path):
+    out = tmp_path / "dask"
+    code, _, err = run("sweep", grid, "--scheduler", cluster.scheduler_address, "--out", out)
+    assert code == 1 and "4 of 8 tasks failed" in err
+    rows = read_rows(out)
+    assert same_results(rows, read_rows(serial))
+    assert json.loads((out / "sweep.json").read_text())["executor"].endswith("2 workers")
+    marker_mtime = {r["task"]: (out / r["out"] / "done.json").stat().st_mtime_ns for r in rows if r["status"] == "ok"}
+    code, _, err = run("sweep", grid, "--scheduler", cluster.scheduler_address, "--out", out, "--resume")
+    resumed = read_rows(out)
+    assert code == 1
+    assert sorted(r["status"] for r in resumed) == ["cached"] * 4 + ["failed"] * 4
+    assert {r["task"]: (out / r["out"] / "done.json").stat().st_mtime_ns
+            for r in resumed if r["status"] == "cached"} == marker_mtime  # nothing rerun
+    assert same_results(resumed, rows)
+    code, _, err = run("sweep", grid, "--workers", "0", "--out", out)  # an existing sweep needs --resume/--force
+    assert code == 3 and "--resume" in err
+
+
+def test_default_local_cluster_on_plan_tasks_matches_serial(tmp_path):
+    g = tmp_path / "plan.yaml"
+    g.write_text("stage: plan\noptions:\n  scenario: [head-on, corridor]\n  planner: [apf, apf-rot]\n"
+                 "  seeds: 1\n  no-figures: true\n")
+    code, _, err = run("sweep", g, "--workers", "2", "--out", tmp_path / "a")
+    assert code == 0, err
+    code, _, err = run("sweep", g, "--workers", "0", "--out", tmp_path / "b")
+    assert code == 0, err
+    a = read_rows(tmp_path / "a")
+    assert len(a) == 4 and all(r["status"] == "ok" for r in a)
+    assert same_results(a, read_rows(tmp_path / "b"))
+    head_on = {r["planner"]: r for r in a if r["scenario"] == "head-on"}
+    assert float(head_on["apf-rot"]["success_rate"]) == 1.0 and int(head_on["apf-rot"]["runs"]) == 1
+
+
+def test_a_worker_that_dies_is_a_failed_task_not_a_hang():
+    from evproc.cli.sweep import DaskRunner
+
+    with DaskRunner(2, None) as runner:  # the sweep's own local cluster
+        t0 = time.perf_counter()
+        ((_, res, exc),) = list(runner.as_completed([runner.submit(os._exit, 1, key="die")]))
+        elapsed = time.perf_counter() - t0
+        ((_, fine, fine_exc),) = list(runner.as_completed([runner.submit(abs, -3, key="fine")]))
+    assert res is None and type(exc).__name__ == "KilledWorker" and elapsed < 30
+    assert (fine, fine_exc) == (3, None)  # the cluster goes on
+
+
+def test_simulated_logs_are_generated_once_and_reused(tmp_path):
+    g = tmp_path / "sim.yaml"
+    g.write_text("stage: compensate\nsimulate:\n  scenarios: [static]\n  seeds: [1]\n  duration_s: 0.04\n"
+                 "options:\n  methods: [none, linear]\n")
+    cache = tmp_path / "logs"
+    code, _, err = run("sweep", g, "--workers", "0", "--out", tmp_path / "a", "--log-cache", cache)
+    assert code == 0, err
+    info = json.loads((tmp_path / "a" / "sweep.json").read_text())
+    assert info["logs_generated"] == 1 and info["tasks"] == 2
+    (log,) = cache.glob("static_s1_0.04s_*.mcap")
+    assert json.loads(Path(str(log) + ".json").read_text())["seed"] == 1
+    rows = read_rows(tmp_path / "a")
+    assert [r["sim_scenario"] for r in rows] == ["static", "static"] and all(r["status"] == "ok" for r in rows)
+    code, _, err = run("sweep", g, "--workers", "0", "--out", tmp_path / "a", "--log-cache", cache, "--force")
+    assert code == 0, err
+    assert json.loads((tmp_path / "a" / "sweep.json").read_text())["logs_generated"] == 0
+    assert same_results(read_rows(tmp_path / "a"), rows)
+
+
+def test_grid_errors_before_anything_runs(tmp_path):
+    g = tmp_path / "bad.yaml"
+    g.write_text("stage: plan\noptions:\n  scenario: [crossing]\n")
+    code, _, err = run("sweep", g, "--workers", "0", "--out", tmp_path / "o")
+    assert code == 3 and "crossing" in err and not (tmp_path / "o").exists()
+    g.write_text("stage: plan\noptions:\n  speed: [1]\n")
+    code, _, err = run("sweep", g, "--workers", "0", "--out", tmp_path / "o")
+    assert code == 3 and "plan has no option --speed" in err
+    g.write_text("stage: detect\nsimulate:\n  scenarios: [balls]\n")
+    code, _, err = run("sweep", g, "--workers", "0", "--out", tmp_path / "o")
+    assert code == 3 and "unknown scenario(s) balls" in err
+    code, _, err = run("sweep", tmp_path / "none.yaml", "--workers", "0")
+    assert code == 3 and "no such file" in err
+
+
+@pytest.mark.skipif(not DASK.exists(), reason="no dask CLI in the venv")
+def test_separately_started_scheduler_and_workers(grid, serial, tmp_path):
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")
+    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sched_file)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.time() + 30
+        while not sched_file.exists() and time.time() < deadline:
+            time.sleep(0.2)
+        assert sched_file.exists(), "the scheduler did not start"
+        procs.append(subprocess.Popen([str(DASK), "worker", "--scheduler-file", str(sched_file), "--nworkers", "2",
+                                       "--nthreads", "1", "--no-dashboard"], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        code, _, err = run("sweep", grid, "--scheduler", sched_file, "--out", tmp_path / "ext")
+        assert code == 1 and "4 of 8 tasks failed" in err
+        assert same_results(read_rows(tmp_path / "ext"), read_rows(serial))
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        shutil.rmtree(tmp_path / "ext", ignore_errors=True)
