@@ -1,7 +1,8 @@
 """`evproc plan`: APF planner, open-loop replay on a log or closed-loop benchmark (SPEC §6).
 
 Open loop:   `evproc plan LOG --tracks DIR/tracks.csv [--goal x,y,z] [--planner apf-rot] [--out DIR]`
-             writes `commands.csv`, `commands.png` and `config.yaml` (default out: the tracks' folder).
+             writes `commands.csv`, `commands.png` and `plan_config.yaml` (default out: the tracks'
+             folder, whose `config.yaml` is detection's and stays untouched).
 Closed loop: `evproc plan --scenario NAME|all [--planner NAME|all] [--seeds N] [--out DIR]`
              writes `metrics.csv`, `summary.md`, `trajectories_<scenario>.png` and `config.yaml`.
 """
@@ -147,6 +148,7 @@ def plan(log: Path | None, tracks: Path | None, goal: str | None, planner: str |
             raise UsageError("--tracks and --goal belong to the open-loop replay, not to --scenario")
         out = out or Path("reports") / "plan-bench"
         _closed_loop(cfg, scenario, planner or "all", seeds, out, no_figures, force)
+        config_name = "config.yaml"
     else:
         if tracks is None:
             raise UsageError("open-loop replay needs --tracks DIR/tracks.csv")
@@ -154,7 +156,8 @@ def plan(log: Path | None, tracks: Path | None, goal: str | None, planner: str |
             raise UsageError("open-loop replay runs one planner; --planner all is for --scenario")
         out = out or tracks.parent
         _open_loop(cfg, log, tracks, goal, planner or "apf-rot", out, no_figures, force)
-    _write_text(out / "config.yaml", dump_yaml(cfg), True)  # the resolved configuration, always current
+        config_name = "plan_config.yaml"  # the tracks' folder holds detection's config.yaml
+    _write_text(out / config_name, dump_yaml(cfg), force)
 
 
 def _open_loop(cfg, log: Path, tracks_path: Path, goal: str | None, planner: str, out: Path,
@@ -163,7 +166,7 @@ def _open_loop(cfg, log: Path, tracks_path: Path, goal: str | None, planner: str
 
     from evproc.planning import replay
 
-    outputs = [out / "commands.csv"] + ([] if no_figures else [out / "commands.png"])
+    outputs = [out / "commands.csv", out / "plan_config.yaml"] + ([] if no_figures else [out / "commands.png"])
     _check_outputs(outputs, force)
     track_table = read_tracks(tracks_path)
     t_ns, p, v, yaw = read_poses(log, cfg.io)
@@ -186,7 +189,7 @@ def _closed_loop(cfg, scenario: str, planner: str, seeds: int, out: Path, no_fig
 
     scenarios = list(SCENARIOS) if scenario == "all" else [scenario]
     planners = list(PLANNERS) if planner == "all" else [planner]
-    outputs = [out / "metrics.csv", out / "summary.md"]
+    outputs = [out / "metrics.csv", out / "summary.md", out / "config.yaml"]
     if not no_figures:
         outputs += [out / f"trajectories_{s}.png" for s in scenarios]
     _check_outputs(outputs, force)

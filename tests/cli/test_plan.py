@@ -27,6 +27,7 @@ def replay_inputs(tmp_path_factory):
                  vy_w_m_s=-10.0, vz_w_m_s=0.0, radius_m=0.15, ttc_s=0.5, miss_distance_m=0.1, collision=True)
             for k in range(40)]
     pd.DataFrame(rows).to_csv(d / "tracks.csv", index=False)
+    (d / "config.yaml").write_text("detection's\n")  # as `evproc detect` leaves beside tracks.csv
     return d, log
 
 
@@ -60,7 +61,8 @@ def test_open_loop_replay(replay_inputs):
     assert first["vx_cmd_m_s"] < -0.5 and first["f_rot_x_m_s"] < 0
     assert np.hypot(first["vx_cmd_m_s"], first["vy_cmd_m_s"]) == pytest.approx(3.0)
     assert (c["n_obstacles"].iloc[-20:] == 0).all()  # track ended and aged out
-    assert (d / "commands.png").exists() and (d / "config.yaml").exists()
+    assert (d / "commands.png").exists() and "planning:" in (d / "plan_config.yaml").read_text()
+    assert (d / "config.yaml").read_text() == "detection's\n"  # the tracks' folder's own config untouched
 
 
 def test_open_loop_default_goal_is_last_position(replay_inputs, tmp_path):
