@@ -7,6 +7,8 @@ in ROS order `(x, y, z, w)`, Hamilton convention, unit norm.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from evproc.errors import InputError
@@ -158,20 +160,26 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return out[0] if single else out
 
 
+def quat_rows(x: float, y: float, z: float, w: float) -> list[list[float]]:
+    """Quaternion (x, y, z, w), any norm > 0 → rows of its rotation matrix, plain floats (the scalar
+    core of `quat_to_matrix`, for per-message decoders). Raises `InputError` on a zero or non-finite one."""
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not (math.isfinite(n) and n >= 1e-12):
+        raise InputError(f"not a valid quaternion: {[x, y, z, w]}")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+
+
 def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     """Unit quaternion in ROS order (x, y, z, w) → rotation matrix. Normalises the input."""
     q = np.asarray(q_xyzw, dtype=np.float64).ravel()
-    n = np.linalg.norm(q)
-    if q.size != 4 or not np.isfinite(n) or n < 1e-12:
+    if q.size != 4:
         raise InputError(f"not a valid quaternion: {q.tolist()}")
-    x, y, z, w = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return np.array(quat_rows(*(float(v) for v in q)))
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:

@@ -110,12 +110,14 @@ def run(quick: bool = False) -> list[BenchRow]:
         n = _per_message(raws, cdr)
         feed = best_seconds(_evt3_feed(raws, cdr), budget)
         evt3_ref = n / feed
-        for label, func in (("batched (64 msgs)", _batched), ("per message", _per_message)):
+        # the reader decodes packets 64 messages per call on every pass; single calls for comparison
+        for label, func, target in (("64 messages per call (the reader)", _batched, TARGET),
+                                    ("one message per call (not used by the reader)", _per_message, None)):
             rate = n / best_seconds(lambda func=func: func(raws, cdr), budget)
             rows.append(BenchRow(
                 "packets", f"evt3 {label}: test_events_1.bag raw messages -> Events+Triggers", rate, "ev/s",
                 reference=f"evt3 package Decoder.feed alone ({evt3_ref / 1e6:.1f} Mev/s)", ratio=rate / evt3_ref,
-                target=TARGET, paper="evt3 package alone about 45-50 Mev/s (issue 9)",
+                target=target, paper="evt3 package alone about 45-50 Mev/s (issue 9)",
             ))  # fmt: skip
     bag2 = _raws(DATA / "test_events_2")
     if bag2 is not None:

@@ -9,12 +9,14 @@ ROS 2 bag folders are opened from their `metadata.yaml`, whose `storage_identifi
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import logging
 import sqlite3
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -238,16 +240,48 @@ class _Ros1Scan:
                     yield info.name, t_ns, bytes(data)
 
 
+_CHUNK_HEAD = struct.Struct("<QQQII")  # message_start_time, message_end_time, uncompressed_size, crc, compression length
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+_MCAP_COMPRESSIONS = ("", "zstd", "lz4")
+
+
+def _mcap_chunk_records(record: bytes, zstd: Any) -> bytes:
+    """The decompressed records of an MCAP chunk record (opcode, length and body), `zstd` a
+    `zstandard.ZstdDecompressor`; damage raises `ValueError`, `struct.error` or a decompressor's
+    error (not `InputError`: the reader records it as damage)."""
+    _start, _end, size, _crc, clen = _CHUNK_HEAD.unpack_from(record, 9)
+    pos = 9 + _CHUNK_HEAD.size
+    compression = record[pos : pos + clen].decode()
+    (dlen,) = struct.unpack_from("<Q", record, pos + clen)
+    pos += clen + 8
+    if pos + dlen > len(record):
+        raise ValueError(f"MCAP chunk truncated ({len(record) - pos} of {dlen} bytes)")
+    if compression == "":
+        return record[pos : pos + dlen]
+    data = memoryview(record)[pos : pos + dlen]
+    if compression == "zstd":
+        return zstd.decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise ValueError(f"unsupported MCAP chunk compression {compression!r}")
+
+
 class _IndexedMcap:
     """An MCAP file with a summary section: topics from the summary, messages in log-time order."""
 
     def __init__(self, path: Path, handle: Any) -> None:
         from mcap.reader import make_reader
 
+        self.handle = handle
         self.reader = make_reader(handle)
         summary = self.reader.get_summary()
         if summary is None:
             raise LogFormatError("MCAP file has no summary section", path)
+        self.summary = summary
+        self.size = handle.seek(0, 2)
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         self.channels = [(c, summary.schemas.get(c.schema_id), int(counts.get(cid, 0))) for cid, c in summary.channels.items()]
         stats = summary.statistics
@@ -255,6 +289,56 @@ class _IndexedMcap:
         self.damage: str | None = None
 
     def messages(self, topics: list[str]) -> Iterator[RawMessage]:
+        """Messages of `topics` in the `mcap` library's log-time order (log time, chunk offset,
+        record index), read chunk by chunk from the chunk indexes."""
+        import zstandard
+
+        chunks = self.summary.chunk_indexes
+        if not chunks or any(ci.compression not in _MCAP_COMPRESSIONS for ci in chunks):
+            yield from self._library_messages(topics)
+            return
+        wanted = {cid: c.topic for cid, c in self.summary.channels.items() if c.topic in topics}
+        if not wanted:
+            return
+        # chunks without message indexes may hold any channel (as in the library)
+        chunks = [ci for ci in chunks if not ci.message_index_offsets or not wanted.keys().isdisjoint(ci.message_index_offsets)]
+        chunks.sort(key=lambda ci: (ci.message_start_time, ci.chunk_start_offset))
+        pending: list[tuple[int, int, int, str, bytes]] = []  # log time, chunk offset, record index, topic, data
+        record_head, message_head = _RECORD_HEAD, _MESSAGE_HEAD
+        zstd = zstandard.ZstdDecompressor()
+        for k, ci in enumerate(chunks):
+            if ci.chunk_start_offset + ci.chunk_length > self.size:
+                raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} beyond the end of the file")
+            self.handle.seek(ci.chunk_start_offset)
+            record = self.handle.read(ci.chunk_length)
+            if len(record) < ci.chunk_length:
+                raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} truncated")
+            buf = _mcap_chunk_records(record, zstd)
+            offset, pos, end, index = ci.chunk_start_offset, 0, len(buf), 0
+            while pos < end:
+                opcode, length = record_head.unpack_from(buf, pos)
+                pos += 9
+                stop = pos + length
+                if stop > end:
+                    raise ValueError(f"MCAP record overruns its chunk at {offset}")
+                if opcode == 0x05:
+                    if length < 22:
+                        raise ValueError(f"MCAP message record too short in the chunk at {offset}")
+                    channel_id, _seq, log_time, _pub = message_head.unpack_from(buf, pos)
+                    topic = wanted.get(channel_id)
+                    if topic is not None:
+                        pending.append((log_time, offset, index, topic, buf[pos + 22 : stop]))
+                pos = stop
+                index += 1
+            pending.sort()
+            cut = len(pending)
+            if k + 1 < len(chunks):
+                cut = bisect.bisect_left(pending, chunks[k + 1].message_start_time, key=itemgetter(0))
+            for log_time, _off, _i, topic, data in pending[:cut]:
+                yield topic, log_time, data
+            del pending[:cut]
+
+    def _library_messages(self, topics: list[str]) -> Iterator[RawMessage]:
         for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):
             yield channel.topic, int(message.log_time), message.data
 

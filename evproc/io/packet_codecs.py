@@ -351,12 +351,11 @@ def _counts_before(code: np.ndarray, kinds: tuple[int, ...], query: np.ndarray) 
     One cumulative sum of the three counts packed in 21-bit fields of an int64 (packets under 2²¹
     words); larger packets take one sum per type.
     """
-    ci = code.astype(np.intp)
     if len(code) < (1 << _FIELD_BITS):
         table = np.zeros(16, dtype=np.int64)
         for k, kind in enumerate(kinds):
             table[kind] = 1 << (_FIELD_BITS * k)
-        acc = np.cumsum(table[ci])[query]
+        acc = np.cumsum(table.take(code))[query]
         return [(acc >> (_FIELD_BITS * k)) & _FIELD_MASK for k in range(len(kinds))]
     return [np.cumsum(code == kind)[query] for kind in kinds]
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from evproc.config import IoConfig
 from evproc.errors import InputError, StreamMissingError
-from evproc.io import event_codecs, messages
+from evproc.io import event_codecs, messages, std_codecs
 from evproc.io.backends import Backend, TopicInfo, open_backend
 from evproc.io.errors import DecodeError, LogFormatError
 from evproc.io.packet_codecs import PACKET_TYPES, EventPacketMsg, PacketDecoder, parse_event_packet
@@ -117,6 +117,7 @@ class Log:
         self._decoders: dict[str, PacketDecoder] = {}
         self.typestore = self._build_typestore()
         self._event_fast = self._event_layout_is_known()
+        self._std_fast = self._std_layout_is_known()
         self.streams: dict[str, str | None] = dict.fromkeys(STREAM_KINDS)
         self.events_frame: str | None = None
         self.events_size: tuple[int, int] | None = None  # (width, height) from the event messages
@@ -150,6 +151,12 @@ class Log:
                 for name in names
             )  # fmt: skip
         return result
+
+    def _std_layout_is_known(self) -> dict[str, bool]:
+        """Per `std_codecs` type: does the log define it (and its parts) as rosbags' store does?"""
+        from rosbags.typesys import get_typestore
+
+        return std_codecs.layout_is_standard(self.typestore, get_typestore(ROS2_STORE if self.cdr else ROS1_STORE))
 
     def _topics_of(self, *msgtypes: str) -> list[str]:
         return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]
@@ -409,6 +416,13 @@ class Log:
             stamp, _frame, labels = event_codecs.decode_labels(raw, self.cdr)
             index = self._label_index.pop(stamp, None)
             return EventLabels(stamp, labels if index is None or index.shape[0] > labels.shape[0] else labels[index])
+        if kind in ("imu", "odometry"):
+            msgtype = self.topics[topic].msgtype
+            if self._std_fast.get(msgtype):
+                try:
+                    return std_codecs.decode_imu(raw, self.cdr) if msgtype == std_codecs.IMU_TYPE else std_codecs.decode_odometry(raw, self.cdr)
+                except DecodeError as exc:
+                    raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc.message}", self.path) from None
         msg = self.deserialize(topic, raw)
         if kind == "imu":
             return messages.imu_from_msg(msg)
@@ -484,9 +498,9 @@ class Log:
         if not by_topic:
             return
         self._decoders = {}  # driver-packet decoder state: one pass, from the log's start
-        (only_topic, only_kinds), *others = by_topic.items()
-        if not others and only_kinds == ["events"] and self.topics[only_topic].msgtype in PACKET_TYPES:
-            yield from self._iter_packets_batched(only_topic)  # nothing to interleave: decode in batches
+        events_topic = self.streams.get("events")
+        if by_topic.get(events_topic or "") == ["events"] and self.topics[events_topic].msgtype in PACKET_TYPES:
+            yield from self._iter_with_packets(by_topic, events_topic)
             return
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             for kind in by_topic[topic]:
@@ -503,37 +517,55 @@ class Log:
             logger.warning("%s: skipping undecodable messages on %s: %s", self.path, topic, exc.message)
         bad[topic] = bad.get(topic, 0) + n
 
-    def _iter_packets_batched(self, topic: str, batch_size: int = 64) -> Iterator[tuple[str, EventChunk]]:
-        """An events-only pass over driver packets: `decode_batch` on groups of messages (the same
-        events as message by message, at one call's fixed cost; EVT 3.0 packets are often tiny)."""
-        batch: list[EventPacketMsg] = []
+    def _iter_with_packets(self, by_topic: dict[str, list[str]], packet_topic: str, batch_size: int = 64,
+                           max_buffered: int = 2048) -> Iterator[tuple[str, Any]]:  # fmt: skip
+        """`iter_streams` over a log whose events are driver packets: messages are read ahead in
+        groups holding `batch_size` packets (at most `max_buffered` messages), the packets decoded by
+        one `decode_batch` call (the same events as message by message, at one call's fixed cost:
+        EVT 3.0 packets are often tiny), and everything yielded in log order."""
+        buffer: list[tuple[str, int, Any, EventPacketMsg | None]] = []
+        packets: list[EventPacketMsg] = []
         decoder: PacketDecoder | None = None
 
-        def flush() -> Iterator[tuple[str, EventChunk]]:
-            if not batch or decoder is None:
-                return
-            try:
-                decoded = decoder.decode_batch([(pk.events, pk.time_base, pk.stamp_ns, pk.is_bigendian) for pk in batch])
-            except DecodeError as exc:
-                self._skip(topic, DecodeError(f"{topic}: {exc.message}", self.path), len(batch))
-                batch.clear()
-                return
-            for pk, (events, triggers) in zip(batch, decoded, strict=True):
-                yield "events", self._clean_events(EventChunk(pk.stamp_ns, pk.frame_id, pk.width, pk.height, events, triggers))
-            batch.clear()
+        def flush() -> Iterator[tuple[str, Any]]:
+            decoded: dict[int, tuple[Events, Any]] = {}
+            if packets and decoder is not None:
+                try:
+                    out = decoder.decode_batch([(pk.events, pk.time_base, pk.stamp_ns, pk.is_bigendian) for pk in packets])
+                    decoded = {id(pk): r for pk, r in zip(packets, out, strict=True)}
+                except DecodeError as exc:
+                    self._skip(packet_topic, DecodeError(f"{packet_topic}: {exc.message}", self.path), len(packets))
+            for topic, t_ns, raw, pk in buffer:
+                if pk is not None:
+                    if id(pk) in decoded:
+                        events, triggers = decoded[id(pk)]
+                        yield "events", self._clean_events(EventChunk(pk.stamp_ns, pk.frame_id, pk.width, pk.height, events, triggers))
+                    continue
+                for kind in by_topic[topic]:
+                    try:
+                        item = self._convert(kind, topic, t_ns, raw)
+                    except InputError as exc:
+                        self._skip(topic, exc)
+                        continue
+                    yield kind, item
+            buffer.clear()
+            packets.clear()
 
-        for _topic, _t, raw in self._raw_messages([topic]):
-            try:
-                pk = self._packet(topic, raw)
-                if decoder is None:
-                    decoder = PacketDecoder(pk.encoding, pk.width, pk.height)
-                elif pk.encoding != decoder.encoding:
-                    raise DecodeError(f"{topic}: encoding changed from {decoder.encoding} to {pk.encoding}", self.path)
-            except InputError as exc:
-                self._skip(topic, exc)
-                continue
-            batch.append(pk)
-            if len(batch) >= batch_size:
+        for topic, t_ns, raw in self._raw_messages(list(by_topic)):
+            pk = None
+            if topic == packet_topic:
+                try:
+                    pk = self._packet(topic, raw)
+                    if decoder is None:
+                        decoder = PacketDecoder(pk.encoding, pk.width, pk.height)
+                    elif pk.encoding != decoder.encoding:
+                        raise DecodeError(f"{topic}: encoding changed from {decoder.encoding} to {pk.encoding}", self.path)
+                except InputError as exc:
+                    self._skip(topic, exc)
+                    continue
+                packets.append(pk)
+            buffer.append((topic, t_ns, raw, pk))
+            if len(packets) >= batch_size or len(buffer) >= max_buffered:
                 yield from flush()
         yield from flush()
 

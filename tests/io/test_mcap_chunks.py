@@ -1,0 +1,130 @@
+"""`_IndexedMcap.messages` (our chunk reader) yields exactly what the `mcap` library's
+`iter_messages(log_time_order=True)` yields: same messages, same order, same bytes."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, IndexType, Writer
+
+from evproc.io.backends import _IndexedMcap
+
+TOPICS = ["/a", "/b", "/c", "/d"]
+
+
+def _write(
+    path: Path,
+    times: list[tuple[str, int]],
+    compression: CompressionType = CompressionType.ZSTD,
+    chunk_size: int = 400,
+    **kwargs: object,
+) -> Path:
+    """An MCAP file with the (topic, log time) messages in this order; payloads of varied sizes."""
+    rng = random.Random(len(times))
+    with path.open("wb") as fh:
+        writer = Writer(fh, chunk_size=chunk_size, compression=compression, **kwargs)  # type: ignore[arg-type]
+        writer.start("ros2", "test")
+        schema = writer.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        ids = {t: writer.register_channel(t, "cdr", schema) for t in TOPICS}
+        for seq, (topic, t_ns) in enumerate(times):
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 90)))
+            writer.add_message(ids[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+        writer.finish()
+    return path
+
+
+def _library(path: Path, topics: list[str]) -> list[tuple[str, int, bytes]]:
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        return [(c.topic, int(m.log_time), bytes(m.data)) for _s, c, m in reader.iter_messages(topics=topics, log_time_order=True)]
+
+
+def _ours(path: Path, topics: list[str]) -> list[tuple[str, int, bytes]]:
+    with path.open("rb") as fh:
+        return [(topic, t, bytes(data)) for topic, t, data in _IndexedMcap(path, fh).messages(topics)]
+
+
+def _monotonic(n: int, seed: int) -> list[tuple[str, int]]:
+    rng = random.Random(seed)
+    t, out = 1_000, []
+    for _ in range(n):
+        t += rng.choice([0, 0, 1, 5, 1000])  # equal log times too
+        out.append((rng.choice(TOPICS[:3]), t))  # /d has no messages
+    return out
+
+
+def _jumbled(n: int, seed: int) -> list[tuple[str, int]]:
+    """Non-monotonic log times: chunk time ranges overlap, many equal times across chunks."""
+    rng = random.Random(seed)
+    return [(rng.choice(TOPICS), 1_000 + rng.randrange(0, n // 3) * 7) for _ in range(n)]
+
+
+def _check(path: Path) -> None:
+    for topics in (TOPICS, ["/a"], ["/b", "/d"], ["/d"], ["/nothing"]):
+        expected = _library(path, topics)
+        assert _ours(path, topics) == expected, topics
+    assert _library(path, TOPICS)  # not vacuous
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_monotonic_chunks(tmp_path: Path, compression: CompressionType) -> None:
+    path = _write(tmp_path / "m.mcap", _monotonic(600, 1), compression)
+    with path.open("rb") as fh:
+        assert len(make_reader(fh).get_summary().chunk_indexes) > 20  # type: ignore[union-attr]
+    _check(path)
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+@pytest.mark.parametrize("seed", [2, 3])
+def test_overlapping_chunks(tmp_path: Path, compression: CompressionType, seed: int) -> None:
+    path = _write(tmp_path / "o.mcap", _jumbled(700, seed), compression)
+    with path.open("rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.message_start_time)  # type: ignore[union-attr]
+    assert any(b.message_start_time < a.message_end_time for a, b in zip(chunks, chunks[1:], strict=False))
+    _check(path)
+
+
+def test_one_big_chunk_and_equal_times(tmp_path: Path) -> None:
+    times = [(TOPICS[i % 3], 5_000 - (i % 4)) for i in range(200)]
+    _check(_write(tmp_path / "b.mcap", times, chunk_size=1 << 20))
+    _check(_write(tmp_path / "s.mcap", times, chunk_size=1))  # one message a chunk
+
+
+def test_chunks_without_message_indexes(tmp_path: Path) -> None:
+    path = _write(tmp_path / "n.mcap", _jumbled(300, 5), index_types=IndexType.CHUNK)
+    with path.open("rb") as fh:
+        assert all(not c.message_index_offsets for c in make_reader(fh).get_summary().chunk_indexes)  # type: ignore[union-attr]
+    _check(path)
+
+
+def test_unchunked_file_uses_the_library(tmp_path: Path) -> None:
+    _check(_write(tmp_path / "u.mcap", _jumbled(200, 6), use_chunking=False))
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+def test_damaged_chunk_raises(tmp_path: Path, compression: CompressionType) -> None:
+    path = _write(tmp_path / "d.mcap", _monotonic(400, 7), compression)
+    with path.open("rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes  # type: ignore[union-attr]
+    target = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    body = target.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + len(target.compression) + 8
+    data[body : body + 9] = b"\x05" + b"\xff" * 8  # garbled frame / a record overrunning the chunk
+    path.write_bytes(bytes(data))
+    got: list[tuple[str, int, bytes]] = []
+    with path.open("rb") as fh, pytest.raises(Exception):  # noqa: B017 - any class: the reader records damage
+        for message in _IndexedMcap(path, fh).messages(TOPICS):
+            got.append(message)
+    assert 0 < len(got) < 400
+
+
+def test_truncated_chunk_raises(tmp_path: Path) -> None:
+    path = _write(tmp_path / "t.mcap", _monotonic(400, 8))
+    with path.open("rb") as fh:
+        source = _IndexedMcap(path, fh)
+        source.size = source.summary.chunk_indexes[3].chunk_start_offset + 20  # as if the file ended there
+        with pytest.raises(ValueError):
+            list(source.messages(TOPICS))

@@ -1,0 +1,102 @@
+"""`std_codecs` (struct decoders for Imu and Odometry) against rosbags' deserialisers + the generic
+conversion, in ROS 1, CDR little- and big-endian, with frame ids of every length mod 8."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rosbags.typesys import Stores, get_typestore
+
+from evproc.errors import InputError
+from evproc.io import messages, std_codecs
+from evproc.io.errors import DecodeError
+
+ROS1, ROS2 = get_typestore(Stores.ROS1_NOETIC), get_typestore(Stores.ROS2_HUMBLE)
+
+
+def _header(store, rng, k: int):
+    T, H = store.types["builtin_interfaces/msg/Time"], store.types["std_msgs/msg/Header"]
+    stamp = T(int(rng.integers(0, 2**31 - 1)), int(rng.integers(0, 10**9)))
+    frame = "f" * k
+    return H(0, stamp, frame) if store is ROS1 else H(stamp, frame)
+
+
+def _imu(store, rng, k: int):
+    t = store.types
+    V, Q = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
+    return t["sensor_msgs/msg/Imu"](_header(store, rng, k), Q(*rng.normal(size=4)), rng.normal(size=9),
+                                    V(*rng.normal(size=3)), rng.normal(size=9), V(*rng.normal(size=3)),
+                                    rng.normal(size=9))  # fmt: skip
+
+
+def _odometry(store, rng, k: int, j: int):
+    t = store.types
+    V, Q, P = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"], t["geometry_msgs/msg/Point"]
+    pose = t["geometry_msgs/msg/PoseWithCovariance"](t["geometry_msgs/msg/Pose"](P(*rng.normal(size=3)), Q(*rng.normal(size=4))),
+                                                      rng.normal(size=36))  # fmt: skip
+    twist = t["geometry_msgs/msg/TwistWithCovariance"](t["geometry_msgs/msg/Twist"](V(*rng.normal(size=3)), V(*rng.normal(size=3))),
+                                                        rng.normal(size=36))  # fmt: skip
+    return t["nav_msgs/msg/Odometry"](_header(store, rng, k), "c" * j, pose, twist)
+
+
+SERIALISATIONS = [("ros1", False, True), ("cdr-le", True, True), ("cdr-be", True, False)]
+
+
+def _serialise(store, msg, msgtype: str, cdr: bool, little: bool) -> bytes:
+    if not cdr:
+        return bytes(store.serialize_ros1(msg, msgtype))
+    return bytes(store.serialize_cdr(msg, msgtype, little_endian=little))
+
+
+def _same(a, b) -> None:
+    for name in a.__slots__:
+        u, v = getattr(a, name), getattr(b, name)
+        if isinstance(u, np.ndarray):
+            np.testing.assert_allclose(u, v, rtol=1e-14, atol=1e-15)
+        else:
+            assert u == v, name
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+def test_imu_equals_generic(name, cdr, little):
+    store = ROS2 if cdr else ROS1
+    rng = np.random.default_rng(1)
+    for k in range(9):
+        msg = _imu(store, rng, k)
+        raw = _serialise(store, msg, std_codecs.IMU_TYPE, cdr, little)
+        _same(std_codecs.decode_imu(raw, cdr), messages.imu_from_msg(msg))
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+def test_odometry_equals_generic(name, cdr, little):
+    store = ROS2 if cdr else ROS1
+    rng = np.random.default_rng(2)
+    for k in range(5):
+        for j in range(5):
+            msg = _odometry(store, rng, k, j)
+            raw = _serialise(store, msg, std_codecs.ODOMETRY_TYPE, cdr, little)
+            _same(std_codecs.decode_odometry(raw, cdr), messages.odometry_from_msg(msg))
+
+
+def test_truncated_padded_and_zero_quaternion():
+    rng = np.random.default_rng(3)
+    msg = _odometry(ROS2, rng, 3, 2)
+    raw = _serialise(ROS2, msg, std_codecs.ODOMETRY_TYPE, True, True)
+    with pytest.raises(DecodeError, match="truncated"):
+        std_codecs.decode_odometry(raw[:-8], True)
+    with pytest.raises(DecodeError, match="size mismatch"):
+        std_codecs.decode_odometry(raw + bytes(8), True)
+    q = ROS2.types["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 0.0)
+    msg.pose.pose.orientation = q
+    with pytest.raises(InputError, match="quaternion"):
+        std_codecs.decode_odometry(_serialise(ROS2, msg, std_codecs.ODOMETRY_TYPE, True, True), True)
+
+
+def test_layout_check_refuses_a_changed_definition():
+    from rosbags.typesys import get_types_from_msg
+
+    assert std_codecs.layout_is_standard(ROS2, ROS2) == {std_codecs.IMU_TYPE: True, std_codecs.ODOMETRY_TYPE: True}
+    store = get_typestore(Stores.EMPTY)  # a log that reuses the name with another layout
+    store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.ODOMETRY_TYPE]})
+    store.register(get_types_from_msg("std_msgs/Header header\nfloat32[4] orientation", std_codecs.IMU_TYPE))
+    assert std_codecs.layout_is_standard(store, ROS2) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True}
