@@ -619,7 +619,8 @@ class WindowCompensation:
     depth_used: bool
     depth_event_fraction: float
     """Share of the window's events with a valid registered depth (NaN without depth)."""
-    results: dict[str, tuple[WarpResult, DensityMetrics]]
+    results: dict[str, tuple[WarpResult, DensityMetrics | None]]
+    """Density metrics are None when the `Compensator` was made with `density=False`."""
     notes: tuple[str, ...]
 
 
@@ -638,9 +639,10 @@ class WindowInputs:
 
 
 class Compensator:
-    """Runs the configured methods on `sync.Window`s. Keeps the last registered depth frame."""
+    """Runs the configured methods on `sync.Window`s. Keeps the last registered depth frame.
+    `density=False`: warps only, no density metrics (stages that only need the warped events)."""
 
-    def __init__(self, calib: Calibration, cfg: CompensationConfig) -> None:
+    def __init__(self, calib: Calibration, cfg: CompensationConfig, density: bool = True) -> None:
         bad = [m for m in cfg.methods if m not in METHODS]
         if bad or not cfg.methods:
             raise UsageError(f"unknown compensation method(s) {', '.join(bad) or '(none given)'} "
@@ -653,6 +655,7 @@ class Compensator:
             raise UsageError("need 0 < depth_min_m < depth_max_m")
         self.calib = calib
         self.cfg = cfg
+        self.density = density
         self._depth_key: tuple[int, str] | None = None
         self._depth_flat: np.ndarray | None = None
 
@@ -712,13 +715,13 @@ class Compensator:
             scale, note = self.scale_for(inp, cfg.gamma)
             if note:
                 notes.append(note)
-        results: dict[str, tuple[WarpResult, DensityMetrics]] = {}
+        results: dict[str, tuple[WarpResult, DensityMetrics | None]] = {}
         for m in cfg.methods:
             res = warp(m, prep, rot, model, eta=cfg.eta, scale=scale, depth_event_m=depth_event,
                        v_cam_m_s=inp.v_cam_m_s)
             if res.note and rot is not None:
                 notes.append(res.note)
-            results[m] = (res, density_metrics(res.x, res.y, model.width, model.height))
+            results[m] = (res, density_metrics(res.x, res.y, model.width, model.height) if self.density else None)
         return WindowCompensation(
             index=window.index,
             t_start_ns=window.t_start_ns,

@@ -182,11 +182,17 @@ class Synchronizer:
 
     def windows(self, stream: Iterable[tuple[str, object]]) -> Iterator[Window]:
         self._reset()
+        since_prune = 0
         for kind, item in stream:
             self._accept(kind, item)
-            yield from self._release(final=False)
-            self._prune()
-            self._track_buffer()
+            if self._pending:
+                yield from self._release(final=False)
+            since_prune += 1
+            # buffers change shape with events; other items only append (pruned every 64 of them)
+            if kind == "events" or since_prune >= 64:
+                self._prune()
+                self._track_buffer()
+                since_prune = 0
         self._flush_labels(force=True)
         self._close_open()
         yield from self._release(final=True)
