@@ -245,3 +245,52 @@ def test_same_result_from_ros1_and_ros2_bags(spin_log, tmp_path, fmt):
     ref, _ = run(spin_log, methods=("none", "nonlinear"))
     got, _ = run(path, methods=("none", "nonlinear"))
     assert [r.rows() for r in got] == [r.rows() for r in ref]
+
+
+# -- reading in a second process ------------------------------------------------------------------
+def _same_windows(a: list, b: list) -> None:
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        wa, wb = ra.window, rb.window
+        assert (wa.index, wa.t_start_ns, wa.t_end_ns, wa.segment) == (wb.index, wb.t_start_ns, wb.t_end_ns, wb.segment)
+        for name in ("t_ns", "x", "y", "p"):
+            assert np.array_equal(getattr(wa.events, name), getattr(wb.events, name))
+        assert np.array_equal(wa.omega_imu, wb.omega_imu)
+        for m, (res, met) in ra.compensation.results.items():
+            other, met_b = rb.compensation.results[m]
+            assert np.array_equal(res.x, other.x) and met == met_b
+
+
+@pytest.mark.skipif(not __import__("evproc.pipeline", fromlist=["_can_fork"])._can_fork(), reason="no fork here")
+def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path):
+    path = write_spin_log(tmp_path / "gap.mcap", imu_gap_ms=(35.0, 52.0), labels=True)
+    ahead, pipe_a = run(path, read_ahead_process=True)
+    here, pipe_h = run(path, read_ahead_process=False)
+    _same_windows([r for r in ahead if r.compensation], [r for r in here if r.compensation])
+    assert [r.skipped for r in ahead] == [r.skipped for r in here] and pipe_a.stats.windows_skipped_imu_gap > 0
+    assert pipe_a.summary() == pipe_h.summary()  # reader and sync counters came back from the reader process
+
+
+@pytest.mark.skipif(not __import__("evproc.pipeline", fromlist=["_can_fork"])._can_fork(), reason="no fork here")
+def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch):
+    import os
+
+    from evproc.io.errors import DecodeError
+    from evproc.io.reader import Log
+
+    def broken(self, kinds):
+        yield from ()
+        raise DecodeError("bad bytes in message 3", self.path)
+
+    monkeypatch.setattr(Log, "iter_streams", broken)  # inherited by the forked reader
+    with pytest.raises(DecodeError, match="bad bytes in message 3") as err:
+        run(spin_log, read_ahead_process=True)
+    assert err.value.path == str(spin_log)
+
+    def dies(self, kinds):
+        yield from ()
+        os._exit(7)
+
+    monkeypatch.setattr(Log, "iter_streams", dies)
+    with pytest.raises(InputError, match="reader process ended unexpectedly \\(exit code 7\\)"):
+        run(spin_log, read_ahead_process=True)
