@@ -8,7 +8,10 @@ first and not timed (shorter logs make the cluster's fixed start, ~1 s, weigh mo
 parallel sweeps alternate `ROUNDS` times and the best of each is reported. The parallel
 time includes starting and stopping the cluster; the row `tasks only` leaves that out (time from
 the first submission to the last result, as `sweep.json` minus the cluster's start). Both sweeps
-must give the same rows, or the benchmark raises. The last row compares one task's runtime on a
+must give the same rows, or the benchmark raises. A third, serial sweep runs each task in one
+process (`compensation.read_ahead_process: false`, as on a Dask worker, where the reader process is
+off): `evproc detect` alone uses both cores, reading in a second process, so "one after another"
+has two baselines. The last row compares one task's runtime on a
 worker with the serial one: above 1 the two workers slow each other down (a core shared with other
 work), which bounds the speed-up whatever the scheduler does.
 """
@@ -44,6 +47,16 @@ def _sweep(grid_path: Path, out: Path, runner) -> tuple[list[dict], float, float
     return rows, time.perf_counter() - t0, info["elapsed_s"]
 
 
+def _same_metrics(a: list[dict], b: list[dict]) -> bool:
+    """The same metrics per (method, threshold), whatever the configuration hash."""
+
+    def key(rows: list[dict]) -> dict:
+        return {(r.get("method"), r.get("threshold")): {k: v for k, v in r.items() if k.startswith(("event.", "object."))}
+                for r in rows}
+
+    return key(a) == key(b)
+
+
 def run(quick: bool = False) -> list[BenchRow]:
     from evproc.cli.sweep import DaskRunner, SerialRunner, generate_log
     from evproc.sweep import STATUS_OK, same_results
@@ -58,17 +71,21 @@ def run(quick: bool = False) -> list[BenchRow]:
             raise RuntimeError(made["error"])
         grid = root / "grid.yaml"
         grid.write_text(GRID.format(log=log))
+        grid_single = root / "grid_single.yaml"
+        grid_single.write_text(GRID.format(log=log) + "config:\n  compensation.read_ahead_process: false\n")
         # rounds of serial then parallel, the best of each: the machine is shared, and the best
         # time is the one least disturbed by other work
         best: dict[str, tuple[list[dict], float, float]] = {}
         for k in range(1 if quick else ROUNDS):
-            for name, runner in (("serial", SerialRunner()), ("dask", DaskRunner(2, None))):
-                rows, wall_s, tasks_s = _sweep(grid, root / f"{name}{k}", runner)
+            for name, runner, g in (("serial", SerialRunner(), grid), ("dask", DaskRunner(2, None), grid),
+                                    ("single", SerialRunner(), grid_single)):
+                rows, wall_s, tasks_s = _sweep(g, root / f"{name}{k}", runner)
                 if name not in best or wall_s < best[name][1]:
                     best[name] = (rows, wall_s, tasks_s)
         serial_rows, serial_s, serial_tasks_s = best["serial"]
         par_rows, par_s, par_tasks_s = best["dask"]
-        if not same_results(serial_rows, par_rows):
+        single_rows, single_s, _ = best["single"]
+        if not (same_results(serial_rows, par_rows) and _same_metrics(serial_rows, single_rows)):
             raise RuntimeError("the serial and the parallel sweep gave different rows")
         if not all(r["status"] == STATUS_OK for r in serial_rows) or len(serial_rows) != 8:
             bad = next((r for r in serial_rows if r["status"] != STATUS_OK), {})
@@ -79,6 +96,8 @@ def run(quick: bool = False) -> list[BenchRow]:
     return [
         BenchRow("sweep", f"8 detect tasks ({duration:g} s ball log), 2 Dask workers, incl. cluster start",
                  par_s, "s", ref, par_s / serial_s, TARGET),
+        BenchRow("sweep", "the same, against 8 tasks one after another, one process each", par_s, "s",
+                 f"8 detect tasks one after another, reader process off: {single_s:.1f} s", par_s / single_s, TARGET),
         BenchRow("sweep", "8 detect tasks, 2 Dask workers, tasks only", par_tasks_s, "s",
                  f"serial tasks only: {serial_tasks_s:.1f} s", par_tasks_s / serial_tasks_s, TARGET),
         # > 1: the two workers slow each other down (shared cores, other load on the machine)
