@@ -430,8 +430,6 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
                 _, cls, text, path = msg
                 if isinstance(cls, type) and issubclass(cls, EvprocError):
                     raise cls(text, path)
-                if cls is KeyboardInterrupt:
-                    raise KeyboardInterrupt
                 raise RuntimeError(f"reader process: {cls.__name__}: {text}")
     finally:
         if proc.is_alive():

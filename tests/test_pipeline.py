@@ -84,7 +84,7 @@ def write_spin_log(
         wr.write_camera_info("/dvs/camera_info", T0 - 30 * MS, CAM)
         if depth:
             wr.write_camera_info("/camera/depth/camera_info", T0 - 30 * MS, DEPTH_CAM)
-        for t, _, kind, item in sorted(items, key=lambda i: (i[0], i[1])):
+        for _t, _, kind, item in sorted(items, key=lambda i: (i[0], i[1])):
             if kind == "events":
                 stamp, part, lab = item  # type: ignore[misc]
                 wr.write_events("/dvs/events", stamp, "dvs_optical", CAM.width, CAM.height, part)

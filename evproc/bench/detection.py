@@ -129,7 +129,7 @@ def run(quick: bool) -> list[BenchRow]:
         xi = np.rint(win.x).astype(np.int64).clip(0, win.width - 1)
         yi = np.rint(win.y).astype(np.int64).clip(0, win.height - 1)
 
-        def run_reference(xi: np.ndarray = xi, yi: np.ndarray = yi) -> None:
+        def run_reference(xi: np.ndarray = xi, yi: np.ndarray = yi, win: SyntheticWindow = win) -> None:
             img = np.zeros((win.height, win.width))
             np.add.at(img, (yi, xi), 1.0)
 

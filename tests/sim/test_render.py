@@ -9,7 +9,6 @@ import pytest
 from evproc.sim.camera import R_BASE_OPTICAL, paper_camera, pixel_rays, project
 from evproc.sim.render import Renderer
 from evproc.sim.scene import AisleGeometry, Ball, build_scene
-from evproc.errors import InputError
 
 
 def _yaw(a: float) -> np.ndarray:
