@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -840,10 +840,13 @@ def _visible(p: np.ndarray, seen: list[tuple[int, np.ndarray, np.ndarray, float]
 
 
 def benchmark(
-    scenarios: Sequence[str], planners: Sequence[str], seeds: int, cfg: PlanningConfig
+    scenarios: Sequence[str], planners: Sequence[str], seeds: int, cfg: PlanningConfig,
+    progress: Callable[[float], None] | None = None,
 ) -> tuple[list[dict[str, object]], dict[str, tuple[Scenario, list[RunResult]]]]:
     """Closed-loop runs of every scenario × seed (0..seeds-1) × planner: the metrics rows, and for
-    seed 0 of each scenario the scenario and its results (for the trajectory figures)."""
+    seed 0 of each scenario the scenario and its results (for the trajectory figures).
+    `progress(fraction done)` after each run."""
+    total = max(len(scenarios) * seeds * len(planners), 1)
     rows: list[dict[str, object]] = []
     examples: dict[str, tuple[Scenario, list[RunResult]]] = {}
     for scen in scenarios:
@@ -852,6 +855,8 @@ def benchmark(
             for pl in planners:
                 res = run_scenario(sc, pl, cfg)
                 rows.append(res.metrics())
+                if progress is not None:
+                    progress(len(rows) / total)
                 if seed == 0:
                     examples.setdefault(scen, (sc, []))[1].append(res)
     return rows, examples

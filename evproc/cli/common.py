@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import sys
+import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TextIO
 
 import click
 
@@ -58,3 +60,64 @@ def read_report(log: Any) -> list[str]:
     if log.damage:
         lines.append(f"damaged log: {log.damage}")
     return lines
+
+
+# --- progress --------------------------------------------------------------------------------------
+_QUIET = False
+
+
+def set_quiet(quiet: bool) -> None:
+    """`evproc --quiet`: no progress bars."""
+    global _QUIET
+    _QUIET = quiet
+
+
+def is_quiet() -> bool:
+    return _QUIET
+
+
+class ProgressBar:
+    """`label [######........]  42 %  3 s` on one line of stderr, redrawn at most 10 times a second,
+    ended with a newline by `close()`. Drawn only when the stream is a terminal and `--quiet` was not
+    given (logs and captured output stay clean). Use as a context manager; `update(fraction)`."""
+
+    def __init__(self, label: str, stream: TextIO | None = None, width: int = 30) -> None:
+        self.label, self.width = label, width
+        self.stream = stream if stream is not None else sys.stderr
+        isatty = getattr(self.stream, "isatty", None)
+        self.enabled = not _QUIET and bool(isatty and isatty())
+        self.t0 = time.perf_counter()
+        self._drawn_at = -1.0
+        self._fraction = 0.0
+
+    def update(self, fraction: float) -> None:
+        self._fraction = min(max(float(fraction), 0.0), 1.0)
+        now = time.perf_counter()
+        if self.enabled and now - self._drawn_at >= 0.1:
+            self._draw(now)
+
+    def _draw(self, now: float) -> None:
+        fill = int(self.width * self._fraction)
+        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] "
+                          f"{100 * self._fraction:3.0f} % {now - self.t0:4.0f} s")
+        self.stream.flush()
+        self._drawn_at = now
+
+    def close(self) -> None:
+        if self.enabled and self._drawn_at >= 0:
+            self._draw(time.perf_counter())
+            self.stream.write("\n")
+            self.stream.flush()
+        self.enabled = False
+
+    def __enter__(self) -> ProgressBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def log_fraction(log: Any, t_ns: int) -> float:
+    """How far `t_ns` is into `log` (its first to last message time), 0..1."""
+    span = max(int(log.end_ns) - int(log.start_ns), 1)
+    return (int(t_ns) - int(log.start_ns)) / span

@@ -127,7 +127,7 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
     import json
     import time
 
-    from evproc.cli.common import read_report
+    from evproc.cli.common import ProgressBar, log_fraction, read_report
     from evproc.compensation import density_table, density_table_markdown
     from evproc.config import dump_yaml
     from evproc.io.atomic import atomic_output
@@ -148,7 +148,9 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
                 dens.writerow(DENSITY_COLUMNS)
                 wins = csv.writer(fw)
                 wins.writerow(WINDOW_COLUMNS)
+                bar = ProgressBar(f"compensate {log_path.name}")
                 for res in pipe:
+                    bar.update(log_fraction(L, res.window.t_end_ns))
                     for row in res.rows():
                         dens.writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
                         table_rows.append({k: row[k] for k in ("window", "segment", "method", "density")})
@@ -159,6 +161,7 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
                         res.omega_norm_rad_s, res.speed_m_s, int(comp is not None and comp.depth_used),
                         int(w.imu_gap), res.skipped or "", int(degraded))])
                     picker.offer(res)
+                bar.close()
             table = density_table(table_rows, methods)
             with open(tmp / "density_table.csv", "w", newline="") as ft:
                 cols = list(table[0].keys()) if table else ["segment", "windows", *methods]

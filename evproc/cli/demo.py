@@ -18,6 +18,7 @@ DEMO_LOGS = (("sequences", 12.0, 1), ("ball", 10.0, 1))
 @click.option("--force", is_flag=True, help="Replace an existing report folder.")
 def demo(out: Path, datasets: Path, force: bool) -> None:
     """Simulate the demo logs (reused if present: same seed, same events), then `evproc report` on them."""
+    from evproc.cli.common import ProgressBar
     from evproc.config import Config
     from evproc.io.writer import LogWriter
     from evproc.report.build import build_report
@@ -28,8 +29,8 @@ def demo(out: Path, datasets: Path, force: bool) -> None:
         path = datasets / f"demo_{scenario}_s{seed}.mcap"
         if not path.exists():
             click.echo(f"evproc: demo: simulating {scenario} ({duration:g} s, seed {seed}) -> {path}", err=True)
-            with LogWriter(path, "mcap") as writer:
-                simulate(scenario, writer, duration_s=duration, seed=seed)
+            with ProgressBar(f"simulate {scenario}") as bar, LogWriter(path, "mcap") as writer:
+                simulate(scenario, writer, duration_s=duration, seed=seed, progress=bar.update)
         logs.append(path)
     build_report(logs, out, Config(), plan_seeds=10, force=force,
                  echo=lambda s: click.echo(f"evproc: demo: {s}", err=True))  # fmt: skip

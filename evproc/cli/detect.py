@@ -114,7 +114,7 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
     import json
     import time
 
-    from evproc.cli.common import read_report
+    from evproc.cli.common import ProgressBar, log_fraction, read_report
     from evproc.config import dump_yaml
     from evproc.io.atomic import atomic_output
     from evproc.io.reader import open_log
@@ -136,7 +136,9 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
                 dets.writerow(DETECTION_COLUMNS)
                 trks = csv.writer(ft)
                 trks.writerow(TRACK_COLUMNS)
+                bar = ProgressBar(f"detect {log_path.name}")
                 for res in pipe:
+                    bar.update(log_fraction(L, res.compensation.window.t_end_ns))
                     wp = res.perception
                     if wp is None:
                         continue
@@ -146,6 +148,7 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
                         trks.writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
                         n_track_rows += 1
                     tum.add(wp.tracks, tum_line)
+                bar.close()
             tum.close()
             (tmp / "config.yaml").write_text(dump_yaml(used))
             metrics = pipe.metrics()

@@ -58,8 +58,12 @@ def _module_exists(module: str) -> bool:
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="evproc")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def cli(verbose: int) -> None:
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars (they are drawn only on a terminal anyway).")
+def cli(verbose: int, quiet: bool) -> None:
     """evproc: event-camera obstacle perception on recorded UAV logs."""
+    from evproc.cli.common import set_quiet
+
+    set_quiet(quiet)
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="evproc: %(levelname)s: %(message)s", stream=sys.stderr)
 

@@ -193,7 +193,10 @@ def _closed_loop(cfg, scenario: str, planner: str, seeds: int, out: Path, no_fig
     if not no_figures:
         outputs += [out / f"trajectories_{s}.png" for s in scenarios]
     _check_outputs(outputs, force)
-    rows, examples = benchmark(scenarios, planners, seeds, cfg.planning)
+    from evproc.cli.common import ProgressBar
+
+    with ProgressBar("plan closed loop") as bar:
+        rows, examples = benchmark(scenarios, planners, seeds, cfg.planning, progress=bar.update)
     summary = summarize(rows)
     uc, sc_cfg = cfg.planning.uav, cfg.planning.scenario
     head = (

@@ -54,9 +54,11 @@ def simulate(scenario: str | None, list_: bool, duration: float | None, seed: in
     check_writable(path, force)  # before the run, not after minutes of generating
     from evproc.sim.run import simulate as run_simulation
 
+    from evproc.cli.common import ProgressBar
+
     t0 = time.perf_counter()
-    with LogWriter(path, fmt=fmt, overwrite=force) as writer:  # type: ignore[arg-type]
-        summary = run_simulation(spec.name, writer, duration, seed, cfg, camera)
+    with ProgressBar(f"simulate {spec.name}") as bar, LogWriter(path, fmt=fmt, overwrite=force) as writer:  # type: ignore[arg-type]
+        summary = run_simulation(spec.name, writer, duration, seed, cfg, camera, progress=bar.update)
     wall = time.perf_counter() - t0
     rate = summary.n_events / summary.duration_s
     click.echo(f"{path}: {spec.name}, {summary.duration_s:g} s, seed {seed}: {summary.n_events} events "

@@ -33,6 +33,7 @@ from typing import Any, Self
 
 import click
 
+from evproc.cli.common import is_quiet
 from evproc.errors import EvprocError, InputError, OutputError, UsageError
 
 log = logging.getLogger(__name__)
@@ -304,6 +305,7 @@ class Progress:
 
     def __init__(self, total: int, stream: Any = None) -> None:
         self.total, self.done, self.failed, self.cached = total, 0, 0, 0
+        self.quiet = stream is None and is_quiet()  # `evproc --quiet`; an explicit stream always gets it
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.t0 = time.perf_counter()
@@ -316,6 +318,8 @@ class Progress:
         self.show()
 
     def show(self) -> None:
+        if self.quiet:
+            return
         width = 30
         fill = int(width * self.done / max(self.total, 1))
         text = (f"sweep [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} tasks, {self.failed} failed, "

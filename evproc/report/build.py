@@ -264,7 +264,11 @@ def _closed_loop(cfg: Config, root: Path, seeds: int, doc: Document, timings: di
     from evproc.report.plan_figures import trajectory_figure
 
     def run() -> tuple[list[dict[str, object]], dict]:
-        return benchmark(["head-on", "two-balls", "local-minimum"], list(PLANNERS), seeds, cfg.planning)
+        from evproc.cli.common import ProgressBar
+
+        with ProgressBar("plan closed loop") as bar:
+            return benchmark(["head-on", "two-balls", "local-minimum"], list(PLANNERS), seeds, cfg.planning,
+                             progress=bar.update)
 
     rows, examples = _timed(timings, "plan (closed loop)", run)
     doc.heading(1, "Closed-loop planner benchmark")
