@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import struct
 
 import pytest
 
@@ -29,8 +30,14 @@ def test_report_has_every_part(report_dir):
     for heading in ("Ego-motion compensation (Table 1)", "Closed-loop planner benchmark", "Runtime per stage", "UAV motion"):
         assert heading in md
     # every image the markdown references exists
-    for ref in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
+    refs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert len(refs) >= 6
+    for ref in refs:
         assert (report_dir / ref).exists(), ref
+        data = (report_dir / ref).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR", ref  # a valid PNG
+        width, height = struct.unpack(">II", data[16:24])
+        assert 300 <= width <= 4000 and 200 <= height <= 4000, (ref, width, height)  # of a sensible size
 
 
 def test_html_is_self_contained(report_dir):
