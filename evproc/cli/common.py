@@ -51,6 +51,10 @@ def read_report(log: Any) -> list[str]:
     if st.events_outside_sensor:
         w, h = log.sensor_size()
         lines.append(f"dropped {st.events_outside_sensor} events outside the {w}x{h} sensor")
+    if st.packet_events_out_of_bounds:
+        lines.append(f"the packet decoder dropped {st.packet_events_out_of_bounds} events outside the packets' width x height")
+    if st.packet_clock_jumps:
+        lines.append(f"repaired {st.packet_clock_jumps} time jumps between driver packets (missed wraps, counter resets)")
     if st.events_unsorted_messages:
         lines.append(f"sorted {st.events_unsorted_messages} event messages whose events were out of time order")
     if st.empty_event_messages:

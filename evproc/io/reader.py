@@ -92,6 +92,10 @@ class ReadStats:
     """Messages whose events were out of time order (sorted, stable)."""
     triggers: int = 0
     """External-trigger events delivered beside the change events (driver packets)."""
+    packet_events_out_of_bounds: int = 0
+    """Driver packets: change events outside the packet's width × height, dropped by the decoder."""
+    packet_clock_jumps: int = 0
+    """Driver packets: time jumps between packets repaired (missed EVT 3.0 wraps, counter resets)."""
     undecodable_messages: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, object]:
@@ -568,6 +572,9 @@ class Log:
             if len(packets) >= batch_size or len(buffer) >= max_buffered:
                 yield from flush()
         yield from flush()
+        if decoder is not None:
+            self.stats.packet_events_out_of_bounds += decoder.dropped_out_of_bounds
+            self.stats.packet_clock_jumps += decoder.clock_jumps
 
     def _raw_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         """The backend's messages; damage found while reading ends the stream with a warning."""

@@ -68,3 +68,36 @@ def test_interleaved_packets_equal_message_by_message(interleaved):
             assert np.array_equal(getattr(got.events, name), getattr(exp, name))
     imu_w = [float(item.omega_imu[2]) for k, item in items if k == "imu"]
     assert imu_w == [float(i) for i in range(order.count("imu"))]
+
+
+def test_decoder_drops_are_counted_by_the_reader(tmp_path):
+    """Packets that claim a 320-pixel-wide sensor: the decoder drops the events at x >= 320 and the
+    reader's counters (and the commands' report lines) say how many."""
+    if not BAG1.exists():
+        pytest.skip("shared recording test_events_1.bag not present")
+    import struct
+
+    from rosbags.rosbag1 import Reader, Writer
+
+    from evproc.cli.common import read_report
+
+    out = tmp_path / "narrow.bag"
+    raws = []
+    with Reader(BAG1) as src, Writer(out) as dst:
+        (conn,) = [c for c in src.connections if c.topic == TOPIC]
+        ev = dst.add_connection(TOPIC, conn.msgtype, msgdef=conn.msgdef.data, md5sum=conn.digest)
+        for _c, t, raw in src.messages(connections=[conn]):
+            raws.append(raw)
+            (n_frame,) = struct.unpack_from("<I", raw, 12)
+            at = 12 + 4 + n_frame + 4  # header (seq, stamp, frame_id), height, then width
+            assert struct.unpack_from("<I", raw, at)[0] == 640
+            dst.write(ev, t, raw[:at] + struct.pack("<I", 320) + raw[at + 4 :])
+    dec = PacketDecoder("evt3", 640, 480)
+    packets = [parse_event_packet(r, cdr=False) for r in raws]
+    wide = [dec.decode(p.events, p.time_base, p.stamp_ns, p.is_bigendian)[0] for p in packets]
+    beyond = sum(int(np.count_nonzero(e.x >= 320)) for e in wide)
+    with open_log(out) as log:
+        n = sum(len(item.events) for _k, item in log.iter_streams(["events"]))
+        assert beyond > 1000 and log.stats.packet_events_out_of_bounds == beyond
+        assert n == sum(len(e) for e in wide) - beyond
+        assert f"the packet decoder dropped {beyond} events outside the packets' width x height" in read_report(log)
