@@ -120,8 +120,11 @@ def compensate(log: Path, methods: str | None, window_ms: float | None, batch_ev
     run_compensate(log, cfg, out, images, force)
 
 
-def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool) -> dict[str, Any]:
-    """Run the pipeline on `log_path` and write every output into `out` (atomically). Returns the summary."""
+def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool,
+                   stdout: bool = True) -> dict[str, Any]:
+    """Run the pipeline on `log_path` and write every output into `out` (atomically). Returns the
+    summary. `stdout=False`: the table and the "wrote" line are left to the caller (`report`, whose
+    `out` is still a temporary folder); the notes on stderr stay."""
     import csv
     import dataclasses
     import json
@@ -190,6 +193,8 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
             f"{', '.join(methods)} in {elapsed:.1f} s ({st.events / max(elapsed, 1e-9) / 1e6:.2f} Mev/s)")
     for line in [head, *summary_lines(summary, pipe.cfg), *reader_lines]:
         click.echo(f"evproc: compensate: {line}", err=True)
+    if not stdout:
+        return summary
     click.echo(md, nl=False)
     click.echo(f"wrote {out}/ (density.csv, density_table.csv, density_table.md, windows.csv, summary.json, "
                f"config.yaml{f', {len(picker.written)} images' if picker.written else ''})")

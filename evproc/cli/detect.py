@@ -105,10 +105,11 @@ def detect(log: Path, method: str, threshold: str | None, window_ms: float | Non
     run_detect(log, cfg, method, out, force)
 
 
-def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool) -> dict[str, Any]:
+def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, stdout: bool = True) -> dict[str, Any]:
     """Run the detection pipeline on `log_path` and write every output into `out` (atomically).
 
-    Returns the summary (with `metrics` when the log has ground truth)."""
+    Returns the summary (with `metrics` when the log has ground truth). `stdout=False`: the metrics
+    and "wrote" lines are left to the caller (`report`); the notes on stderr stay."""
     import csv
     import dataclasses
     import json
@@ -184,11 +185,13 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
     lines += reader_lines
     for line in dict.fromkeys(lines):  # the pipeline's notes may repeat the compensation ones
         click.echo(f"evproc: detect: {line}", err=True)
+    summary["metrics"] = metrics
+    if not stdout:
+        return summary
     if metrics is not None:
         click.echo(metrics_line(metrics))
     files = "detections.csv, tracks.csv, tracks/*.tum, summary.json, config.yaml"
     click.echo(f"wrote {out}/ ({files}{', metrics.json' if metrics is not None else ''})")
-    summary["metrics"] = metrics
     return summary
 
 

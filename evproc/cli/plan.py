@@ -161,7 +161,7 @@ def plan(log: Path | None, tracks: Path | None, goal: str | None, planner: str |
 
 
 def _open_loop(cfg, log: Path, tracks_path: Path, goal: str | None, planner: str, out: Path,
-               no_figures: bool, force: bool) -> None:
+               no_figures: bool, force: bool, stdout: bool = True) -> None:
     import pandas as pd
 
     from evproc.planning import replay
@@ -178,8 +178,9 @@ def _open_loop(cfg, log: Path, tracks_path: Path, goal: str | None, planner: str
 
         _write_figure(out / "commands.png", commands_figure(cols, planner, goal_m), force)
     n_coll = int(cols["collision"].sum())
-    click.echo(f"{out / 'commands.csv'}: {len(cols['t_ns'])} commands ({planner}), "
-               f"{n_coll} with a predicted collision, goal {goal_m}")
+    if stdout:
+        click.echo(f"{out / 'commands.csv'}: {len(cols['t_ns'])} commands ({planner}), "
+                   f"{n_coll} with a predicted collision, goal {goal_m}")
 
 
 def _closed_loop(cfg, scenario: str, planner: str, seeds: int, out: Path, no_figures: bool, force: bool) -> None:

@@ -184,7 +184,7 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
     rel = f"{folder}/" if folder else ""
     doc.heading(1, f"Log {log_path.name}")
     echo(f"{log_path.name}: compensate")
-    summary = _timed(sec.timings, "compensate", lambda: run_compensate(log_path, cfg, base / "compensate", 4, True))
+    summary = _timed(sec.timings, "compensate", lambda: run_compensate(log_path, cfg, base / "compensate", 4, True, stdout=False))
     sec.density_table = _read_csv(base / "compensate" / "density_table.csv")
     methods = list(cfg.compensation.methods)
     doc.heading(2, "Ego-motion compensation (Table 1)")
@@ -203,7 +203,7 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
         from evproc.cli import detect as detect_cli
 
         echo(f"{log_path.name}: detect")
-        _timed(sec.timings, "detect", lambda: detect_cli.run_detect(log_path, cfg, DETECT_METHOD, base / "detect", True))
+        _timed(sec.timings, "detect", lambda: detect_cli.run_detect(log_path, cfg, DETECT_METHOD, base / "detect", True, stdout=False))
         dets = _read_csv(base / "detect" / "detections.csv")
         tracks = _read_csv(base / "detect" / "tracks.csv")
         metrics_path = base / "detect" / "metrics.json"
@@ -230,7 +230,7 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
             from evproc.cli.plan import _open_loop
 
             echo(f"{log_path.name}: plan (open loop)")
-            _timed(sec.timings, "plan (open loop)", lambda: _open_loop(cfg, log_path, base / "detect" / "tracks.csv", None, "apf-rot", base / "plan", False, True))
+            _timed(sec.timings, "plan (open loop)", lambda: _open_loop(cfg, log_path, base / "detect" / "tracks.csv", None, "apf-rot", base / "plan", False, True, stdout=False))
             doc.heading(2, "Open-loop planner replay")
             doc.image(f"{rel}plan/commands.png", "APF with rotational force: commanded against recorded motion.")
     else:

@@ -18,6 +18,8 @@ def report_dir(tmp_path_factory):
     out = base / "rep"
     code, stdout, err = run("report", log, "--out", out, "--plan-seeds", "1")
     assert code == 0, err
+    assert "evproc-tmp" not in stdout + err  # the stages' output names no temporary folder
+    assert stdout.strip().splitlines()[-1].startswith("wrote ")
     return out
 
 
