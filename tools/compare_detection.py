@@ -84,12 +84,17 @@ def run_one(args: tuple[str, str, str, list[str]]) -> dict[str, Any]:
 
 
 RANGE_BINS_M = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 16.0, 25.0)
+MOTION_BINS_PX = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 1e9)
+"""Image motion of the obstacle's centre per window (px, undistorted): its projection at this
+window's end against the previous window's."""
 
 
 def range_analysis(log_path: str, method: str, sets: list[str]) -> str:
     """Per range bin of the obstacle (camera–centre distance at the window end): windows, events
     on the obstacle, the smoothed ρ on its pixels (mean, max) against the background's 99th
-    percentile, the threshold τ, and the share of windows where it was detected."""
+    percentile, the threshold τ, and the share of windows where it was detected. A second table:
+    the same share per bin of the obstacle's image motion per window (within `scoring.range_m`,
+    windows where it is present), the quantity the mean-timestamp image responds to."""
     import numpy as np
 
     from evproc.detection import pixel_index
@@ -99,6 +104,8 @@ def range_analysis(log_path: str, method: str, sets: list[str]) -> str:
 
     cfg = resolve_config(sets)
     acc: dict[int, list[list[float]]] = {}
+    motion: dict[int, list[float]] = {}
+    last_px: dict[int, tuple[int, np.ndarray]] = {}
     with open_log(log_path, cfg.io) as L:
         pipe = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
         for r in pipe:
@@ -116,6 +123,18 @@ def range_analysis(log_path: str, method: str, sets: list[str]) -> str:
                 ball_px = np.unique(idx[on])
                 bg_px = np.setdiff1d(np.unique(idx[bg]), ball_px)
                 detected = r.score is not None and ob.id in r.score.matches
+                odo = w.odometry
+                if odo is not None:
+                    R_wc = odo.R_world_body @ pipe.R_body_cam
+                    p_c = R_wc.T @ (np.asarray(ob.centre_world_m) - r.p_world_cam)
+                    if p_c[2] > 0.1:
+                        px = (pipe.K @ (p_c / p_c[2]))[:2]
+                        prev = last_px.get(ob.id)
+                        present = np.count_nonzero(on) >= cfg.detection.scoring.presence_min_events
+                        if prev is not None and prev[0] == w.index - 1 and present and rng_m <= cfg.detection.scoring.range_m:
+                            mb = int(np.searchsorted(MOTION_BINS_PX, float(np.linalg.norm(px - prev[1])), side="right")) - 1
+                            motion.setdefault(mb, []).append(float(detected))
+                        last_px[ob.id] = (w.index, px)
                 row = [float(np.count_nonzero(on)),
                        float(rho[ball_px].mean()) if ball_px.size else math.nan,
                        float(rho[ball_px].max()) if ball_px.size else math.nan,
@@ -133,6 +152,12 @@ def range_analysis(log_path: str, method: str, sets: list[str]) -> str:
         lines.append(f"| {lo:g}–{hi:g} | {len(a)} | {np.median(a[:, 0]):.0f} | {np.nanmedian(a[:, 1]):.3f} | "
                      f"{np.nanmedian(a[:, 2]):.3f} | {np.nanmedian(a[:, 3]):.3f} | {np.median(a[:, 4]):.3f} | "
                      f"{a[:, 5].mean():.2f} |")
+    lines += ["", f"By image motion of the obstacle per window (within {cfg.detection.scoring.range_m:g} m, present):\n",
+              "| motion (px per window) | windows | detected |", "|---|---:|---:|"]
+    for b in sorted(motion):
+        lo, hi = MOTION_BINS_PX[b], MOTION_BINS_PX[b + 1]
+        label = f"≥ {lo:g}" if hi > 1e8 else f"{lo:g}–{hi:g}"
+        lines.append(f"| {label} | {len(motion[b])} | {np.mean(motion[b]):.2f} |")
     return "\n".join(lines) + "\n"
 
 
