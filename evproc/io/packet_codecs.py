@@ -379,13 +379,12 @@ class _LibcaerCmp:
     def __call__(self, payload: memoryview, time_base: int, is_bigendian: bool) -> Decoded:
         w = np.frombuffer(payload, dtype=">u2" if is_bigendian else "<u2", count=len(payload) // 2)
         code = w >> 12
-        vectors = bool(np.any((code == 4) | (code == 5)))
+        sub = np.flatnonzero((code - np.uint16(4)) <= 1)  # VECT_BASE_Y and VECT_8 words (usually few)
+        vectors = sub.size > 0
         q = np.flatnonzero(((code == 3) | (code == 5)) if vectors else (code == 3))
         xs = _setter_values(w, code, 2, 0x7FF, self.x)
         self.x = int(xs[-1])
-        base_q = pol_q = mask_q = None
-        if vectors:
-            base_q, pol_q, mask_q = self._vectors(w, code)
+        vec_words = self._vectors(w, code, sub) if vectors else None  # updates the carried state
         if q.size == 0:
             return None, None
         # time: TIME_HIGH / TIME_LOW both start at 0 in each packet, µs after time_base
@@ -397,23 +396,29 @@ class _LibcaerCmp:
         wq = w[q]
         y = wq & 0x7FF
         p = ((wq >> 11) & 1).astype(np.uint8)
-        if not vectors:
+        if vec_words is None:
             return (t, x_q, y, p), None
-        vec = (wq >> 12) == 5
-        y[vec] = base_q
-        p[vec] = pol_q
-        mask = np.ones(len(q), dtype=np.uint8)
-        mask[vec] = mask_q
-        n = np.bitwise_count(mask).astype(np.intp)
-        rows = np.repeat(np.arange(len(q)), n)
-        rank = np.arange(len(rows)) - (np.cumsum(n) - n)[rows]
-        y_e = y[rows] + _BIT_OF[mask[rows], rank]
-        return (t[rows], x_q[rows], y_e, p[rows]), None
+        base_v, pol_v, mask_v = vec_words
+        # each VECT_8 query becomes the set bits of its mask (y = base + bit, in order), in place
+        k = np.searchsorted(q, sub[code[sub] == 5])
+        n = np.bitwise_count(mask_v).astype(np.intp)
+        per_row = np.ones(len(q), dtype=np.intp)
+        per_row[k] = n
+        rows = np.repeat(np.arange(len(q)), per_row)
+        is_vec = np.zeros(len(q), dtype=bool)
+        is_vec[k] = True
+        y_e, p_e = y[rows], p[rows]
+        at = np.flatnonzero(is_vec[rows])
+        v = np.repeat(np.arange(len(k)), n)
+        rank = np.arange(len(at)) - np.repeat(np.cumsum(n) - n, n)
+        y_e[at] = base_v[v] + _BIT_OF[mask_v[v], rank]
+        p_e[at] = pol_v[v]
+        return (t[rows], x_q[rows], y_e, p_e), None
 
-    def _vectors(self, w: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Base y, polarity and 8-bit mask of each VECT_8 word (VECT_BASE_Y sets base and
-        polarity; each VECT_8 then moves the base by 8); updates the carried state."""
-        sub = np.flatnonzero((code == 4) | (code == 5))
+    def _vectors(self, w: np.ndarray, code: np.ndarray, sub: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Base y, polarity and 8-bit mask of each VECT_8 word (`sub`: the positions of the
+        VECT_BASE_Y and VECT_8 words; VECT_BASE_Y sets base and polarity, each VECT_8 then moves
+        the base by 8); updates the carried state."""
         is_base = code[sub] == 4
         group = np.cumsum(is_base)  # 0: the base carried from the previous packet
         ws = w[sub[is_base]]

@@ -394,3 +394,14 @@ def test_unknown_encoding_and_truncated_message():
 
 def test_wrap_constant():
     assert EVT3_WRAP_NS == 16_777_216_000
+
+
+def test_libcaer_cmp_vectors_between_single_events_keep_word_order():
+    # x=3: y 10 (ON); base y 20 OFF, VECT_8 0b1001 -> y 20, 23; y 11 (OFF); VECT_8 0b11 -> y 28, 29
+    words = np.array([0x2000 | 3, 0x3000 | (1 << 11) | 10, 0x4000 | 20, 0x1000 | 7, 0x5000 | 0b1001,
+                      0x3000 | 11, 0x5000 | 0b11], dtype="<u2")
+    dec = PacketDecoder("libcaer_cmp", 346, 260)
+    ev, _ = dec.decode(words.tobytes(), 10**18, 10**18, False)
+    assert ev.y.tolist() == [10, 20, 23, 11, 28, 29]
+    assert ev.p.tolist() == [1, -1, -1, -1, -1, -1] and ev.x.tolist() == [3] * 6
+    assert ev.t_ns.tolist() == [10**18] + [10**18 + 7000] * 5
