@@ -740,9 +740,11 @@ class Compensator:
 
 
 def density_rows(comp: WindowCompensation) -> list[dict[str, object]]:
-    """The `density.csv` rows of one window (SPEC §8): one per method."""
+    """The `density.csv` rows of one window (SPEC §8): one per method (none without metrics)."""
     rows = []
     for m, (_, met) in comp.results.items():
+        if met is None:  # a `Compensator(density=False)` result
+            continue
         rows.append({
             "window": comp.index,
             "t_start_ns": comp.t_start_ns,
