@@ -185,7 +185,8 @@ class Synchronizer:
         since_prune = 0
         for kind, item in stream:
             self._accept(kind, item)
-            if self._pending:
+            pending = self._pending
+            if pending and self._now > pending[0].t_end_ns + self.p.lookahead_ns:  # type: ignore[operator]
                 yield from self._release(final=False)
             since_prune += 1
             # buffers change shape with events; other items only append (pruned every 64 of them)
