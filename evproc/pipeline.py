@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import logging
 import math
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -32,9 +32,10 @@ from evproc.compensation import (
 )
 from evproc.config import CompensationConfig, DetectionConfig
 from evproc.detection import THRESHOLD_METHODS
-from evproc.errors import EvprocError, InputError, StreamMissingError, UsageError
+from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
+from evproc.reader_process import can_fork, read_ahead
 from evproc.sync import LABEL_MISSING, Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Perception,
@@ -309,7 +310,7 @@ class CompensationPipeline:
         L = self.log
         reg = self.setup.depth
         st = self.stats
-        if self.cfg.read_ahead_process and _can_fork():
+        if self.cfg.read_ahead_process and can_fork():
             source = read_ahead(L, self.setup.kinds, self.sync)
         else:
             source = self.sync.windows(L.iter_streams(self.setup.kinds))
@@ -371,71 +372,6 @@ class CompensationPipeline:
             "reader": L.stats.as_dict(),
             "damage": L.damage,
         }
-
-
-# ---------------------------------------------------------------- reading in a second process
-
-READ_AHEAD_WINDOWS = 16
-"""Windows the reader process may be ahead of the computing one (bounds the memory)."""
-
-
-def _can_fork() -> bool:
-    import multiprocessing
-
-    return "fork" in multiprocessing.get_all_start_methods() and not multiprocessing.current_process().daemon
-
-
-def _reader_main(path: str, io_config: object, kinds: tuple[str, ...], sync: Synchronizer, q: object) -> None:
-    """The reader process: open the log anew, synchronise, send windows, then its counters."""
-    import signal
-
-    from evproc.io.reader import open_log
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    try:
-        with open_log(path, io_config) as L:  # type: ignore[arg-type]
-            for w in sync.windows(L.iter_streams(kinds)):
-                q.put(("window", w))  # type: ignore[attr-defined]
-            q.put(("end", L.stats, L.damage, sync.stats))  # type: ignore[attr-defined]
-    except BaseException as exc:  # sent to the parent, raised there
-        q.put(("error", type(exc), getattr(exc, "message", str(exc)), getattr(exc, "path", None)))  # type: ignore[attr-defined]
-
-
-def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Window]:
-    """`sync.windows(L.iter_streams(kinds))`, produced by a forked process that reads the log
-    (`L.path`, `L.io_config`) on the other core. At the end, `L.stats`, `L.damage` and
-    `sync.stats` hold the reader's counters, as if it had run here; its errors are raised here."""
-    import multiprocessing
-    import queue
-
-    ctx = multiprocessing.get_context("fork")
-    q = ctx.Queue(maxsize=READ_AHEAD_WINDOWS)
-    proc = ctx.Process(target=_reader_main, args=(str(L.path), L.io_config, tuple(kinds), sync, q),
-                       name="evproc-reader", daemon=True)  # fmt: skip
-    proc.start()
-    try:
-        while True:
-            try:
-                msg = q.get(timeout=1.0)
-            except queue.Empty:
-                if not proc.is_alive():
-                    raise InputError(f"the reader process ended unexpectedly (exit code {proc.exitcode})", L.path) from None
-                continue
-            if msg[0] == "window":
-                yield msg[1]
-            elif msg[0] == "end":
-                L.stats, L.damage, sync.stats = msg[1], msg[2], msg[3]
-                return
-            else:
-                _, cls, text, path = msg
-                if isinstance(cls, type) and issubclass(cls, EvprocError):
-                    raise cls(text, path)
-                raise RuntimeError(f"reader process: {cls.__name__}: {text}")
-    finally:
-        if proc.is_alive():
-            proc.terminate()
-        proc.join()
-        q.close()
 
 
 def _speed(w: Window) -> float:

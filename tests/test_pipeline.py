@@ -15,6 +15,7 @@ from evproc.geometry import so3_exp, so3_log
 from evproc.io.reader import open_log
 from evproc.io.writer import LogWriter
 from evproc.pipeline import R_CAM_FLU, CompensationPipeline, classify_motion, parse_imu_to_camera
+from evproc.reader_process import can_fork
 from evproc.types import DepthFrame, Events, ImuSample, Odometry, Segment, Transform
 from tests.synthetic import paper_camera, rotating_events
 
@@ -261,8 +262,31 @@ def _same_windows(a: list, b: list) -> None:
             assert np.array_equal(res.x, other.x) and met == met_b
 
 
-@pytest.mark.skipif(not __import__("evproc.pipeline", fromlist=["_can_fork"])._can_fork(), reason="no fork here")
-def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path):
+FORK = pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork here")
+
+
+@pytest.fixture
+def forked(monkeypatch):
+    """The reader process even when earlier tests left threads in this process (Dask's)."""
+    monkeypatch.setattr("evproc.pipeline.can_fork", lambda: True)
+
+
+@FORK
+def test_can_fork_refuses_threads_and_daemons():
+    import threading
+
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        assert not can_fork()
+    finally:
+        stop.set()
+        t.join()
+
+
+@FORK
+def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path, forked):
     path = write_spin_log(tmp_path / "gap.mcap", imu_gap_ms=(35.0, 52.0), labels=True)
     ahead, pipe_a = run(path, read_ahead_process=True)
     here, pipe_h = run(path, read_ahead_process=False)
@@ -271,8 +295,8 @@ def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path):
     assert pipe_a.summary() == pipe_h.summary()  # reader and sync counters came back from the reader process
 
 
-@pytest.mark.skipif(not __import__("evproc.pipeline", fromlist=["_can_fork"])._can_fork(), reason="no fork here")
-def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch):
+@FORK
+def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch, forked):
     import os
 
     from evproc.io.errors import DecodeError
@@ -294,3 +318,45 @@ def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch):
     monkeypatch.setattr(Log, "iter_streams", dies)
     with pytest.raises(InputError, match="reader process ended unexpectedly \\(exit code 7\\)"):
         run(spin_log, read_ahead_process=True)
+
+
+@FORK
+def test_read_ahead_process_dying_mid_message_is_an_error_not_a_hang(spin_log, monkeypatch, forked):
+    import multiprocessing.connection as mpc
+    import os
+    import pickle
+    import struct
+
+    real_send = mpc.Connection.send
+    sent = {"n": 0}
+
+    def half_send(self, obj):  # the reader is killed half-way through its second message
+        sent["n"] += 1
+        if sent["n"] == 2:
+            buf = pickle.dumps(obj)
+            self._send(struct.pack("!i", len(buf)) + buf[: len(buf) // 2])
+            os._exit(9)
+        return real_send(self, obj)
+
+    monkeypatch.setattr(mpc.Connection, "send", half_send)
+    with pytest.raises(InputError, match="reader process ended unexpectedly \\(exit code 9\\)"):
+        run(spin_log, read_ahead_process=True)
+
+
+@FORK
+def test_read_ahead_process_log_records_reach_this_process(spin_log, monkeypatch, caplog, forked):
+    import logging
+
+    from evproc.io.reader import Log
+
+    real = Log.iter_streams
+
+    def chatty(self, kinds):
+        logging.getLogger("evproc.io.reader").warning("reader says %d", 42)
+        yield from real(self, kinds)
+
+    monkeypatch.setattr(Log, "iter_streams", chatty)
+    with caplog.at_level(logging.WARNING):
+        results, _ = run(spin_log, read_ahead_process=True)
+    assert len(results) == STILL + SPIN
+    assert [r.getMessage() for r in caplog.records if r.name == "evproc.io.reader"] == ["reader says 42"]

@@ -151,20 +151,19 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
                 dens.writerow(DENSITY_COLUMNS)
                 wins = csv.writer(fw)
                 wins.writerow(WINDOW_COLUMNS)
-                bar = ProgressBar(f"compensate {log_path.name}")
-                for res in pipe:
-                    bar.update(log_fraction(L, res.window.t_end_ns))
-                    for row in res.rows():
-                        dens.writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
-                        table_rows.append({k: row[k] for k in ("window", "segment", "method", "density")})
-                    w, comp = res.window, res.compensation
-                    degraded = comp is not None and "rigid" in comp.results and comp.results["rigid"][0].degraded
-                    wins.writerow([_fmt(v) for v in (
-                        w.index, w.t_start_ns, w.t_end_ns, res.segment, w.segment or "", len(w.events),
-                        res.omega_norm_rad_s, res.speed_m_s, int(comp is not None and comp.depth_used),
-                        int(w.imu_gap), res.skipped or "", int(degraded))])
-                    picker.offer(res)
-                bar.close()
+                with ProgressBar(f"compensate {log_path.name}") as bar:
+                    for res in pipe:
+                        bar.update(log_fraction(L, res.window.t_end_ns))
+                        for row in res.rows():
+                            dens.writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
+                            table_rows.append({k: row[k] for k in ("window", "segment", "method", "density")})
+                        w, comp = res.window, res.compensation
+                        degraded = comp is not None and "rigid" in comp.results and comp.results["rigid"][0].degraded
+                        wins.writerow([_fmt(v) for v in (
+                            w.index, w.t_start_ns, w.t_end_ns, res.segment, w.segment or "", len(w.events),
+                            res.omega_norm_rad_s, res.speed_m_s, int(comp is not None and comp.depth_used),
+                            int(w.imu_gap), res.skipped or "", int(degraded))])
+                        picker.offer(res)
             table = density_table(table_rows, methods)
             with open(tmp / "density_table.csv", "w", newline="") as ft:
                 cols = list(table[0].keys()) if table else ["segment", "windows", *methods]

@@ -137,19 +137,18 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
                 dets.writerow(DETECTION_COLUMNS)
                 trks = csv.writer(ft)
                 trks.writerow(TRACK_COLUMNS)
-                bar = ProgressBar(f"detect {log_path.name}")
-                for res in pipe:
-                    bar.update(log_fraction(L, res.compensation.window.t_end_ns))
-                    wp = res.perception
-                    if wp is None:
-                        continue
-                    for row in wp.detection_rows():
-                        dets.writerow([_fmt(row[c]) for c in DETECTION_COLUMNS])
-                    for row in wp.track_rows():
-                        trks.writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
-                        n_track_rows += 1
-                    tum.add(wp.tracks, tum_line)
-                bar.close()
+                with ProgressBar(f"detect {log_path.name}") as bar:
+                    for res in pipe:
+                        bar.update(log_fraction(L, res.compensation.window.t_end_ns))
+                        wp = res.perception
+                        if wp is None:
+                            continue
+                        for row in wp.detection_rows():
+                            dets.writerow([_fmt(row[c]) for c in DETECTION_COLUMNS])
+                        for row in wp.track_rows():
+                            trks.writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
+                            n_track_rows += 1
+                        tum.add(wp.tracks, tum_line)
             tum.close()
             (tmp / "config.yaml").write_text(dump_yaml(used))
             metrics = pipe.metrics()

@@ -68,8 +68,26 @@ def cli(verbose: int, quiet: bool) -> None:
     logging.basicConfig(level=level, format="evproc: %(levelname)s: %(message)s", stream=sys.stderr)
 
 
+class _Terminated(BaseException):
+    """SIGTERM, raised where the program is, so that outputs in progress are cleaned up."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated()
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Run the CLI and map errors to exit codes."""
+    """Run the CLI and map errors to exit codes (SIGTERM: cleaned up, exit 143)."""
+    import signal
+
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> None:
     try:
         cli.main(args=argv, prog_name="evproc", standalone_mode=False)
     except EvprocError as exc:
@@ -81,6 +99,9 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         click.echo("evproc: interrupted", err=True)
         sys.exit(130)
+    except _Terminated:
+        click.echo("evproc: terminated", err=True)
+        sys.exit(143)
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)

@@ -522,7 +522,7 @@ class Log:
         bad[topic] = bad.get(topic, 0) + n
 
     def _iter_with_packets(self, by_topic: dict[str, list[str]], packet_topic: str, batch_size: int = 64,
-                           max_buffered: int = 2048) -> Iterator[tuple[str, Any]]:  # fmt: skip
+                           max_buffered: int = 512) -> Iterator[tuple[str, Any]]:  # fmt: skip
         """`iter_streams` over a log whose events are driver packets: messages are read ahead in
         groups holding `batch_size` packets (at most `max_buffered` messages), the packets decoded by
         one `decode_batch` call (the same events as message by message, at one call's fixed cost:
