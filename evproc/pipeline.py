@@ -304,13 +304,16 @@ class CompensationPipeline:
         self.sync = Synchronizer(SyncParams.from_config(self.cfg, with_labels=with_labels))
         self.compensator = Compensator(self.setup.calibration, self.cfg, density=density)
         self.stats = PipelineStats()
+        self.reader_process = False
+        """Whether the last pass read the log in a second process (`reader_process.read_ahead`)."""
 
     def windows(self) -> Iterator[tuple[Window, str]]:
         """Synchronised windows (static events only with `static_only`) and their segment."""
         L = self.log
         reg = self.setup.depth
         st = self.stats
-        if self.cfg.read_ahead_process and can_fork():
+        self.reader_process = self.cfg.read_ahead_process and can_fork()
+        if self.reader_process:
             source = read_ahead(L, self.setup.kinds, self.sync)
         else:
             source = self.sync.windows(L.iter_streams(self.setup.kinds))
@@ -367,6 +370,7 @@ class CompensationPipeline:
             "imu_to_camera": s.imu_to_camera_source,
             "segments_from": s.segments_from,
             "streams_read": sorted(s.kinds),
+            "reader_process": self.reader_process,
             "pipeline": dataclasses.asdict(self.stats),
             "sync": dataclasses.asdict(self.sync.stats),
             "reader": L.stats.as_dict(),

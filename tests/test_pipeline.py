@@ -292,7 +292,9 @@ def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path, forked
     here, pipe_h = run(path, read_ahead_process=False)
     _same_windows([r for r in ahead if r.compensation], [r for r in here if r.compensation])
     assert [r.skipped for r in ahead] == [r.skipped for r in here] and pipe_a.stats.windows_skipped_imu_gap > 0
-    assert pipe_a.summary() == pipe_h.summary()  # reader and sync counters came back from the reader process
+    sa, sh = pipe_a.summary(), pipe_h.summary()
+    assert (sa.pop("reader_process"), sh.pop("reader_process")) == (True, False)
+    assert sa == sh  # reader and sync counters came back from the reader process
 
 
 @FORK
