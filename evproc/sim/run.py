@@ -216,6 +216,9 @@ def _no_events() -> tuple[np.ndarray, ...]:
 
 def _band_loop(band: _Band, conn: Any) -> None:
     """Body of a band process: blocks in, events out, until None."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the CLI's handler, inherited by the fork
     try:
         while True:
             block = conn.recv()
