@@ -196,3 +196,23 @@ def test_row_truncated_log_info_warns(tmp_path):
     s = json.loads(out)
     assert s["damage"] and "could not be read" in s["damage"]
     assert 0 < s["events"]["count"] < len(content.all_events)
+
+
+def test_row_sigterm_cleans_up_and_exits_143(monkeypatch, tmp_path):
+    import os
+    import signal
+    import time
+
+    import evproc.compensation as compensation
+
+    def terminated(*_a, **_k):  # SIGTERM arrives while the output folder is being written
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1.0)
+        raise AssertionError("SIGTERM did not interrupt")
+
+    log = write_with_evproc(tmp_path / "t.mcap", "mcap", make_content(seed=1, messages_n=8, per_message=200))
+    monkeypatch.setattr(compensation, "density_table", terminated)
+    code, _, err = run("compensate", log, "--out", tmp_path / "out")
+    assert code == 143 and "terminated" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.mcap"]  # no output, no temporary folder
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is the CLI's only while it runs
