@@ -76,42 +76,63 @@ def set_quiet(quiet: bool) -> None:
     _QUIET = quiet
 
 
-def is_quiet() -> bool:
-    return _QUIET
-
-
 class ProgressBar:
-    """`label [######........]  42 %  3 s` on one line of stderr, redrawn at most 10 times a second,
-    ended with a newline by `close()`. Drawn only when the stream is a terminal and `--quiet` was not
-    given (logs and captured output stay clean). Use as a context manager; `update(fraction)`."""
+    """`label [######........]  42 %  3 s detail` on one line of stderr, redrawn at most 10 times a
+    second, ended with a newline by `close()`. Drawn only when the stream is a terminal and
+    `--quiet` was not given (logs and captured output stay clean); with `lines_off_terminal`, a
+    stream that is not a terminal gets a line per 5 % instead (the sweep's log). Use as a context
+    manager; `update(fraction, detail)`."""
 
-    def __init__(self, label: str, stream: TextIO | None = None, width: int = 30) -> None:
+    def __init__(self, label: str, stream: TextIO | None = None, width: int = 30,
+                 lines_off_terminal: bool = False) -> None:  # fmt: skip
         self.label, self.width = label, width
         self.stream = stream if stream is not None else sys.stderr
         isatty = getattr(self.stream, "isatty", None)
-        self.enabled = not _QUIET and bool(isatty and isatty())
+        self.tty = bool(isatty and isatty())
+        self.enabled = not _QUIET and (self.tty or lines_off_terminal)
         self.t0 = time.perf_counter()
         self._drawn_at = -1.0
         self._fraction = 0.0
+        self._detail = ""
+        self._step = -1  # off a terminal: the last 5 % step written
+        self._written: tuple[float, str] | None = None  # and what that line showed
 
-    def update(self, fraction: float) -> None:
+    def update(self, fraction: float, detail: str = "") -> None:
         self._fraction = min(max(float(fraction), 0.0), 1.0)
+        self._detail = detail
+        if not self.enabled:
+            return
         now = time.perf_counter()
-        if self.enabled and now - self._drawn_at >= 0.1:
-            self._draw(now)
+        if self.tty:
+            if now - self._drawn_at >= 0.1:
+                self._draw(now)
+        elif int(20 * self._fraction) != self._step:
+            self._step = int(20 * self._fraction)
+            self._write_line(now)
+
+    def _text(self, now: float) -> str:
+        fill = int(self.width * self._fraction)
+        text = (f"{self.label} [{'#' * fill}{'.' * (self.width - fill)}] "
+                f"{100 * self._fraction:3.0f} % {now - self.t0:4.0f} s")
+        return f"{text} {self._detail}" if self._detail else text
 
     def _draw(self, now: float) -> None:
-        fill = int(self.width * self._fraction)
-        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] "
-                          f"{100 * self._fraction:3.0f} % {now - self.t0:4.0f} s")
+        self.stream.write("\r" + self._text(now))
         self.stream.flush()
         self._drawn_at = now
 
+    def _write_line(self, now: float) -> None:
+        self.stream.write(self._text(now) + "\n")
+        self.stream.flush()
+        self._written = (self._fraction, self._detail)
+
     def close(self) -> None:
-        if self.enabled and self._drawn_at >= 0:
+        if self.enabled and self.tty and self._drawn_at >= 0:
             self._draw(time.perf_counter())
             self.stream.write("\n")
             self.stream.flush()
+        elif self.enabled and not self.tty and self._written not in (None, (self._fraction, self._detail)):
+            self._write_line(time.perf_counter())  # the final state, if the last line was not it
         self.enabled = False
 
     def __enter__(self) -> ProgressBar:

@@ -24,7 +24,6 @@ import json
 import logging
 import os
 import shutil
-import sys
 import threading
 import time
 import uuid
@@ -33,7 +32,7 @@ from typing import Any, Self
 
 import click
 
-from evproc.cli.common import is_quiet
+from evproc.cli.common import ProgressBar
 from evproc.errors import EvprocError, InputError, OutputError, UsageError
 
 log = logging.getLogger(__name__)
@@ -301,37 +300,21 @@ class DaskRunner:
 # --- progress --------------------------------------------------------------------------------------
 
 class Progress:
-    """One bar over tasks on stderr, failures and cached tasks counted in its label."""
+    """One bar over tasks (`ProgressBar`; a line per 5 % when stderr is not a terminal), failures
+    and cached tasks counted in its label."""
 
     def __init__(self, total: int, stream: Any = None) -> None:
         self.total, self.done, self.failed, self.cached = total, 0, 0, 0
-        self.quiet = stream is None and is_quiet()  # `evproc --quiet`; an explicit stream always gets it
-        self.stream = stream or sys.stderr
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.t0 = time.perf_counter()
-        self._last_line = -1
+        self.bar = ProgressBar("sweep", stream, lines_off_terminal=True)
 
     def update(self, status: str) -> None:
         self.done += 1
         self.failed += status == "failed"
         self.cached += status == "cached"
-        self.show()
-
-    def show(self) -> None:
-        if self.quiet:
-            return
-        width = 30
-        fill = int(width * self.done / max(self.total, 1))
-        text = (f"sweep [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} tasks, {self.failed} failed, "
-                f"{self.cached} cached, {time.perf_counter() - self.t0:.0f} s")
-        if self.tty:
-            self.stream.write("\r" + text + ("\n" if self.done == self.total else ""))
-        else:  # logs: at most about 20 lines
-            step = max(self.total // 20, 1)
-            if self.done == self.total or self.done // step != self._last_line:
-                self._last_line = self.done // step
-                self.stream.write(text + "\n")
-        self.stream.flush()
+        self.bar.update(self.done / max(self.total, 1),
+                        f"{self.done}/{self.total} tasks, {self.failed} failed, {self.cached} cached")
+        if self.done == self.total:
+            self.bar.close()
 
 
 # --- the command -----------------------------------------------------------------------------------

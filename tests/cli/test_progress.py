@@ -64,3 +64,13 @@ def test_cli_draws_a_bar_on_a_terminal_and_quiet_removes_it(tmp_path):
     code, err = _cli("--quiet", "plan", "--scenario", "local-minimum", "--seeds", "1", "--no-figures",
                      "--out", str(tmp_path / "b"))
     assert code == 0 and "plan closed loop" not in err
+
+
+def test_lines_off_a_terminal_one_per_5_percent_and_the_final_state():
+    log = io.StringIO()
+    with ProgressBar("sweep", stream=log, lines_off_terminal=True) as bar:
+        for k in range(1, 41):
+            bar.update(k / 40, f"{k}/40 tasks")
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 21 and lines[0].startswith("sweep [") and lines[0].endswith(" 1/40 tasks")  # steps 0..20
+    assert lines[-1].endswith("100 %    0 s 40/40 tasks") and "\r" not in log.getvalue()
