@@ -185,8 +185,7 @@ class Synchronizer:
         since_prune = 0
         for kind, item in stream:
             self._accept(kind, item)
-            pending = self._pending
-            if pending and self._now > pending[0].t_end_ns + self.p.lookahead_ns:  # type: ignore[operator]
+            if self._due():  # checked here: a generator call per item costs more than the test
                 yield from self._release(final=False)
             since_prune += 1
             # buffers change shape with events; other items only append (pruned every 64 of them)
@@ -359,14 +358,13 @@ class Synchronizer:
 
     # ------------------------------------------------------------------ output
 
+    def _due(self) -> bool:
+        """The oldest closed window can be built: the log has passed its end by the lookahead."""
+        return bool(self._pending) and self._now > self._pending[0].t_end_ns + self.p.lookahead_ns  # type: ignore[operator]
+
     def _release(self, final: bool) -> Iterator[Window]:
-        while self._pending:
-            w = self._pending[0]
-            assert w.t_end_ns is not None
-            if not final and self._now <= w.t_end_ns + self.p.lookahead_ns:
-                return
-            self._pending.popleft()
-            yield self._build(w)
+        while self._pending and (final or self._due()):
+            yield self._build(self._pending.popleft())
 
     def _build(self, w: _Open) -> Window:
         assert w.t_end_ns is not None

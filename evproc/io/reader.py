@@ -24,7 +24,7 @@ from evproc.io import event_codecs, messages, std_codecs
 from evproc.io.backends import Backend, TopicInfo, open_backend
 from evproc.io.errors import DecodeError, LogFormatError
 from evproc.io.packet_codecs import PACKET_TYPES, EventPacketMsg, PacketDecoder, parse_event_packet
-from evproc.io.typestore import ROS1_STORE, ROS2_STORE, add_missing, bundled_types, register_embedded
+from evproc.io.typestore import ROS1_STORE, ROS2_STORE, add_missing, bundled_types, register_embedded, same_definitions
 from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
 
 logger = logging.getLogger(__name__)
@@ -149,11 +149,7 @@ class Log:
         result = {}
         for msgtype in (*EVENT_TYPES, *PACKET_TYPES):
             names = [msgtype] if msgtype in PACKET_TYPES else [msgtype, f"{msgtype.split('/')[0]}/msg/Event"]
-            result[msgtype] = all(
-                name in bundled and name in self.typestore.fielddefs
-                and _fieldnames(self.typestore.fielddefs[name]) == _fieldnames(bundled[name])
-                for name in names
-            )  # fmt: skip
+            result[msgtype] = same_definitions(self.typestore.fielddefs, bundled, names)
         return result
 
     def _std_layout_is_known(self) -> dict[str, bool]:
@@ -618,10 +614,6 @@ class Log:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _fieldnames(defs: Any) -> list[tuple[str, Any]]:
-    return [(name, desc) for name, desc in defs[1]]
 
 
 def open_log(path: str | Path, io_config: IoConfig | None = None) -> Log:

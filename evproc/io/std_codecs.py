@@ -21,6 +21,7 @@ import numpy as np
 
 from evproc.geometry import quat_rows
 from evproc.io.event_codecs import _cdr_align, _check_size, _string, parse_header_cdr, parse_header_ros1
+from evproc.io.typestore import same_definitions
 from evproc.types import ImuSample, Odometry
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
@@ -39,14 +40,7 @@ _ODOM = {e: struct.Struct(e + "85d") for e in "<>"}
 
 def layout_is_standard(store: Any, reference: Any) -> dict[str, bool]:
     """Per fast type: are the definitions in `store` (the log's) those of `reference` (rosbags' store)?"""
-    result = {}
-    for msgtype, names in LAYOUT_TYPES.items():
-        result[msgtype] = all(
-            name in store.fielddefs and name in reference.fielddefs
-            and store.fielddefs[name][1] == reference.fielddefs[name][1]
-            for name in names
-        )  # fmt: skip
-    return result
+    return {msgtype: same_definitions(store.fielddefs, reference.fielddefs, names) for msgtype, names in LAYOUT_TYPES.items()}
 
 
 def _header(raw: memoryview | bytes, cdr: bool) -> tuple[str, int, str, int]:

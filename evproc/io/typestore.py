@@ -9,7 +9,9 @@ from __future__ import annotations
 import functools
 import logging
 import re
+from collections.abc import Iterable, Mapping
 from importlib import resources
+from typing import Any
 
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -35,6 +37,15 @@ def _build(store: Stores) -> Typestore:
     typestore = get_typestore(store)
     add_missing(typestore, bundled_types())
     return typestore
+
+
+def same_definitions(defs: Mapping[str, Any], reference: Mapping[str, Any], names: Iterable[str]) -> bool:
+    """Do `defs` and `reference` (name → (constants, fields), as `Typestore.fielddefs`) both hold
+    every type of `names` with the same fields? The check behind every fast decoder."""
+    return all(
+        n in defs and n in reference and [tuple(f) for f in defs[n][1]] == [tuple(f) for f in reference[n][1]]
+        for n in names
+    )
 
 
 def add_missing(typestore: Typestore, types: dict[str, object]) -> None:
