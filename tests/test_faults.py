@@ -216,3 +216,11 @@ def test_row_sigterm_cleans_up_and_exits_143(monkeypatch, tmp_path):
     assert code == 143 and "terminated" in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.mcap"]  # no output, no temporary folder
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is the CLI's only while it runs
+
+
+def test_row_failed_run_leaves_no_empty_output_folders(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 4)
+    code, _, err = run("compensate", junk, "--out", tmp_path / "a" / "b" / "out")
+    assert code == 3 and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.mcap"]  # no a/b left behind

@@ -262,7 +262,9 @@ def _same_windows(a: list, b: list) -> None:
             assert np.array_equal(res.x, other.x) and met == met_b
 
 
-FORK = pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork here")
+def FORK(test):  # noqa: N802 - a decorator: run early (tests/conftest.py), and only where fork exists
+    skip = pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork here")
+    return pytest.mark.fork_first(skip(test))
 
 
 @pytest.fixture
