@@ -273,6 +273,35 @@ class ScoringConfig:
 
 
 @dataclass
+class DepthCueConfig:
+    """Depth-motion cue (beyond SPEC §5, `evproc.depth_cue`): regions of the depth image that come
+    closer faster than the static scene would, added to the event detections. Off by default (the
+    paper's pipeline); `evproc detect --depth-cue` turns it on. Constants: README, detection
+    (checked on the training logs ball seed 9, static seed 13, aggressive-ball seed 0)."""
+
+    enabled: bool = False
+    """Add the cue's regions to the event detections."""
+    baseline_ms: float = 100.0
+    """Compare each depth frame with the buffered one closest to this long before (ms, at least
+    half of it). Longer: more signal per noise, later first detection."""
+    min_speed_m_s: float = 3.0
+    """A pixel must come closer at least this much faster than the static scene predicts (m/s)."""
+    k_sigma: float = 3.0
+    """... and by at least k_sigma standard deviations of the two frames' depth noise."""
+    noise_rel: float = 0.01
+    """Depth noise standard deviation relative to the depth (0.01 = 1 %)."""
+    min_filter_px: int = 5
+    """Side of the minimum filter on the older frame (px): tolerates this much mapping error at
+    depth edges (3 px: 3.6 false regions/s on static seed 13 from edges of near shelves)."""
+    border_px: int = 4
+    """Pixels this close to the image edge are ignored (px)."""
+    min_area_px: int = 6
+    """Regions smaller than this (depth pixels) are dropped."""
+    max_regions: int = 5
+    """At most this many regions per depth frame, largest first."""
+
+
+@dataclass
 class DetectionConfig:
     """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring.
 
@@ -298,6 +327,8 @@ class DetectionConfig:
     """Threshold on ρ (SPEC §5.3)."""
     depth: DepthLookupConfig = field(default_factory=DepthLookupConfig)
     """Depth and 3D of a detection (SPEC §5.6)."""
+    depth_cue: DepthCueConfig = field(default_factory=DepthCueConfig)
+    """Depth-motion cue (beyond SPEC §5), off by default."""
     tracking: TrackerConfig = field(default_factory=TrackerConfig)
     """Tracker in the world frame (SPEC §5.7)."""
     collision: CollisionConfig = field(default_factory=CollisionConfig)

@@ -31,7 +31,8 @@ from evproc.compensation import (
     density_rows,
 )
 from evproc.config import CompensationConfig, DetectionConfig
-from evproc.detection import THRESHOLD_METHODS
+from evproc.depth_cue import DepthMotionCue, DepthPose, to_detection
+from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
@@ -453,6 +454,10 @@ class DetectionStats:
     windows_scored: int = 0
     """Windows scored against ground truth."""
     detections: int = 0
+    detections_depth_cue: int = 0
+    """Detections from the depth-motion cue (`detection.depth_cue`), included in `detections`."""
+    depth_cue_frames: int = 0
+    """Depth frames the cue compared with an older one."""
     detections_3d: int = 0
     """Detections with a 3D position (depth mode found, pose known)."""
     detections_merged: int = 0
@@ -523,6 +528,33 @@ class DetectionPipeline:
         elif "obstacles" not in setup.kinds:
             self.notes.append("no /ground_truth/obstacles: every detection is scored as a false positive")
         self._alive: set[int] = set()
+        self.depth_cue: DepthMotionCue | None = None
+        if det_cfg.depth_cue.enabled:
+            dcam = log_.depth_camera
+            if setup.depth is None or dcam is None or not self.has_pose:
+                self.notes.append("depth cue: needs a usable depth stream and odometry, not used")
+            else:
+                self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K)
+
+    def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray) -> list[Detection]:
+        """The depth-motion cue's regions of the window's depth frame as rectangles in the event
+        camera at the window end (pose `R_wc`, `p_wc`)."""
+        cue, reg, odo = self.depth_cue, self._registration, w.depth_odometry
+        if cue is None or reg is None or w.depth is None or odo is None:
+            return []
+        R_wc_d = odo.R_world_body @ self.R_body_cam
+        p_wc_d = odo.p_world_m + odo.R_world_body @ self.t_body_cam
+        frame = DepthPose(int(w.depth.t_ns), w.depth.depth_m, R_wc_d @ reg.R_event_depth,
+                          p_wc_d + R_wc_d @ reg.t_event_depth_m)
+        before = cue.frames_compared
+        regions = cue.regions(frame)
+        self.stats.depth_cue_frames += cue.frames_compared - before
+        out = []
+        for r in regions:
+            d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, 0)
+            if d is not None:
+                out.append(d)
+        return out
 
     def _depth_on_grid(self, w: Window) -> np.ndarray | None:
         """The window's depth frame registered into the event camera, on the undistorted grid.
@@ -569,8 +601,11 @@ class DetectionPipeline:
                 t_end_ns=w.t_end_ns, width=self.width, height=self.height, omega_norm_rad_s=omega,
                 v_norm_m_s=speed, depth_m=depth, R_world_cam=R_wc,
                 p_world_cam=p_wc if p_wc is not None else np.zeros(3), p_uav_world_m=p_uav,
-                v_uav_world_m_s=v_uav)
+                v_uav_world_m_s=v_uav,
+                extra_detections=self._cue_detections(w, R_wc, p_wc) if p_wc is not None else ())
             st.detections += len(wp.result.detections)
+            if wp.n_event_detections >= 0:
+                st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections
             st.detections_3d += sum(loc is not None for loc in wp.located)
             st.detections_merged += len(wp.duplicate_of)
             ids = {s.track_id for s in wp.tracks}

@@ -60,6 +60,9 @@ class Window:
     """Motion segment active at `t_end_ns` (last `Segment` at or before it)."""
     obstacles: ObstacleSet | None = None
     """Latest ground-truth obstacle set at or before `t_end_ns`."""
+    depth_odometry: Odometry | None = None
+    """Pose/velocity at the depth frame's own time `depth.t_ns` (as `odometry`), None without depth
+    or pose. The depth-motion cue compares depth frames through these poses."""
 
 
 @dataclass
@@ -376,6 +379,9 @@ class Synchronizer:
         imu_t, omega, gap = self._imu_for(w.t_start_ns, t_end)
         depth = self._depth_for(t_end)
         odom = self._odometry_for(t_end)
+        depth_odom = None
+        if depth is not None and self._odom:
+            depth_odom = odom if depth.t_ns == t_end else self._odometry_for(int(depth.t_ns))
         segment = None
         for s in self._segments:
             if s.t_ns <= t_end:
@@ -408,6 +414,7 @@ class Synchronizer:
             odometry=odom,
             segment=segment,
             obstacles=obstacles,
+            depth_odometry=depth_odom,
         )
 
     def _imu_for(self, t_start: int, t_end: int) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -490,6 +497,10 @@ class Synchronizer:
             self._imu.popleft()
         while self._depth and self._depth[0].t_ns < end - self.p.depth_max_dt_ns:
             self._depth.popleft()
-        for buf in (self._odom, self._segments, self._obstacles):
+        # odometry: also back to the oldest depth frame a window may take (its pose, `depth_odometry`)
+        odom_end = end - self.p.depth_max_dt_ns
+        while len(self._odom) >= 2 and self._odom[1].t_ns <= odom_end:
+            self._odom.popleft()
+        for buf in (self._segments, self._obstacles):
             while len(buf) >= 2 and buf[1].t_ns <= end:
                 buf.popleft()

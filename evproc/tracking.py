@@ -9,6 +9,7 @@ compensated events). Registration of the depth camera into the event camera is d
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -441,7 +442,8 @@ def predict_collision(
 
 DETECTION_COLUMNS = ("t_ns", "window", "det_id", "track_id", "cx_px", "cy_px", "width_px",
                      "height_px", "angle_deg", "area_px", "depth_m", "x_c_m", "y_c_m", "z_c_m",
-                     "x_w_m", "y_w_m", "z_w_m")
+                     "x_w_m", "y_w_m", "z_w_m", "source")
+"""SPEC §8's columns plus `source`: `events` (mean-timestamp detector) or `depth` (depth-motion cue)."""
 TRACK_COLUMNS = ("t_ns", "window", "track_id", "x_w_m", "y_w_m", "z_w_m", "vx_w_m_s", "vy_w_m_s",
                  "vz_w_m_s", "radius_m", "hits", "misses", "ttc_s", "miss_distance_m",
                  "collision")
@@ -462,6 +464,13 @@ class WindowPerception:
     collisions: list[CollisionPrediction]
     tracker_inputs: list[int]
     duplicate_of: dict[int, int]
+    n_event_detections: int = -1
+    """`result.detections[:n]` come from the events, the rest from the depth-motion cue (−1: all
+    from the events)."""
+
+    def source(self, i: int) -> str:
+        """`events` or `depth`: which detector found `result.detections[i]`."""
+        return "depth" if 0 <= self.n_event_detections <= i else "events"
 
     def detection_rows(self) -> list[dict[str, object]]:
         """`detections.csv` rows (SPEC §8); `t_ns` = window end; empty 3D fields are None."""
@@ -478,7 +487,7 @@ class WindowPerception:
                 self.t_ns, self.window, i, track_of.get(i), d.cx_px, d.cy_px, d.width_px,
                 d.height_px, d.angle_deg, d.area_px, loc.depth_m if loc is not None else None,
                 *(None if v is None else float(v) for v in pc),
-                *(None if v is None else float(v) for v in pw)), strict=True)))
+                *(None if v is None else float(v) for v in pw), self.source(i)), strict=True)))
         return rows
 
     def track_rows(self) -> list[dict[str, object]]:
@@ -526,15 +535,20 @@ class Perception:
         p_world_cam: np.ndarray,
         p_uav_world_m: np.ndarray,
         v_uav_world_m_s: np.ndarray,
+        extra_detections: Sequence[Detection] = (),
     ) -> WindowPerception:
         """One window. `x, y, t_ns`: compensated events (undistorted px); `depth_m`: z-depth on
         the undistorted grid, or a function returning it (called only when there are detections:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
-        in W for the collision test.
+        in W for the collision test. `extra_detections` (the depth-motion cue's) are appended to
+        the event detections and go through 3D, merging and tracking alike.
         """
         result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
                         v_norm_m_s, self.cfg)
+        n_events = len(result.detections)
+        if extra_detections:
+            result = dataclasses.replace(result, detections=[*result.detections, *extra_detections])
         located: list[Located | None] = [None] * len(result.detections)
         if callable(depth_m):
             depth_m = depth_m() if result.detections else None
@@ -547,7 +561,7 @@ class Perception:
         collisions = [predict_collision(s.position_m, s.velocity_m_s, s.radius_m, p_uav_world_m,
                                         v_uav_world_m_s, self.cfg.collision) for s in tracks]
         return WindowPerception(window, int(t_end_ns), result, located, tracks, collisions,
-                                inputs, duplicate_of)
+                                inputs, duplicate_of, n_events if extra_detections else -1)
 
 
 def merge_duplicates(

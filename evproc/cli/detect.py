@@ -58,11 +58,14 @@ def _fmt(v: object) -> object:
               help="Output folder (default reports/<log name>/detect).")
 @click.option("--config", "config_path", type=click.Path(path_type=Path), default=None,
               help="YAML configuration (its `compensation`, `detection` and `io` sections); options override it.")
+@click.option("--depth-cue/--no-depth-cue", "depth_cue", default=None,
+              help="Also detect what comes closer faster than the static scene in the depth images "
+                   "(beyond the paper; default from the config: off).")
 @click.option("--force", is_flag=True, help="Overwrite an existing output folder.")
 @io_options
 def detect(log: Path, method: str, threshold: str | None, window_ms: float | None, batch_events: int | None,
-           imu_to_camera: str | None, out: Path | None, config_path: Path | None, force: bool,
-           **io_kwargs: Any) -> None:
+           imu_to_camera: str | None, out: Path | None, config_path: Path | None, depth_cue: bool | None,
+           force: bool, **io_kwargs: Any) -> None:
     """Detect and track LOG's dynamic obstacles; score them when the log has ground truth."""
     import dataclasses
 
@@ -100,6 +103,9 @@ def detect(log: Path, method: str, threshold: str | None, window_ms: float | Non
     if threshold is not None:
         cfg.detection = dataclasses.replace(
             cfg.detection, threshold=dataclasses.replace(cfg.detection.threshold, method=threshold))
+    if depth_cue is not None:
+        cfg.detection = dataclasses.replace(
+            cfg.detection, depth_cue=dataclasses.replace(cfg.detection.depth_cue, enabled=depth_cue))
     out = out if out is not None else default_out(log)
     check_writable(out, force)
     run_detect(log, cfg, method, out, force)

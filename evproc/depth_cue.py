@@ -1,0 +1,177 @@
+"""Depth-motion cue: obstacles that come closer faster than the static scene would (beyond SPEC §5).
+
+Why: the mean-timestamp image (SPEC §5.1) sees an obstacle only through its motion in the image. A
+ball flying head-on barely moves in the image until it is close (in `ball`, under 4 px per 10 ms
+window until about 2 m; README, detection), so the paper's method cannot see it in time. The depth
+camera sees it to 18 m: its depth shrinks faster than the UAV's own motion explains.
+
+Method, on the depth camera's own images (optical frame D, z-depth in m, NaN invalid), once per
+depth frame k against the buffered frame j closest to `baseline_ms` earlier:
+1. back-project every valid pixel of frame k, `P = D_k(x)·K_d⁻¹x̃`, and move it into camera j with
+   the two poses: `P_j = R_wj^T (R_wk P + p_wk − p_wj)`;
+2. sample frame j at the projection of `P_j` after a `min_filter_px` square minimum filter (the
+   nearest depth around it: it absorbs a pixel or two of mapping error at depth edges, and a
+   disoccluded background then reads nearer, never farther);
+3. approach speed `s = (D_j^min(u_j) − z(P_j)) / Δt` (m/s): ≈ 0 (or < 0) for the static scene, the
+   obstacle's closing speed beyond the UAV's for an obstacle coming at it;
+4. mask `s > max(min_speed, k_sigma·√2·σ_rel·z/Δt)` (depth noise `σ_rel·z` in both frames), a 3×3
+   median of the margin, no `border_px` margin at the image edges, 8-connected components of at
+   least `min_area_px` pixels.
+Each region's pixels are returned as 3D points in W; `to_detection` projects them into the event
+camera at the window's end (its own pose: under fast rotation the few ms between the depth frame
+and the window end move the image by pixels) as an oriented rectangle in undistorted pixels, so it
+joins the event detections for 3D and tracking. Pure numpy/OpenCV; the stateful `DepthMotionCue` keeps only the last `baseline_ms` ×1.5
+of depth frames.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from evproc.config import DepthCueConfig
+from evproc.detection import Detection, _canonical
+
+
+@dataclass(frozen=True, slots=True)
+class DepthPose:
+    """A depth frame with the depth camera's pose in W at its time: p_W = R_world_depth·p_D + p."""
+
+    t_ns: int
+    depth_m: np.ndarray
+    R_world_depth: np.ndarray
+    p_world_depth_m: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class ApproachRegion:
+    """One region of the depth image coming closer than the static scene: its pixels' 3D points in
+    W (m) at the depth frame's time, their median depth (m) and approach speed (m/s), the baseline
+    used (s)."""
+
+    points_world_m: np.ndarray
+    depth_m: float
+    speed_m_s: float
+    baseline_s: float
+
+
+def approach_speed(
+    current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, min_filter_px: int
+) -> np.ndarray:
+    """Per-pixel approach speed (m/s, H×W float32, NaN where unknown) of `current` against
+    `previous` (steps 1–3 of the module doc). `rays`: (H·W, 3) rays of the depth pixels, z = 1."""
+    h, w = current.depth_m.shape
+    d = current.depth_m.reshape(-1).astype(np.float32)
+    R = (previous.R_world_depth.T @ current.R_world_depth).astype(np.float32)
+    t = (previous.R_world_depth.T @ (current.p_world_depth_m - previous.p_world_depth_m)).astype(np.float32)
+    P = (rays * d[:, None]) @ R.T + t
+    z = P[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = K_depth[0, 0] * P[:, 0] / z + K_depth[0, 2]
+        v = K_depth[1, 1] * P[:, 1] / z + K_depth[1, 2]
+    prev = np.where(np.isfinite(previous.depth_m), previous.depth_m, np.float32(np.inf)).astype(np.float32)
+    if min_filter_px >= 2:
+        prev = cv2.erode(prev, np.ones((min_filter_px, min_filter_px), np.uint8))
+    u = np.where(np.isfinite(u), u, -1.0).astype(np.float32).reshape(h, w)
+    v = np.where(np.isfinite(v), v, -1.0).astype(np.float32).reshape(h, w)
+    sampled = cv2.remap(prev, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=float("nan")).reshape(-1)
+    dt_s = (current.t_ns - previous.t_ns) * 1e-9
+    speed = (sampled - z) / np.float32(dt_s)
+    speed[~np.isfinite(sampled) | ~(z > 0) | ~np.isfinite(d)] = np.nan
+    return speed.reshape(h, w)
+
+
+def approach_regions(
+    current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, cfg: DepthCueConfig
+) -> list[ApproachRegion]:
+    """Regions of `current` coming closer faster than the static scene (module doc), largest first."""
+    h, w = current.depth_m.shape
+    dt_s = (current.t_ns - previous.t_ns) * 1e-9
+    speed = approach_speed(current, previous, rays, K_depth, cfg.min_filter_px)
+    depth = current.depth_m
+    with np.errstate(invalid="ignore"):
+        need = np.maximum(cfg.min_speed_m_s, cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel * depth / dt_s)
+        margin = np.where(np.isfinite(speed), speed - need, -1e3).astype(np.float32)
+    mask = (cv2.medianBlur(margin, 3) > 0).view(np.uint8)
+    b = cfg.border_px
+    if b > 0:
+        mask[:b, :] = 0
+        mask[-b:, :] = 0
+        mask[:, :b] = 0
+        mask[:, -b:] = 0
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    out: list[ApproachRegion] = []
+    for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1:
+        if stats[i, cv2.CC_STAT_AREA] < cfg.min_area_px:
+            break
+        member = (labels == i).reshape(-1) & np.isfinite(depth.reshape(-1)) & np.isfinite(speed.reshape(-1))
+        if not member.any():
+            continue
+        dm = depth.reshape(-1)[member].astype(np.float64)
+        pts = (rays[member].astype(np.float64) * dm[:, None]) @ current.R_world_depth.T + current.p_world_depth_m
+        out.append(ApproachRegion(pts, float(np.median(dm)), float(np.median(speed.reshape(-1)[member])), dt_s))
+        if len(out) >= cfg.max_regions:
+            break
+    return out
+
+
+def to_detection(
+    region: ApproachRegion, R_world_cam: np.ndarray, p_world_cam: np.ndarray, K_event: np.ndarray,
+    width: int, height: int, label: int,
+) -> Detection | None:
+    """The region as an oriented rectangle (`cv2.minAreaRect`) in the undistorted pixels (ideal
+    pinhole `K_event`) of the event camera at pose (`R_world_cam`, `p_world_cam`); None when it is
+    not in front of the camera or not on the image."""
+    R = np.asarray(R_world_cam, float)
+    P = (region.points_world_m - np.asarray(p_world_cam, float).reshape(3)) @ R
+    P = P[P[:, 2] > 1e-3]
+    if P.shape[0] == 0:
+        return None
+    u = K_event[0, 0] * P[:, 0] / P[:, 2] + K_event[0, 2]
+    v = K_event[1, 1] * P[:, 1] / P[:, 2] + K_event[1, 2]
+    px = np.unique(np.stack([np.rint(u), np.rint(v)], axis=1).astype(np.int64), axis=0)
+    px = px[(px[:, 0] >= 0) & (px[:, 0] < width) & (px[:, 1] >= 0) & (px[:, 1] < height)]
+    if px.shape[0] == 0:
+        return None
+    (cx, cy), (rw, rh), ang = cv2.minAreaRect(px.astype(np.float32))
+    x0, y0 = px.min(axis=0)
+    x1, y1 = px.max(axis=0)
+    bbox = (int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1))
+    # sides as pixel extent (a single pixel is 1×1), as the event detector's rectangles
+    return _canonical(cx, cy, rw + 1.0, rh + 1.0, ang, int(px.shape[0]), label, bbox)
+
+
+class DepthMotionCue:
+    """Runs `approach_regions` on each new depth frame against the buffered one closest to
+    `cfg.baseline_ms` earlier (at least half of it). `rays`, `K_depth`: the depth camera's."""
+
+    def __init__(self, cfg: DepthCueConfig, rays: np.ndarray, K_depth: np.ndarray) -> None:
+        self.cfg = cfg
+        self.rays = np.asarray(rays, dtype=np.float32)
+        self.K_depth = np.asarray(K_depth, dtype=np.float64)
+        self._frames: deque[DepthPose] = deque()
+        self._last: tuple[int, list[ApproachRegion]] | None = None
+        self.frames_compared = 0
+
+    def regions(self, frame: DepthPose) -> list[ApproachRegion]:
+        """Regions of `frame` (cached: windows sharing a depth frame get the same regions)."""
+        if self._last is not None and self._last[0] == frame.t_ns:
+            return self._last[1]
+        base_ns = self.cfg.baseline_ms * 1e6
+        keep_ns = 1.5 * base_ns
+        while self._frames and frame.t_ns - self._frames[0].t_ns > keep_ns:
+            self._frames.popleft()
+        older = [f for f in self._frames if frame.t_ns - f.t_ns >= 0.5 * base_ns]
+        found: list[ApproachRegion] = []
+        if older:
+            prev = min(older, key=lambda f: abs(frame.t_ns - f.t_ns - base_ns))
+            found = approach_regions(frame, prev, self.rays, self.K_depth, self.cfg)
+            self.frames_compared += 1
+        if not self._frames or frame.t_ns > self._frames[-1].t_ns:
+            self._frames.append(frame)
+        self._last = (frame.t_ns, found)
+        return found
