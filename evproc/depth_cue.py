@@ -64,25 +64,30 @@ def approach_speed(
     """Per-pixel approach speed (m/s, H×W float32, NaN where unknown) of `current` against
     `previous` (steps 1–3 of the module doc). `rays`: (H·W, 3) rays of the depth pixels, z = 1."""
     h, w = current.depth_m.shape
-    d = current.depth_m.reshape(-1).astype(np.float32)
-    R = (previous.R_world_depth.T @ current.R_world_depth).astype(np.float32)
-    t = (previous.R_world_depth.T @ (current.p_world_depth_m - previous.p_world_depth_m)).astype(np.float32)
-    P = (rays * d[:, None]) @ R.T + t
-    z = P[:, 2]
+    d = current.depth_m.astype(np.float32, copy=False)
+    R = previous.R_world_depth.T @ current.R_world_depth
+    t = previous.R_world_depth.T @ (current.p_world_depth_m - previous.p_world_depth_m)
+    # P_j = d·(R ray) + t, per axis on H×W images (one cv2.transform for R ray)
+    Rray = cv2.transform(np.asarray(rays, dtype=np.float32).reshape(h, w, 3), R.astype(np.float32))
+    X = Rray[..., 0] * d + np.float32(t[0])
+    Y = Rray[..., 1] * d + np.float32(t[1])
+    Z = Rray[..., 2] * d + np.float32(t[2])
     with np.errstate(invalid="ignore", divide="ignore"):
-        u = K_depth[0, 0] * P[:, 0] / z + K_depth[0, 2]
-        v = K_depth[1, 1] * P[:, 1] / z + K_depth[1, 2]
-    prev = np.where(np.isfinite(previous.depth_m), previous.depth_m, np.float32(np.inf)).astype(np.float32)
+        inv_z = np.float32(1.0) / Z
+        u = X * (inv_z * np.float32(K_depth[0, 0])) + np.float32(K_depth[0, 2])
+        v = Y * (inv_z * np.float32(K_depth[1, 1])) + np.float32(K_depth[1, 2])
+    prev = previous.depth_m.astype(np.float32, copy=True)
+    prev[np.isnan(prev)] = np.inf
     if min_filter_px >= 2:
         prev = cv2.erode(prev, np.ones((min_filter_px, min_filter_px), np.uint8))
-    u = np.where(np.isfinite(u), u, -1.0).astype(np.float32).reshape(h, w)
-    v = np.where(np.isfinite(v), v, -1.0).astype(np.float32).reshape(h, w)
+    u[~np.isfinite(u)] = -1.0  # NaN depth or behind the camera: off the image
+    v[~np.isfinite(v)] = -1.0
     sampled = cv2.remap(prev, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                        borderValue=float("nan")).reshape(-1)
+                        borderValue=float("nan"))
     dt_s = (current.t_ns - previous.t_ns) * 1e-9
-    speed = (sampled - z) / np.float32(dt_s)
-    speed[~np.isfinite(sampled) | ~(z > 0) | ~np.isfinite(d)] = np.nan
-    return speed.reshape(h, w)
+    speed = (sampled - Z) * np.float32(1.0 / dt_s)
+    speed[~np.isfinite(speed) | ~(Z > 0)] = np.nan  # inf (no depth there), NaN depth
+    return speed
 
 
 def approach_regions(
@@ -93,9 +98,10 @@ def approach_regions(
     dt_s = (current.t_ns - previous.t_ns) * 1e-9
     speed = approach_speed(current, previous, rays, K_depth, cfg.min_filter_px)
     depth = current.depth_m
-    with np.errstate(invalid="ignore"):
-        need = np.maximum(cfg.min_speed_m_s, cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel * depth / dt_s)
-        margin = np.where(np.isfinite(speed), speed - need, -1e3).astype(np.float32)
+    need = depth * np.float32(cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel / dt_s)
+    np.maximum(need, np.float32(cfg.min_speed_m_s), out=need)
+    margin = speed - need
+    margin[np.isnan(margin)] = -1e3
     mask = (cv2.medianBlur(margin, 3) > 0).view(np.uint8)
     b = cfg.border_px
     if b > 0:
@@ -103,17 +109,23 @@ def approach_regions(
         mask[-b:, :] = 0
         mask[:, :b] = 0
         mask[:, -b:] = 0
+    if not cv2.countNonZero(mask):
+        return []
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
     out: list[ApproachRegion] = []
     for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1:
         if stats[i, cv2.CC_STAT_AREA] < cfg.min_area_px:
             break
-        member = (labels == i).reshape(-1) & np.isfinite(depth.reshape(-1)) & np.isfinite(speed.reshape(-1))
+        x0, y0, bw, bh = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
+                                                      cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
+        member = (labels[box] == i) & np.isfinite(depth[box]) & np.isfinite(speed[box])
         if not member.any():
             continue
-        dm = depth.reshape(-1)[member].astype(np.float64)
-        pts = (rays[member].astype(np.float64) * dm[:, None]) @ current.R_world_depth.T + current.p_world_depth_m
-        out.append(ApproachRegion(pts, float(np.median(dm)), float(np.median(speed.reshape(-1)[member])), dt_s))
+        dm = depth[box][member].astype(np.float64)
+        ray = np.asarray(rays).reshape(h, w, 3)[box][member].astype(np.float64)
+        pts = (ray * dm[:, None]) @ current.R_world_depth.T + current.p_world_depth_m
+        out.append(ApproachRegion(pts, float(np.median(dm)), float(np.median(speed[box][member])), dt_s))
         if len(out) >= cfg.max_regions:
             break
     return out

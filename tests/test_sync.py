@@ -120,6 +120,25 @@ def test_odometry_interpolated_at_window_end_and_segments():
         assert w.segment == expect
 
 
+def test_depth_frames_get_the_pose_at_their_own_time():
+    """`depth_odometry` is the pose interpolated at the depth frame's stamp (up to 25 ms from the
+    window end, before or after it), not at the window end."""
+    rng = np.random.default_rng(6)
+    wins, _ = run(sensor_stream(300 * MS, rng, odom_ns=7 * MS), window_ns=10 * MS)
+    offsets = []
+    for w in wins:
+        if w.depth is None:
+            assert w.depth_odometry is None
+            continue
+        o = w.depth_odometry
+        assert o is not None and o.t_ns == w.depth.t_ns
+        s = (w.depth.t_ns - T0) * 1e-9
+        np.testing.assert_allclose(o.p_world_m, [s, 0, 0], atol=1e-9)
+        np.testing.assert_allclose(so3_log(o.R_world_body), [0, 0, 0.5 * s], atol=1e-9)
+        offsets.append(w.depth.t_ns - w.t_end_ns)
+    assert min(offsets) < -3 * MS and max(offsets) > 3 * MS  # frames before and after the window end
+
+
 def test_interpolate_odometry_slerp_halfway():
     a = Odometry(0, np.zeros(3), np.eye(3), np.zeros(3))
     b = Odometry(100, np.array([2.0, 0, 0]), so3_exp(np.array([0, 1.0, 0])), np.array([1.0, 0, 0]))

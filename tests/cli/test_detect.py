@@ -15,7 +15,7 @@ from tests.cli.run import run
 from tests.test_detect_pipeline import N_WIN, K, ball_cam, ball_world, write_ball_log
 
 DETECTION_COLUMNS = ["t_ns", "window", "det_id", "track_id", "cx_px", "cy_px", "width_px", "height_px",
-                     "angle_deg", "area_px", "depth_m", "x_c_m", "y_c_m", "z_c_m", "x_w_m", "y_w_m", "z_w_m"]
+                     "angle_deg", "area_px", "depth_m", "x_c_m", "y_c_m", "z_c_m", "x_w_m", "y_w_m", "z_w_m", "source"]
 PLANNER_COLUMNS = ["t_ns", "track_id", "x_w_m", "y_w_m", "z_w_m", "vx_w_m_s", "vy_w_m_s", "vz_w_m_s",
                    "radius_m", "ttc_s", "miss_distance_m", "collision"]
 
@@ -49,6 +49,7 @@ def test_writes_detections_tracks_tum_metrics(ball_log, tmp_path):
         p = np.array([float(d[k]) for k in ("x_w_m", "y_w_m", "z_w_m")])
         assert np.linalg.norm(p - ball_world(t)) < 0.3
         assert d["track_id"] == "1"
+    assert {d["source"] for d in dets} == {"events"}  # no depth cue by default
     tracks = read_csv(out / "tracks.csv")
     assert set(PLANNER_COLUMNS) <= set(tracks[0]) and {r["track_id"] for r in tracks} == {"1"}
     assert len(tracks) == N_WIN - 1  # confirmed at the second hit
@@ -143,3 +144,24 @@ def test_bad_logs_are_one_line_errors(tmp_path):
     code, _, err = run("detect", tmp_path / "empty.mcap", "--out", tmp_path / "o2")
     assert code == 3 and "no events stream" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o2").exists()
+
+
+def test_depth_cue_adds_detections_on_the_ball(ball_log, tmp_path):
+    """The ball crosses 40 px of a 15 m wall per 50 ms: in the depth frames its pixels came ~11 m
+    closer, so the cue (baseline ≥ 50 ms, from the sixth depth frame on) finds it too."""
+    out = tmp_path / "cue"
+    code, _, err = run("detect", ball_log, "--depth-cue", "--out", out)
+    assert code == 0, err
+    dets = read_csv(out / "detections.csv")
+    cue = [d for d in dets if d["source"] == "depth"]
+    assert 1 <= len(cue) <= 4
+    for d in cue:
+        assert int(d["t_ns"]) >= int(dets[0]["t_ns"]) + 40 * 1_000_000
+        p = np.array([float(d[k]) for k in ("x_w_m", "y_w_m", "z_w_m")])
+        assert np.linalg.norm(p - ball_world(int(d["t_ns"]))) < 0.3
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["detection"]["detections_depth_cue"] == len(cue)
+    assert summary["detection"]["depth_cue_frames"] >= 3
+    assert load_yaml(out / "config.yaml").detection.depth_cue.enabled is True
+    tracks = read_csv(out / "tracks.csv")
+    assert {r["track_id"] for r in tracks} == {"1"}  # merged with the event detections, one track

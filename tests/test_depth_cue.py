@@ -1,0 +1,113 @@
+"""The depth-motion cue on rendered depth images with known poses: a static scene seen by a camera
+that flies forward and turns gives nothing (and its motion is undone exactly), a ball coming at it
+gives one region at the ball with the ball's speed, in W and in the event camera's pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evproc.bench.detection import sphere_depth_image
+from evproc.config import DepthCueConfig
+from evproc.depth_cue import DepthMotionCue, DepthPose, approach_regions, approach_speed, to_detection
+from evproc.geometry import so3_exp
+
+W, H = 240, 180
+K = np.array([[200.0, 0.0, 119.5], [0.0, 200.0, 89.5], [0.0, 0.0, 1.0]])
+MS = 1_000_000
+ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+RAYS = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1).reshape(-1, 3)
+V_CAM = np.array([0.0, 0.0, 3.0])  # forward at 3 m/s (W = the camera frame at t = 0: z ahead, y down)
+OMEGA = np.array([0.0, 0.8, 0.0])  # turning at 0.8 rad/s about the camera's y axis
+
+
+def pose(t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    return so3_exp(OMEGA * t_s), V_CAM * t_s
+
+
+def render(t_s: float, ball_world: np.ndarray | None = None, radius: float = 0.3,
+           noise_rel: float = 0.0, seed: int = 0) -> DepthPose:
+    """z-depth of a wall at z = 15 m and a floor at y = 1.2 m (W), optionally a ball, with noise."""
+    R, p = pose(t_s)
+    dirs = RAYS @ R.T  # ray directions in W; the ray parameter is the camera z-depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_wall = (15.0 - p[2]) / dirs[:, 2]
+        t_floor = (1.2 - p[1]) / dirs[:, 1]
+    cand = np.stack([np.where(t_wall > 0, t_wall, np.inf), np.where(t_floor > 0, t_floor, np.inf)])
+    depth = cand.min(axis=0).reshape(H, W)
+    if ball_world is not None:
+        c = R.T @ (ball_world - p)
+        ball = sphere_depth_image(K, W, H, c, radius, background_m=np.inf)
+        depth = np.minimum(depth, ball)
+    depth = depth.astype(np.float32)
+    if noise_rel:
+        depth *= 1.0 + np.float32(noise_rel) * np.random.default_rng(seed).standard_normal(depth.shape, np.float32)
+    depth[~(depth <= 18.0)] = np.nan
+    return DepthPose(int(round(t_s * 1e9)), depth, R, p)
+
+
+def ball_at(t_s: float) -> np.ndarray:
+    """A ball 9 m ahead at t = 0, 0.5 m to the side, coming at 10 m/s along −z (W)."""
+    return np.array([0.5, 0.0, 9.0]) + np.array([0.0, 0.0, -10.0]) * t_s
+
+
+def test_static_scene_motion_is_undone_exactly():
+    """Noise-free, no minimum filter: the camera's translation and rotation over 100 ms are
+    predicted, so the static scene's approach speed is zero (to the pixel rounding of the floor)."""
+    cur, prev = render(0.2), render(0.1)
+    s = approach_speed(cur, prev, RAYS.astype(np.float32), K, min_filter_px=1)
+    valid = np.isfinite(s)
+    assert valid.mean() > 0.8
+    wall = valid & (cur.depth_m > 14.0)
+    assert np.median(np.abs(s[wall])) < 0.05
+    assert np.median(np.abs(s[valid])) < 0.2
+    # a wrong pose is not undone: leave out the translation, and the static wall comes closer at 3 m/s
+    still = DepthPose(prev.t_ns, prev.depth_m, prev.R_world_depth, cur.p_world_depth_m)
+    s_still = approach_speed(cur, still, RAYS.astype(np.float32), K, min_filter_px=1)
+    assert np.nanmedian(s_still[wall]) == pytest.approx(3.0, abs=0.3)
+
+
+def test_static_scene_with_noise_gives_no_region():
+    cfg = DepthCueConfig(enabled=True)
+    for k in range(5):
+        t = 0.1 + 0.05 * k
+        cur, prev = render(t, noise_rel=0.01, seed=k), render(t - 0.1, noise_rel=0.01, seed=100 + k)
+        assert approach_regions(cur, prev, RAYS, K, cfg) == []
+
+
+def test_ball_coming_head_on_gives_one_region_at_the_ball():
+    cfg = DepthCueConfig(enabled=True)
+    t = 0.2  # ball 7 m from where it started, the camera 0.6 m further: ~6.4 m ahead
+    cur = render(t, ball_at(t), noise_rel=0.01, seed=1)
+    prev = render(t - 0.1, ball_at(t - 0.1), noise_rel=0.01, seed=2)
+    regions = approach_regions(cur, prev, RAYS, K, cfg)
+    assert len(regions) == 1
+    r = regions[0]
+    assert r.speed_m_s == pytest.approx(10.0, abs=1.5)  # the ball's own speed, not the UAV's
+    assert r.baseline_s == pytest.approx(0.1)
+    dist = np.linalg.norm(r.points_world_m - ball_at(t), axis=1)
+    assert dist.max() < 0.3 + 0.15  # on the ball's surface
+    assert r.points_world_m.shape[0] > 30
+    # in the event camera at a later pose (5 ms on): a rectangle around the ball's image
+    R_c, p_c = pose(t + 0.005)
+    det = to_detection(r, R_c, p_c, K, W, H, label=0)
+    assert det is not None
+    c = R_c.T @ (ball_at(t) - p_c)
+    assert det.cx_px == pytest.approx(K[0, 2] + K[0, 0] * c[0] / c[2], abs=2.0)
+    assert det.cy_px == pytest.approx(K[1, 2] + K[1, 1] * c[1] / c[2], abs=2.0)
+    r_px = K[0, 0] * 0.3 / c[2]
+    assert 1.2 * r_px < det.width_px < 2.6 * r_px
+
+
+def test_cue_compares_with_the_frame_about_the_baseline_before_and_forgets_older_ones():
+    cue = DepthMotionCue(DepthCueConfig(enabled=True, baseline_ms=100.0), RAYS, K)
+    found = []
+    for k in range(30):  # 60 Hz
+        t = k / 60.0
+        found.append(cue.regions(render(t, ball_at(t), noise_rel=0.01, seed=k)))
+        assert len(cue._frames) <= 10  # 1.5 × the baseline at 60 Hz
+    assert all(f == [] for f in found[:3])  # nothing at least half the baseline old yet
+    assert cue.frames_compared == 27
+    assert all(len(f) == 1 for f in found[6:])
+    again = cue.regions(render(29 / 60.0, ball_at(29 / 60.0), noise_rel=0.01, seed=29))
+    assert again is found[-1]  # a window sharing the depth frame gets the same regions
