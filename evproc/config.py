@@ -292,7 +292,8 @@ class DepthCueConfig:
     """Depth noise standard deviation relative to the depth (0.01 = 1 %)."""
     min_filter_px: int = 5
     """Side of the minimum filter on the older frame (px): tolerates this much mapping error at
-    depth edges (3 px: 3.6 false regions/s on static seed 13 from edges of near shelves)."""
+    depth edges (3 px: 6.9 false detections/s on the training log static seed 13, from the edges
+    of near shelves; 5 px: 0.0)."""
     border_px: int = 4
     """Pixels this close to the image edge are ignored (px)."""
     min_area_px: int = 6
