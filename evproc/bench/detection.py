@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from evproc.bench import BenchRow
-from evproc.config import DetectionConfig
+from evproc.config import DepthCueConfig, DetectionConfig
+from evproc.depth_cue import DepthPose, approach_regions
 from evproc.detection import components, detect
 from evproc.tracking import Perception, Tracker, locate, predict_collision
 
@@ -143,7 +144,39 @@ def run(quick: bool) -> list[BenchRow]:
             paper="0.1 s thresholding and segmentation per 15,000-event batch",
         ))
     rows.extend(_bench_3d(cfg, repeats))
+    rows.extend(_bench_depth_cue(repeats))
     return rows
+
+
+def _bench_depth_cue(repeats: int) -> list[BenchRow]:
+    """The depth-motion cue per depth frame (240×180, 1 % noise, 100 ms baseline): a wall seen
+    while flying forward at 3 m/s, without and with a ball coming head-on at 10 m/s."""
+    K = np.array([[199.37, 0.0, 133.75], [0.0, 199.37, 113.99], [0.0, 0.0, 1.0]])
+    ys, xs = np.mgrid[0:180, 0:240].astype(np.float64)
+    rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+    rays = rays.reshape(-1, 3).astype(np.float32)
+    rng = np.random.default_rng(3)
+    cfg = DepthCueConfig(enabled=True)
+
+    def frame(t_ns: int, wall_m: float, ball_cam: np.ndarray | None, p_world: np.ndarray) -> DepthPose:
+        d = np.full((180, 240), wall_m, np.float32)
+        if ball_cam is not None:
+            d = np.minimum(d, sphere_depth_image(K, 240, 180, ball_cam, 0.3, background_m=np.inf))
+        d *= 1.0 + np.float32(0.01) * rng.standard_normal(d.shape, np.float32)
+        return DepthPose(t_ns, d, np.eye(3), p_world)
+
+    out = []
+    for name, ball in (("static", False), ("ball", True)):
+        cur = frame(100_000_000, 15.0, np.array([0.5, 0.0, 6.4]) if ball else None, np.zeros(3))
+        prev = frame(0, 15.3, np.array([0.5, 0.0, 7.7]) if ball else None, np.array([0.0, 0.0, -0.3]))
+        found = approach_regions(cur, prev, rays, K, cfg)
+        if len(found) != int(ball):  # the benchmark times what the cue is for
+            raise RuntimeError(f"depth cue bench: {len(found)} regions on the {name} frame")
+        t = _time_per_call(lambda cur=cur, prev=prev: approach_regions(cur, prev, rays, K, cfg), repeats)
+        out.append(BenchRow(
+            stage="detection", name=f"depth_cue_ms_per_depth_frame_{name}", value=t * 1e3, unit="ms",
+            target="opt-in (--depth-cue); 60 depth frames/s, part of evproc detect's budget"))
+    return out
 
 
 def _bench_3d(cfg: DetectionConfig, repeats: int) -> list[BenchRow]:
