@@ -202,9 +202,33 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
+def _so3_exp_floats(x: float, y: float, z: float) -> np.ndarray:
+    """`so3_exp` of one rotation vector with plain floats (Rodrigues)."""
+    phi2 = x * x + y * y + z * z
+    if phi2 < 1e-8:
+        a, b = 1.0 - phi2 / 6.0, 0.5 - phi2 / 24.0
+    else:
+        phi = math.sqrt(phi2)
+        a, b = math.sin(phi) / phi, (1.0 - math.cos(phi)) / phi2
+    xx, yy, zz, xy, xz, yz = b * x * x, b * y * y, b * z * z, b * x * y, b * x * z, b * y * z
+    return np.array([[1.0 - yy - zz, xy - a * z, xz + a * y],
+                     [xy + a * z, 1.0 - xx - zz, yz - a * x],
+                     [xz - a * y, yz + a * x, 1.0 - xx - yy]])
+
+
 def slerp(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
-    """Geodesic interpolation `R0 · exp(s · log(R0ᵀ R1))`, s in [0, 1] (s outside extrapolates)."""
-    return R0 @ so3_exp(s * so3_log(R0.T @ R1))
+    """Geodesic interpolation `R0 · exp(s · log(R0ᵀ R1))`, s in [0, 1] (s outside extrapolates).
+    One pair of matrices takes a plain-float path (the synchroniser calls this per window); the
+    relative rotation near π takes `so3_log`'s careful one."""
+    D = R0.T @ R1
+    if D.shape == (3, 3):
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = D.tolist()
+        phi = math.acos(max(-1.0, min(1.0, (d00 + d11 + d22 - 1.0) / 2.0)))
+        if phi < math.pi - 1e-3:
+            f = 0.5 * (1.0 + phi * phi / 6.0) if phi < 1e-4 else phi / (2.0 * math.sin(phi))
+            f *= s
+            return R0 @ _so3_exp_floats(f * (d21 - d12), f * (d02 - d20), f * (d10 - d01))
+    return R0 @ so3_exp(s * so3_log(D))
 
 
 def integrate_gyro(t_ns: np.ndarray, omega: np.ndarray) -> np.ndarray:

@@ -295,14 +295,15 @@ class CompensationPipeline:
     """Log → windows → compensation. Iterate it once for `WindowResult`s."""
 
     def __init__(self, log_: Log, cfg: CompensationConfig, *, with_depth: bool = False, odometry: bool = False,
-                 ground_truth: bool = False, density: bool = True) -> None:
+                 ground_truth: bool = False, density: bool = True, depth_pose: bool = False) -> None:
         """`with_depth`, `odometry`, `ground_truth`: streams a later stage needs too (`build_setup`);
-        `density=False`: no density metrics per window (`Compensator`)."""
+        `density=False`: no density metrics per window (`Compensator`); `depth_pose`: the pose at
+        each window's depth frame too (`Window.depth_odometry`)."""
         self.log = log_
         self.setup = build_setup(log_, cfg, with_depth=with_depth, odometry=odometry, ground_truth=ground_truth)
         self.cfg = self.setup.cfg
         with_labels = "event_labels" in self.setup.kinds
-        self.sync = Synchronizer(SyncParams.from_config(self.cfg, with_labels=with_labels))
+        self.sync = Synchronizer(SyncParams.from_config(self.cfg, with_labels=with_labels, depth_pose=depth_pose))
         self.compensator = Compensator(self.setup.calibration, self.cfg, density=density)
         self.stats = PipelineStats()
         self.reader_process = False
@@ -489,7 +490,8 @@ class DetectionPipeline:
             raise UsageError(f"unknown threshold method {det_cfg.threshold.method!r} "
                              f"(choose from {', '.join(THRESHOLD_METHODS)})")
         self.compensation = CompensationPipeline(log_, dataclasses.replace(cfg, methods=(method,)),
-                                                 with_depth=True, odometry=True, ground_truth=True, density=False)
+                                                 with_depth=True, odometry=True, ground_truth=True, density=False,
+                                                 depth_pose=det_cfg.depth_cue.enabled)
         self.log = log_
         self.cfg = self.compensation.cfg
         self.det_cfg = det_cfg

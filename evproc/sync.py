@@ -61,8 +61,9 @@ class Window:
     obstacles: ObstacleSet | None = None
     """Latest ground-truth obstacle set at or before `t_end_ns`."""
     depth_odometry: Odometry | None = None
-    """Pose/velocity at the depth frame's own time `depth.t_ns` (as `odometry`), None without depth
-    or pose. The depth-motion cue compares depth frames through these poses."""
+    """Pose/velocity at the depth frame's own time `depth.t_ns` (as `odometry`) when
+    `SyncParams.depth_pose`, else None (also without depth or pose). The depth-motion cue compares
+    depth frames through these poses."""
 
 
 @dataclass
@@ -98,6 +99,8 @@ class SyncParams:
     plus slack for message latency). Must be >= `depth_max_dt_ns`."""
     with_labels: bool = False
     """Pair each events message with its `EventLabels` message (same stamp)."""
+    depth_pose: bool = False
+    """Also interpolate the pose at each window's depth frame (`Window.depth_odometry`)."""
 
     def __post_init__(self) -> None:
         if (self.window_ns is None) == (self.batch_events is None):
@@ -112,7 +115,7 @@ class SyncParams:
             raise UsageError("imu_history must be >= 0")
 
     @staticmethod
-    def from_config(cfg: CompensationConfig, with_labels: bool = False) -> SyncParams:
+    def from_config(cfg: CompensationConfig, with_labels: bool = False, depth_pose: bool = False) -> SyncParams:
         """Parameters from the `compensation` config section (ms → ns)."""
 
         def ns(ms: float) -> int:
@@ -127,6 +130,7 @@ class SyncParams:
             odometry_max_gap_ns=ns(cfg.odometry_max_gap_ms),
             lookahead_ns=ns(cfg.lookahead_ms),
             with_labels=with_labels,
+            depth_pose=depth_pose,
         )
 
 
@@ -380,7 +384,7 @@ class Synchronizer:
         depth = self._depth_for(t_end)
         odom = self._odometry_for(t_end)
         depth_odom = None
-        if depth is not None and self._odom:
+        if self.p.depth_pose and depth is not None and self._odom:
             depth_odom = odom if depth.t_ns == t_end else self._odometry_for(int(depth.t_ns))
         segment = None
         for s in self._segments:
@@ -497,8 +501,8 @@ class Synchronizer:
             self._imu.popleft()
         while self._depth and self._depth[0].t_ns < end - self.p.depth_max_dt_ns:
             self._depth.popleft()
-        # odometry: also back to the oldest depth frame a window may take (its pose, `depth_odometry`)
-        odom_end = end - self.p.depth_max_dt_ns
+        # odometry: with `depth_pose` also back to the oldest depth frame a window may take
+        odom_end = end - self.p.depth_max_dt_ns if self.p.depth_pose else end
         while len(self._odom) >= 2 and self._odom[1].t_ns <= odom_end:
             self._odom.popleft()
         for buf in (self._segments, self._obstacles):

@@ -51,6 +51,20 @@ def test_quaternion_ros_order():
         g.quat_to_matrix([0, 0, 0, 0])
 
 
+def test_slerp_float_path_matches_the_matrix_path():
+    """The plain-float path of one pair (used per window) equals exp(s·log(R0ᵀR1)) with the
+    vectorised so3_log/so3_exp, from tiny angles to just below π (where so3_log takes over)."""
+    rng = np.random.default_rng(4)
+    for angle in (0.0, 1e-6, 1e-3, 0.3, 2.0, np.pi - 2e-3, np.pi - 1e-4):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R0 = g.so3_exp(rng.normal(size=3))
+        R1 = R0 @ g.so3_exp(angle * axis)
+        for s in (0.0, 0.3, 1.0, 1.5):
+            ref = R0 @ g.so3_exp(s * g.so3_log(R0.T @ R1)[None])[0]
+            np.testing.assert_allclose(g.slerp(R0, R1, s), ref, atol=1e-9)
+
+
 def test_slerp_midpoint():
     np.testing.assert_allclose(g.slerp(np.eye(3), rz(1.0), 0.5), rz(0.5), atol=1e-12)
     np.testing.assert_allclose(g.slerp(rz(0.2), rz(1.0), 0.25), rz(0.4), atol=1e-12)

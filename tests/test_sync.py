@@ -124,7 +124,8 @@ def test_depth_frames_get_the_pose_at_their_own_time():
     """`depth_odometry` is the pose interpolated at the depth frame's stamp (up to 25 ms from the
     window end, before or after it), not at the window end."""
     rng = np.random.default_rng(6)
-    wins, _ = run(sensor_stream(300 * MS, rng, odom_ns=7 * MS), window_ns=10 * MS)
+    wins, _ = run(sensor_stream(300 * MS, rng, odom_ns=7 * MS), window_ns=10 * MS, depth_pose=True)
+    assert all(w.depth_odometry is None for w in run(sensor_stream(100 * MS, rng), window_ns=10 * MS)[0])
     offsets = []
     for w in wins:
         if w.depth is None:
