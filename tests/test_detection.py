@@ -203,7 +203,8 @@ def test_detect_on_no_events():
 
 def test_bench_rows():
     rows = bench_run(quick=True)
-    assert len(rows) == 6 and all(isinstance(r, BenchRow) and r.value > 0 for r in rows)
+    assert len(rows) == 8 and all(isinstance(r, BenchRow) and r.value > 0 for r in rows)
+    assert {r.name for r in rows} >= {"depth_cue_ms_per_depth_frame_static", "depth_cue_ms_per_depth_frame_ball"}
     assert all(r.unit == "ms" and r.stage == "detection" for r in rows)
     assert all(r.ratio is not None for r in rows if r.name.startswith("detect_"))
 
