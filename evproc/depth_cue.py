@@ -34,6 +34,8 @@ import numpy as np
 
 from evproc.config import DepthCueConfig
 from evproc.detection import Detection, _canonical
+from evproc.errors import UsageError
+from evproc.geometry import distort_normalized
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,12 +61,20 @@ class ApproachRegion:
 
 
 def approach_speed(
-    current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, min_filter_px: int
+    current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, min_filter_px: int,
+    D_depth: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Per-pixel approach speed (m/s, H×W float32, NaN where unknown) of `current` against
-    `previous` (steps 1–3 of the module doc). `rays`: (H·W, 3) rays of the depth pixels, z = 1."""
+    """Per-pixel approach speed (m/s, H×W float32, NaN where unknown) of `current` against the
+    older `previous` (steps 1–3 of the module doc). `rays`: (H·W, 3) undistorted rays of the depth
+    pixels, z = 1; `D_depth`: the depth camera's plumb_bob coefficients (None or zeros: rectified).
+    Depths ≤ 0 or NaN are invalid."""
+    dt_s = (current.t_ns - previous.t_ns) * 1e-9
+    if not dt_s > 0:
+        raise UsageError(f"depth cue: the older frame ({previous.t_ns} ns) must precede the current one "
+                         f"({current.t_ns} ns)")
     h, w = current.depth_m.shape
-    d = current.depth_m.astype(np.float32, copy=False)
+    d = current.depth_m.astype(np.float32, copy=True)
+    d[~(d > 0)] = np.nan
     R = previous.R_world_depth.T @ current.R_world_depth
     t = previous.R_world_depth.T @ (current.p_world_depth_m - previous.p_world_depth_m)
     # P_j = d·(R ray) + t, per axis on H×W images (one cv2.transform for R ray)
@@ -74,29 +84,33 @@ def approach_speed(
     Z = Rray[..., 2] * d + np.float32(t[2])
     with np.errstate(invalid="ignore", divide="ignore"):
         inv_z = np.float32(1.0) / Z
-        u = X * (inv_z * np.float32(K_depth[0, 0])) + np.float32(K_depth[0, 2])
-        v = Y * (inv_z * np.float32(K_depth[1, 1])) + np.float32(K_depth[1, 2])
+        xn, yn = X * inv_z, Y * inv_z
+    if D_depth is not None and np.any(np.asarray(D_depth) != 0):  # raw pixels of a distorted image
+        xn, yn = distort_normalized(xn, yn, D_depth)
+    u = (xn * np.float32(K_depth[0, 0]) + np.float32(K_depth[0, 2])).astype(np.float32, copy=False)
+    v = (yn * np.float32(K_depth[1, 1]) + np.float32(K_depth[1, 2])).astype(np.float32, copy=False)
     prev = previous.depth_m.astype(np.float32, copy=True)
-    prev[np.isnan(prev)] = np.inf
+    prev[~(prev > 0)] = np.inf  # invalid: no prediction there (NaN after the subtraction)
     if min_filter_px >= 2:
         prev = cv2.erode(prev, np.ones((min_filter_px, min_filter_px), np.uint8))
-    u[~np.isfinite(u)] = -1.0  # NaN depth or behind the camera: off the image
+    u[~np.isfinite(u)] = -1.0  # NaN depth: off the image (points behind the camera: masked below)
     v[~np.isfinite(v)] = -1.0
     sampled = cv2.remap(prev, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=float("nan"))
-    dt_s = (current.t_ns - previous.t_ns) * 1e-9
     speed = (sampled - Z) * np.float32(1.0 / dt_s)
     speed[~np.isfinite(speed) | ~(Z > 0)] = np.nan  # inf (no depth there), NaN depth
     return speed
 
 
 def approach_regions(
-    current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, cfg: DepthCueConfig
+    current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, cfg: DepthCueConfig,
+    D_depth: np.ndarray | None = None,
 ) -> list[ApproachRegion]:
-    """Regions of `current` coming closer faster than the static scene (module doc), largest first."""
+    """Regions of `current` coming closer faster than the static scene (module doc), largest first
+    (arguments as `approach_speed`)."""
     h, w = current.depth_m.shape
+    speed = approach_speed(current, previous, rays, K_depth, cfg.min_filter_px, D_depth)
     dt_s = (current.t_ns - previous.t_ns) * 1e-9
-    speed = approach_speed(current, previous, rays, K_depth, cfg.min_filter_px)
     depth = current.depth_m
     need = depth * np.float32(cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel / dt_s)
     np.maximum(need, np.float32(cfg.min_speed_m_s), out=need)
@@ -111,7 +125,7 @@ def approach_regions(
         mask[:, -b:] = 0
     if not cv2.countNonZero(mask):
         return []
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
     out: list[ApproachRegion] = []
     for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1:
         if stats[i, cv2.CC_STAT_AREA] < cfg.min_area_px:
@@ -159,12 +173,22 @@ def to_detection(
 
 class DepthMotionCue:
     """Runs `approach_regions` on each new depth frame against the buffered one closest to
-    `cfg.baseline_ms` earlier (at least half of it). `rays`, `K_depth`: the depth camera's."""
+    `cfg.baseline_ms` earlier (at least half of it). `rays`, `K_depth`, `D_depth`: the depth
+    camera's (as `approach_speed`). Raises `UsageError` on an unusable configuration."""
 
-    def __init__(self, cfg: DepthCueConfig, rays: np.ndarray, K_depth: np.ndarray) -> None:
+    def __init__(self, cfg: DepthCueConfig, rays: np.ndarray, K_depth: np.ndarray,
+                 D_depth: np.ndarray | None = None) -> None:
+        if not cfg.baseline_ms > 0:
+            raise UsageError(f"detection.depth_cue.baseline_ms must be > 0, got {cfg.baseline_ms}")
+        if cfg.max_regions < 1:
+            raise UsageError(f"detection.depth_cue.max_regions must be >= 1, got {cfg.max_regions}")
+        if cfg.min_filter_px >= 2 and cfg.min_filter_px % 2 == 0:
+            raise UsageError(f"detection.depth_cue.min_filter_px must be odd (a centred square), "
+                             f"got {cfg.min_filter_px}")
         self.cfg = cfg
         self.rays = np.asarray(rays, dtype=np.float32)
         self.K_depth = np.asarray(K_depth, dtype=np.float64)
+        self.D_depth = None if D_depth is None else np.asarray(D_depth, dtype=np.float64)
         self._frames: deque[DepthPose] = deque()
         self._last: tuple[int, list[ApproachRegion]] | None = None
         self.frames_compared = 0
@@ -181,7 +205,7 @@ class DepthMotionCue:
         found: list[ApproachRegion] = []
         if older:
             prev = min(older, key=lambda f: abs(frame.t_ns - f.t_ns - base_ns))
-            found = approach_regions(frame, prev, self.rays, self.K_depth, self.cfg)
+            found = approach_regions(frame, prev, self.rays, self.K_depth, self.cfg, self.D_depth)
             self.frames_compared += 1
         if not self._frames or frame.t_ns > self._frames[-1].t_ns:
             self._frames.append(frame)

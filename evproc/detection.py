@@ -29,7 +29,8 @@ class Detection:
 
     `width_px` is the long side, along the direction `angle_deg` (degrees from +x toward +y, i.e.
     clockwise on screen, in (−90, 90]); `height_px` is the short side. Sides measure pixel extent
-    (a single pixel is 1×1). `label` is the component's value in `DetectionResult.labels`;
+    (a single pixel is 1×1). `label` is the component's value in `DetectionResult.labels` (0 for
+    the depth-motion cue's, which have no component there);
     `bbox` = (x0, y0, w, h) its axis-aligned pixel bounds.
     """
 

@@ -22,7 +22,7 @@ _UNDISTORT_CRITERIA = (3, 200, 1e-9)  # cv2.TERM_CRITERIA_COUNT + EPS, max itera
 # ---------------------------------------------------------------- camera model
 
 
-def _plumb_bob(camera: CameraModel) -> np.ndarray:
+def plumb_bob(camera: CameraModel) -> np.ndarray:
     """The five plumb_bob coefficients (k1, k2, p1, p2, k3), zero-padded."""
     if camera.distortion_model not in ("plumb_bob", "rational_polynomial", ""):
         raise InputError(f"unsupported distortion model {camera.distortion_model!r} (plumb_bob only)")
@@ -64,7 +64,7 @@ def project_points(
         xn = np.where(in_front, P[:, 0] / z, np.nan)
         yn = np.where(in_front, P[:, 1] / z, np.nan)
     if distort:
-        xn, yn = distort_normalized(xn, yn, _plumb_bob(camera))
+        xn, yn = distort_normalized(xn, yn, plumb_bob(camera))
     return camera.fx * xn + camera.cx, camera.fy * yn + camera.cy, in_front
 
 
@@ -78,7 +78,7 @@ def undistort_points(camera: CameraModel, x: np.ndarray, y: np.ndarray) -> tuple
     pts = np.stack([np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()], axis=1)
     K = np.asarray(camera.K, dtype=np.float64)
     out = cv2.undistortPoints(
-        pts.reshape(-1, 1, 2), K, _plumb_bob(camera), None, K, criteria=_UNDISTORT_CRITERIA
+        pts.reshape(-1, 1, 2), K, plumb_bob(camera), None, K, criteria=_UNDISTORT_CRITERIA
     ).reshape(-1, 2)
     shape = np.shape(x)
     return out[:, 0].reshape(shape), out[:, 1].reshape(shape)

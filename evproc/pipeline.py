@@ -34,7 +34,7 @@ from evproc.config import CompensationConfig, DetectionConfig
 from evproc.depth_cue import DepthMotionCue, DepthPose, to_detection
 from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
-from evproc.geometry import so3_exp
+from evproc.geometry import plumb_bob, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
 from evproc.reader_process import can_fork, read_ahead
 from evproc.sync import LABEL_MISSING, Synchronizer, SyncParams, Window
@@ -536,7 +536,7 @@ class DetectionPipeline:
             if setup.depth is None or dcam is None or not self.has_pose:
                 self.notes.append("depth cue: needs a usable depth stream and odometry, not used")
             else:
-                self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K)
+                self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K, plumb_bob(dcam))
 
     def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray) -> list[Detection]:
         """The depth-motion cue's regions of the window's depth frame as rectangles in the event
@@ -640,7 +640,12 @@ class DetectionPipeline:
         out = self.compensation.summary()
         out["method"] = self.method
         out["threshold"] = self.det_cfg.threshold.method
-        out["notes"] = list(out["notes"]) + self.notes  # type: ignore[arg-type]
+        notes = list(self.notes)
+        if self.depth_cue is not None and self.stats.depth_cue_frames == 0 and self.stats.windows_detected:
+            b = self.det_cfg.depth_cue.baseline_ms
+            notes.append(f"depth cue: no two depth frames {0.5 * b:g}-{1.5 * b:g} ms apart with poses, "
+                         "nothing compared (detection.depth_cue.baseline_ms)")
+        out["notes"] = list(out["notes"]) + notes  # type: ignore[arg-type]
         out["detection"] = dataclasses.asdict(self.stats)
         out["tracks_alive_at_end"] = len(self._alive)
         out["ground_truth"] = self.ground_truth

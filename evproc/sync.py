@@ -366,8 +366,11 @@ class Synchronizer:
     # ------------------------------------------------------------------ output
 
     def _due(self) -> bool:
-        """The oldest closed window can be built: the log has passed its end by the lookahead."""
-        return bool(self._pending) and self._now > self._pending[0].t_end_ns + self.p.lookahead_ns  # type: ignore[operator]
+        """The oldest closed window can be built: the log has passed its end by the lookahead
+        (with `depth_pose`, plus the depth tolerance: the pose is interpolated at a depth frame up
+        to that much after the window's end, so the odometry after it must be in)."""
+        wait = self.p.lookahead_ns + (self.p.depth_max_dt_ns if self.p.depth_pose else 0)
+        return bool(self._pending) and self._now > self._pending[0].t_end_ns + wait  # type: ignore[operator]
 
     def _release(self, final: bool) -> Iterator[Window]:
         while self._pending and (final or self._due()):
@@ -384,7 +387,7 @@ class Synchronizer:
         depth = self._depth_for(t_end)
         odom = self._odometry_for(t_end)
         depth_odom = None
-        if self.p.depth_pose and depth is not None and self._odom:
+        if self.p.depth_pose and depth is not None:
             depth_odom = odom if depth.t_ns == t_end else self._odometry_for(int(depth.t_ns))
         segment = None
         for s in self._segments:

@@ -111,3 +111,44 @@ def test_cue_compares_with_the_frame_about_the_baseline_before_and_forgets_older
     assert all(len(f) == 1 for f in found[6:])
     again = cue.regions(render(29 / 60.0, ball_at(29 / 60.0), noise_rel=0.01, seed=29))
     assert again is found[-1]  # a window sharing the depth frame gets the same regions
+
+
+def test_distorted_depth_camera_still_scene_gives_nothing():
+    """A depth camera with lens distortion: rays are undistorted, the older image is sampled at
+    the distorted projection. Two identical frames from one pose: zero speed, no region."""
+    from evproc.compensation import DepthRegistration
+    from evproc.types import CameraModel
+
+    D = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    cam = CameraModel(W, H, K, D, "plumb_bob", "depth")
+    rays = DepthRegistration.create(cam, cam, np.eye(3), np.zeros(3)).rays
+    depth = np.full((H, W), 15.0, np.float32)
+    depth[20:160, 20:220] = 2.0  # a box before the wall, out to where the distortion is large
+    a = DepthPose(0, depth, np.eye(3), np.zeros(3))
+    b = DepthPose(100 * MS, depth.copy(), np.eye(3), np.zeros(3))
+    cfg = DepthCueConfig(enabled=True)
+    s = approach_speed(b, a, rays.astype(np.float32), K, 1, D)
+    assert np.nanmax(np.abs(s)) < 1e-3
+    assert approach_regions(b, a, rays, K, cfg, D) == []
+    # ignoring the distortion samples the box's edges off by pixels
+    assert approach_regions(b, a, rays, K, DepthCueConfig(enabled=True, min_filter_px=1)) != []
+    assert approach_regions(b, a, rays, K, DepthCueConfig(enabled=True, min_filter_px=1), D) == []
+
+
+def test_invalid_depth_time_order_and_config_are_refused_or_ignored():
+    from evproc.errors import UsageError
+
+    cur, prev = render(0.2), render(0.1)
+    zero = cur.depth_m.copy()
+    zero[80:100, 100:120] = 0.0  # zero depth is invalid, not an obstacle at 0 m
+    cur0 = DepthPose(cur.t_ns, zero, cur.R_world_depth, cur.p_world_depth_m)
+    cfg = DepthCueConfig(enabled=True)
+    assert approach_regions(cur0, prev, RAYS, K, cfg) == []
+    assert np.isnan(approach_speed(cur0, prev, RAYS.astype(np.float32), K, 5)[80:100, 100:120]).all()
+    with pytest.raises(UsageError, match="precede"):
+        approach_speed(prev, cur, RAYS.astype(np.float32), K, 5)
+    with pytest.raises(UsageError, match="precede"):
+        approach_speed(cur, cur, RAYS.astype(np.float32), K, 5)
+    for bad in (dict(baseline_ms=0.0), dict(max_regions=0), dict(min_filter_px=4)):
+        with pytest.raises(UsageError):
+            DepthMotionCue(DepthCueConfig(enabled=True, **bad), RAYS, K)

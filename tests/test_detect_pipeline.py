@@ -204,3 +204,23 @@ def test_bad_method_names(ball_log):
         cfg.threshold.method = "otsu"
         with pytest.raises(UsageError, match="threshold method"):
             DetectionPipeline(L, CompensationConfig(), cfg, "none")
+
+
+def test_depth_cue_says_when_it_compared_nothing(ball_log):
+    from evproc.config import DepthCueConfig
+
+    _, pipe = run(ball_log, depth_cue=DepthCueConfig(enabled=True, baseline_ms=1000.0))  # 100 ms of log
+    assert pipe.stats.depth_cue_frames == 0 and pipe.stats.detections_depth_cue == 0
+    assert any("depth cue: no two depth frames 500-1500 ms apart" in n for n in pipe.summary()["notes"])
+    _, pipe = run(ball_log, depth_cue=DepthCueConfig(enabled=True))
+    assert pipe.stats.depth_cue_frames >= 3
+    assert not any(n.startswith("depth cue") for n in pipe.summary()["notes"])
+
+
+def test_depth_cue_without_depth_says_so(tmp_path):
+    from evproc.config import DepthCueConfig
+
+    log = write_ball_log(tmp_path / "nodepth.mcap", depth=False)
+    _, pipe = run(log, depth_cue=DepthCueConfig(enabled=True))
+    assert pipe.depth_cue is None
+    assert any("depth cue: needs a usable depth stream and odometry" in n for n in pipe.summary()["notes"])

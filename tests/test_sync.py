@@ -140,6 +140,32 @@ def test_depth_frames_get_the_pose_at_their_own_time():
     assert min(offsets) < -3 * MS and max(offsets) > 3 * MS  # frames before and after the window end
 
 
+def test_depth_pose_is_interpolated_with_slow_odometry():
+    """Odometry at 22 Hz carrying no velocity: a depth frame up to 25 ms after a window's end
+    still gets its pose interpolated (windows wait for the odometry after it), never
+    extrapolated with the (zero) velocity."""
+    import dataclasses
+
+    rng = np.random.default_rng(7)
+
+    def stream():
+        for kind, item in sensor_stream(600 * MS, rng, odom_ns=45 * MS, depth_ns=33_333_333):
+            if kind == "odometry":
+                item = dataclasses.replace(item, v_world_m_s=np.zeros(3), omega_body=np.zeros(3))
+            yield kind, item
+
+    wins, _ = run(stream(), window_ns=10 * MS, depth_pose=True)
+    checked = 0
+    for w in wins[:-5]:  # the last windows have no odometry after them
+        if w.depth is None:
+            continue
+        s = (w.depth.t_ns - T0) * 1e-9
+        np.testing.assert_allclose(w.depth_odometry.p_world_m, [s, 0, 0], atol=1e-9)
+        np.testing.assert_allclose(so3_log(w.depth_odometry.R_world_body), [0, 0, 0.5 * s], atol=1e-9)
+        checked += 1
+    assert checked > 30
+
+
 def test_interpolate_odometry_slerp_halfway():
     a = Odometry(0, np.zeros(3), np.eye(3), np.zeros(3))
     b = Odometry(100, np.array([2.0, 0, 0]), so3_exp(np.array([0, 1.0, 0])), np.array([1.0, 0, 0]))
