@@ -452,6 +452,23 @@ class McapBackend(Backend):
             handle.close()
 
 
+_DB_ERRORS = (sqlite3.DatabaseError, UnicodeDecodeError)
+"""What a damaged `.db3` raises: sqlite's errors, and invalid UTF-8 in the error messages sqlite
+writes about a damaged schema (Python decodes them)."""
+
+
+def _decode_text(raw: bytes) -> str:
+    """sqlite text → str; damaged bytes become U+FFFD instead of an exception."""
+    return raw.decode("utf-8", "replace")
+
+
+def _connect_ro(path: Path) -> sqlite3.Connection:
+    """Read-only connection whose text columns never raise on invalid UTF-8 (a damaged file)."""
+    db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    db.text_factory = _decode_text
+    return db
+
+
 class SqliteBackend(Backend):
     """ROS 2 bag sqlite3 storage (`.db3` files; schema of rosbag2 versions 1–9)."""
 
@@ -468,10 +485,10 @@ class SqliteBackend(Backend):
         self._copies: list[Path] = []
         for path in files:
             try:
-                db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+                db = _connect_ro(path)
                 try:
                     tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-                except sqlite3.DatabaseError:
+                except _DB_ERRORS:
                     db.close()
                     db = self._open_truncated(path)
                     tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -497,7 +514,7 @@ class SqliteBackend(Backend):
                     rows = db.execute(
                         "SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) FROM messages GROUP BY topic_id"
                     ).fetchall()
-                except sqlite3.DatabaseError as exc:
+                except _DB_ERRORS as exc:
                     rows = self._scan_damaged(db, path, exc)
                 else:
                     if path in self._damaged:  # header repaired and every row readable
@@ -507,7 +524,7 @@ class SqliteBackend(Backend):
                         self.topics[ids[tid]].count += count
                         starts.append(tmin)
                         ends.append(tmax)
-            except sqlite3.DatabaseError as exc:
+            except _DB_ERRORS as exc:
                 raise LogFormatError(f"not a readable rosbag2 sqlite3 file: {exc}", path) from None
             self._dbs.append(db)
             self._ids.append(ids)
@@ -532,7 +549,7 @@ class SqliteBackend(Backend):
                 while block := src.read(1 << 20):
                     dst.write(block)
         self._damaged.add(path)
-        return sqlite3.connect(f"file:{copy}?mode=ro", uri=True)
+        return _connect_ro(copy)
 
     def _scan_damaged(self, db: sqlite3.Connection, path: Path, exc: Exception) -> list[tuple[int, int, int, int]]:
         """Per-topic (id, count, min, max) of the rows readable in storage order before the damage."""
@@ -547,7 +564,7 @@ class SqliteBackend(Backend):
                 entry[0] += 1
                 entry[1], entry[2] = min(entry[1], t_ns), max(entry[2], t_ns)
                 read += 1
-        except sqlite3.DatabaseError:
+        except _DB_ERRORS:
             pass
         text = f"damaged sqlite3 storage ({exc}); read the first {read} messages in storage order, the rest is lost"
         self.damage = "; ".join(filter(None, [self.damage, f"{path.name}: {text}"]))
@@ -565,7 +582,7 @@ class SqliteBackend(Backend):
             for tid, t_ns, data in db.execute(query, wanted):
                 if tid in ids and isinstance(t_ns, int) and isinstance(data, bytes):
                     yield ids[tid], int(t_ns), data
-        except sqlite3.DatabaseError:
+        except _DB_ERRORS:
             if not damaged:
                 raise
 
