@@ -19,7 +19,7 @@ import numpy as np
 
 from evproc.config import CollisionConfig, DepthLookupConfig, DetectionConfig, TrackerConfig
 from evproc.detection import Detection, DetectionResult, detect
-from evproc.errors import InputError
+from evproc.errors import InputError, UsageError
 from evproc.geometry import pinhole_rays, project_points
 from evproc.types import CameraModel
 
@@ -237,6 +237,34 @@ def locate(
     p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam,
                                                                             dtype=np.float64)
     return Located(z, float(radius), p_cam, p_world)
+
+
+def locate_points(
+    points_world_m: np.ndarray,
+    K: np.ndarray,
+    R_world_cam: np.ndarray,
+    p_world_cam: np.ndarray,
+    cfg: DepthLookupConfig,
+) -> Located | None:
+    """The centre of an obstacle whose visible surface points are known (W, m; the depth-motion
+    cue's regions), seen from the camera at (`R_world_cam`, `p_world_cam`): as `locate`, with the
+    points instead of a depth lookup. z = median depth in C; surface point on the bearing of the
+    points' mean image position at z; radius r = √2·RMS of the points' distance from that bearing
+    (a uniformly seen disc of radius r has RMS r/√2; independent of pixel size); centre =
+    surface point + `centre_offset_factor`·r along the bearing. None when no point is in front."""
+    R = np.asarray(R_world_cam, dtype=np.float64)
+    P = (np.asarray(points_world_m, dtype=np.float64) - np.asarray(p_world_cam, dtype=np.float64)) @ R
+    P = P[P[:, 2] > 1e-3]
+    if P.shape[0] == 0:
+        return None
+    K = np.asarray(K, dtype=np.float64)
+    z = float(np.median(P[:, 2]))
+    xn, yn = float(np.mean(P[:, 0] / P[:, 2])), float(np.mean(P[:, 1] / P[:, 2]))
+    b = np.array([xn, yn, 1.0]) / np.sqrt(xn * xn + yn * yn + 1.0)
+    lateral = P - np.outer(P @ b, b)
+    radius = float(np.sqrt(2.0 * np.mean(np.einsum("ij,ij->i", lateral, lateral))))
+    p_cam = z * np.array([xn, yn, 1.0]) + cfg.centre_offset_factor * radius * b
+    return Located(z, radius, p_cam, R @ p_cam + np.asarray(p_world_cam, dtype=np.float64))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -536,13 +564,15 @@ class Perception:
         p_uav_world_m: np.ndarray,
         v_uav_world_m_s: np.ndarray,
         extra_detections: Sequence[Detection] = (),
+        extra_located: Sequence[Located | None] | None = None,
     ) -> WindowPerception:
         """One window. `x, y, t_ns`: compensated events (undistorted px); `depth_m`: z-depth on
         the undistorted grid, or a function returning it (called only when there are detections:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
         in W for the collision test. `extra_detections` (the depth-motion cue's) are appended to
-        the event detections and go through 3D, merging and tracking alike.
+        the event detections and go through 3D, merging and tracking alike; `extra_located`, when
+        given, is their 3D (`locate_points`) instead of the depth lookup.
         """
         result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
                         v_norm_m_s, self.cfg)
@@ -550,11 +580,17 @@ class Perception:
         if extra_detections:
             result = dataclasses.replace(result, detections=[*result.detections, *extra_detections])
         located: list[Located | None] = [None] * len(result.detections)
+        look_up = len(result.detections)  # those located with the depth lookup
+        if extra_located is not None:
+            if len(extra_located) != len(extra_detections):
+                raise UsageError("extra_located must have one entry per extra detection")
+            look_up = n_events
+            located[n_events:] = list(extra_located)
         if callable(depth_m):
-            depth_m = depth_m() if result.detections else None
+            depth_m = depth_m() if look_up else None
         if depth_m is not None:
-            located = [locate(d, depth_m, self.K, R_world_cam, p_world_cam, self.cfg.depth)
-                       for d in result.detections]
+            located[:look_up] = [locate(d, depth_m, self.K, R_world_cam, p_world_cam, self.cfg.depth)
+                                 for d in result.detections[:look_up]]
         inputs, duplicate_of = merge_duplicates(result.detections, located)
         tracks = self.tracker.update(
             t_end_ns, [(located[i].p_world_m, located[i].radius_m) for i in inputs])

@@ -313,3 +313,26 @@ def test_perception_on_a_crossing_ball():
                      p_uav_world_m=np.zeros(3), v_uav_world_m_s=np.zeros(3))
     assert o.located == [None] * len(o.result.detections)
     assert o.tracks[0].misses == 1 and o.detection_rows()[0]["depth_m"] is None
+
+
+def test_locate_points_finds_a_spheres_centre_and_radius_from_its_surface():
+    """The depth-motion cue's 3D: the visible surface points of a sphere (rendered depth) give its
+    centre within 5 cm and its radius within 10 %, from a camera that is turned and moved."""
+    from evproc.bench.detection import sphere_depth_image
+    from evproc.config import DepthLookupConfig
+    from evproc.geometry import so3_exp
+    from evproc.tracking import locate_points
+
+    K = np.array([[199.37, 0.0, 133.75], [0.0, 199.37, 113.99], [0.0, 0.0, 1.0]])
+    for centre_cam, radius in ((np.array([0.5, -0.2, 6.0]), 0.3), (np.array([-1.0, 0.4, 3.0]), 0.15)):
+        d = sphere_depth_image(K, 240, 180, centre_cam, radius, background_m=np.inf)
+        ys, xs = np.nonzero(np.isfinite(d))
+        z = d[ys, xs].astype(np.float64)
+        pts_cam = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        R_wc, p_wc = so3_exp(np.array([0.3, -0.5, 1.2])), np.array([4.0, -2.0, 1.0])
+        loc = locate_points(pts_cam @ R_wc.T + p_wc, K, R_wc, p_wc, DepthLookupConfig())
+        assert loc is not None
+        assert np.linalg.norm(loc.p_world_m - (R_wc @ centre_cam + p_wc)) < 0.05
+        assert loc.radius_m == pytest.approx(radius, rel=0.1)
+        np.testing.assert_allclose(loc.p_cam_m, centre_cam, atol=0.05)
+    assert locate_points(np.array([[0.0, 0.0, -1.0]]), K, np.eye(3), np.zeros(3), DepthLookupConfig()) is None
