@@ -20,8 +20,9 @@ depth frame k against the buffered frame j closest to `baseline_ms` earlier:
 Each region's pixels are returned as 3D points in W; `to_detection` projects them into the event
 camera at the window's end (its own pose: under fast rotation the few ms between the depth frame
 and the window end move the image by pixels) as an oriented rectangle in undistorted pixels, so it
-joins the event detections for 3D and tracking. Pure numpy/OpenCV; the stateful `DepthMotionCue` keeps only the last `baseline_ms` ×1.5
-of depth frames.
+joins the event detections for merging and tracking; its 3D comes from the region's points
+(`evproc.tracking.locate_points`). Pure numpy/OpenCV; the stateful `DepthMotionCue` keeps only
+the last `baseline_ms` ×1.5 of depth frames.
 """
 
 from __future__ import annotations
