@@ -1,25 +1,29 @@
 """Reading a log in a second process: the synchronised windows of `pipeline.CompensationPipeline`
 produced by a forked reader while this process computes (one core each).
 
-The reader opens the log anew and sends, over a one-way pipe: `("window", Window)`, `("log",
+The reader opens the log anew and sends, over a one-way pipe: `("window", Window, same_depth)`
+(a depth frame already sent with the previous window is not sent again: `same_depth` says to
+reuse it; two of five 10 ms windows share their 60 Hz frame, 173 kB each at 240×180), `("log",
 LogRecord)` (its log records, re-emitted here through this process's handlers, so captured or
 redirected logging sees them), and finally `("end", ReadStats, damage, SyncStats)` or `("error",
-...)`. A sender thread in the reader keeps up to `READ_AHEAD_WINDOWS` windows queued, so memory stays
-bounded. Either side's death is seen by the other: here through the process sentinel and EOF on
-the pipe (an `InputError`, never a hang), there through a broken pipe (it exits).
+...)`. It sends from its one thread: the pipe's buffer, enlarged to `PIPE_BYTES`, is the
+read-ahead (a few windows), so memory stays bounded. (A sender thread with a queue cost the
+reader 0.45 s more CPU per 10 s of log in GIL hand-overs than the whole pickling.) Either side's
+death is seen by the other: here through the process sentinel and EOF on the pipe (an
+`InputError`, never a hang), there through a broken pipe (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
 worker); elsewhere the caller reads in-process.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
 import os
-import queue
 import sys
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Any
 
 from evproc.errors import EvprocError, InputError
@@ -28,8 +32,9 @@ if TYPE_CHECKING:
     from evproc.io.reader import Log
     from evproc.sync import Synchronizer, Window
 
-READ_AHEAD_WINDOWS = 16
-"""Windows the reader process may be ahead of the computing one (bounds the memory)."""
+PIPE_BYTES = 1 << 20
+"""Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
+process may be this far ahead of the computing one, about four 10 ms windows with depth."""
 
 
 def can_fork() -> bool:
@@ -41,16 +46,16 @@ def can_fork() -> bool:
 
 
 class _SendHandler(logging.Handler):
-    """The reader's log records, formatted and handed to the sender."""
+    """The reader's log records, formatted and sent."""
 
-    def __init__(self, out: queue.Queue[tuple[str, Any]]) -> None:
+    def __init__(self, send: Callable[[tuple[str, Any]], None]) -> None:
         super().__init__()
-        self.out = out
+        self.send = send
 
     def emit(self, record: logging.LogRecord) -> None:
         record.msg, record.args = record.getMessage(), None  # picklable whatever the arguments
         record.exc_info = record.exc_text = None
-        self.out.put(("log", record))
+        self.send(("log", record))
 
 
 def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchronizer, send: Any, recv: Any) -> None:
@@ -62,36 +67,31 @@ def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchr
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's terminate() ends it at once
     recv.close()  # so that the parent's death breaks our pipe
-    out: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=READ_AHEAD_WINDOWS)
 
-    def sender() -> None:
-        while True:
-            msg = out.get()
-            try:
-                send.send(msg)
-            except (BrokenPipeError, EOFError, OSError):  # the parent is gone
-                os._exit(0)
-            except Exception as exc:  # noqa: BLE001 - an object that does not pickle
-                send.send(("error", "builtins", "RuntimeError", f"reader process: cannot send {msg[0]}: {exc}", None))
-                os._exit(1)
-            if msg[0] in ("end", "error"):
-                return
+    def put(msg: tuple[str, Any]) -> None:
+        try:
+            send.send(msg)
+        except (BrokenPipeError, EOFError, OSError):  # the parent is gone
+            os._exit(0)
+        except Exception as exc:  # noqa: BLE001 - an object that does not pickle
+            send.send(("error", "builtins", "RuntimeError", f"reader process: cannot send {msg[0]}: {exc}", None))
+            os._exit(1)
 
-    thread = threading.Thread(target=sender, name="evproc-reader-send", daemon=True)
-    thread.start()
     root = logging.getLogger()
     for handler in list(root.handlers):
         root.removeHandler(handler)
-    root.addHandler(_SendHandler(out))
+    root.addHandler(_SendHandler(put))
     try:
         with open_log(path, io_config) as L:
+            last_depth_ns = None
             for w in sync.windows(L.iter_streams(kinds)):
-                out.put(("window", w))
-            out.put(("end", L.stats, L.damage, sync.stats))
+                same = w.depth is not None and w.depth.t_ns == last_depth_ns
+                last_depth_ns = w.depth.t_ns if w.depth is not None else None
+                put(("window", dataclasses.replace(w, depth=None) if same else w, same))
+            put(("end", L.stats, L.damage, sync.stats))
     except BaseException as exc:  # noqa: BLE001 - sent to the parent, raised there
         cls = type(exc)
-        out.put(("error", cls.__module__, cls.__qualname__, getattr(exc, "message", str(exc)), getattr(exc, "path", None)))
-    thread.join()
+        put(("error", cls.__module__, cls.__qualname__, getattr(exc, "message", str(exc)), getattr(exc, "path", None)))
     send.close()
 
 
@@ -115,10 +115,18 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
 
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
+    try:
+        import fcntl
+
+        fcntl.fcntl(send.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except OSError:  # above /proc/sys/fs/pipe-max-size: the default buffer
+        pass
     proc = ctx.Process(target=_reader_main, args=(str(L.path), L.io_config, tuple(kinds), sync, send, recv),
                        name="evproc-reader", daemon=True)  # fmt: skip
     proc.start()
     send.close()  # only the reader writes: its death is EOF here
+
+    depth = None  # the last window's depth frame
 
     def died() -> InputError:
         return InputError(f"the reader process ended unexpectedly (exit code {proc.exitcode})", L.path)
@@ -136,7 +144,11 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
                 raise died() from None
             kind = msg[0]
             if kind == "window":
-                yield msg[1]
+                w, same_depth = msg[1], msg[2]
+                if same_depth:
+                    w = dataclasses.replace(w, depth=depth)
+                depth = w.depth
+                yield w
             elif kind == "log":
                 record = msg[1]
                 logging.getLogger(record.name).handle(record)

@@ -257,6 +257,10 @@ def _same_windows(a: list, b: list) -> None:
         for name in ("t_ns", "x", "y", "p"):
             assert np.array_equal(getattr(wa.events, name), getattr(wb.events, name))
         assert np.array_equal(wa.omega_imu, wb.omega_imu)
+        # depth frames shared by consecutive windows are sent once by the reader process
+        assert (wa.depth is None) == (wb.depth is None)
+        if wa.depth is not None:
+            assert wa.depth.t_ns == wb.depth.t_ns and np.array_equal(wa.depth.depth_m, wb.depth.depth_m)
         for m, (res, met) in ra.compensation.results.items():
             other, met_b = rb.compensation.results[m]
             assert np.array_equal(res.x, other.x) and met == met_b
@@ -293,6 +297,8 @@ def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path, forked
     ahead, pipe_a = run(path, read_ahead_process=True)
     here, pipe_h = run(path, read_ahead_process=False)
     _same_windows([r for r in ahead if r.compensation], [r for r in here if r.compensation])
+    depth_ns = [r.window.depth.t_ns for r in ahead if r.window.depth is not None]
+    assert len(set(depth_ns)) < len(depth_ns)  # some windows share their depth frame
     assert [r.skipped for r in ahead] == [r.skipped for r in here] and pipe_a.stats.windows_skipped_imu_gap > 0
     sa, sh = pipe_a.summary(), pipe_h.summary()
     assert (sa.pop("reader_process"), sh.pop("reader_process")) == (True, False)
