@@ -139,7 +139,7 @@ class CompensationConfig:
     """A window is processed once the log has passed its end by this much (ms): the depth
     tolerance plus slack for message latency. Memory grows with it."""
     read_ahead_process: bool = True
-    """Read and synchronise the log in a second process (forked; up to 16 windows ahead) while
+    """Read and synchronise the log in a second process (forked; a 1 MB pipe ahead) while
     this one computes. Off, or where fork is unavailable or the caller is itself a daemon process
     (Dask workers): one process. The results are the same either way."""
     imu_to_camera: str | None = None

@@ -7,8 +7,8 @@ reuse it; two of five 10 ms windows share their 60 Hz frame, 173 kB each at 240Ã
 LogRecord)` (its log records, re-emitted here through this process's handlers, so captured or
 redirected logging sees them), and finally `("end", ReadStats, damage, SyncStats)` or `("error",
 ...)`. It sends from its one thread: the pipe's buffer, enlarged to `PIPE_BYTES`, is the
-read-ahead (a few windows), so memory stays bounded. (A sender thread with a queue cost the
-reader 0.45 s more CPU per 10 s of log in GIL hand-overs than the whole pickling.) Either side's
+read-ahead (a few windows), so memory stays bounded. (Pickling in a sender thread fed by a
+queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) Either side's
 death is seen by the other: here through the process sentinel and EOF on the pipe (an
 `InputError`, never a hang), there through a broken pipe (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
