@@ -541,12 +541,12 @@ class DetectionPipeline:
                 self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K, plumb_bob(dcam))
 
     def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray
-                        ) -> tuple[list[Detection], list[Located | None]]:
+                        ) -> list[tuple[Detection, Located | None]]:
         """The depth-motion cue's regions of the window's depth frame as rectangles in the event
-        camera at the window end (pose `R_wc`, `p_wc`), and their 3D from their own points."""
+        camera at the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
         cue, reg, odo = self.depth_cue, self._registration, w.depth_odometry
         if cue is None or reg is None or w.depth is None or odo is None:
-            return [], []
+            return []
         R_wc_d = odo.R_world_body @ self.R_body_cam
         p_wc_d = odo.p_world_m + odo.R_world_body @ self.t_body_cam
         frame = DepthPose(int(w.depth.t_ns), w.depth.depth_m, R_wc_d @ reg.R_event_depth,
@@ -554,14 +554,12 @@ class DetectionPipeline:
         before = cue.frames_compared
         regions = cue.regions(frame)
         self.stats.depth_cue_frames += cue.frames_compared - before
-        dets: list[Detection] = []
-        located: list[Located | None] = []
+        out: list[tuple[Detection, Located | None]] = []
         for r in regions:
             d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, 0)
             if d is not None:
-                dets.append(d)
-                located.append(locate_points(r.points_world_m, self.K, R_wc, p_wc, self.det_cfg.depth))
-        return dets, located
+                out.append((d, locate_points(r.points_world_m, self.K, R_wc, p_wc, self.det_cfg.depth)))
+        return out
 
     def _depth_on_grid(self, w: Window) -> np.ndarray | None:
         """The window's depth frame registered into the event camera, on the undistorted grid.
@@ -601,7 +599,6 @@ class DetectionPipeline:
             else:
                 depth = None
                 st.windows_without_depth += odo is not None
-            cue_dets, cue_located = self._cue_detections(w, R_wc, p_wc) if p_wc is not None else ([], [])
             omega = res.omega_norm_rad_s if math.isfinite(res.omega_norm_rad_s) else 0.0
             speed = res.speed_m_s if math.isfinite(res.speed_m_s) else 0.0
             wp = self.perception.process(
@@ -610,7 +607,7 @@ class DetectionPipeline:
                 v_norm_m_s=speed, depth_m=depth, R_world_cam=R_wc,
                 p_world_cam=p_wc if p_wc is not None else np.zeros(3), p_uav_world_m=p_uav,
                 v_uav_world_m_s=v_uav,
-                extra_detections=cue_dets, extra_located=cue_located if self.depth_cue is not None else None)
+                extra=self._cue_detections(w, R_wc, p_wc) if p_wc is not None else ())
             st.detections += len(wp.result.detections)
             if wp.n_event_detections >= 0:
                 st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections

@@ -19,7 +19,7 @@ import numpy as np
 
 from evproc.config import CollisionConfig, DepthLookupConfig, DetectionConfig, TrackerConfig
 from evproc.detection import Detection, DetectionResult, detect
-from evproc.errors import InputError, UsageError
+from evproc.errors import InputError
 from evproc.geometry import pinhole_rays, project_points
 from evproc.types import CameraModel
 
@@ -563,41 +563,34 @@ class Perception:
         p_world_cam: np.ndarray,
         p_uav_world_m: np.ndarray,
         v_uav_world_m_s: np.ndarray,
-        extra_detections: Sequence[Detection] = (),
-        extra_located: Sequence[Located | None] | None = None,
+        extra: Sequence[tuple[Detection, Located | None]] = (),
     ) -> WindowPerception:
         """One window. `x, y, t_ns`: compensated events (undistorted px); `depth_m`: z-depth on
         the undistorted grid, or a function returning it (called only when there are detections:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
-        in W for the collision test. `extra_detections` (the depth-motion cue's) are appended to
-        the event detections and go through 3D, merging and tracking alike; `extra_located`, when
-        given, is their 3D (`locate_points`) instead of the depth lookup.
+        in W for the collision test. `extra`: detections found elsewhere (the depth-motion cue's)
+        with their 3D (`locate_points`), appended to the event detections for merging and tracking.
         """
         result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
                         v_norm_m_s, self.cfg)
         n_events = len(result.detections)
-        if extra_detections:
-            result = dataclasses.replace(result, detections=[*result.detections, *extra_detections])
-        located: list[Located | None] = [None] * len(result.detections)
-        look_up = len(result.detections)  # those located with the depth lookup
-        if extra_located is not None:
-            if len(extra_located) != len(extra_detections):
-                raise UsageError("extra_located must have one entry per extra detection")
-            look_up = n_events
-            located[n_events:] = list(extra_located)
+        located: list[Located | None] = [None] * n_events
         if callable(depth_m):
-            depth_m = depth_m() if look_up else None
+            depth_m = depth_m() if n_events else None
         if depth_m is not None:
-            located[:look_up] = [locate(d, depth_m, self.K, R_world_cam, p_world_cam, self.cfg.depth)
-                                 for d in result.detections[:look_up]]
+            located = [locate(d, depth_m, self.K, R_world_cam, p_world_cam, self.cfg.depth)
+                       for d in result.detections]
+        if extra:
+            result = dataclasses.replace(result, detections=[*result.detections, *(d for d, _ in extra)])
+            located += [loc for _, loc in extra]
         inputs, duplicate_of = merge_duplicates(result.detections, located)
         tracks = self.tracker.update(
             t_end_ns, [(located[i].p_world_m, located[i].radius_m) for i in inputs])
         collisions = [predict_collision(s.position_m, s.velocity_m_s, s.radius_m, p_uav_world_m,
                                         v_uav_world_m_s, self.cfg.collision) for s in tracks]
         return WindowPerception(window, int(t_end_ns), result, located, tracks, collisions,
-                                inputs, duplicate_of, n_events if extra_detections else -1)
+                                inputs, duplicate_of, n_events if extra else -1)
 
 
 def merge_duplicates(
