@@ -503,13 +503,17 @@ class Log:
             yield from self._iter_with_packets(by_topic, events_topic)
             return
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
-            for kind in by_topic[topic]:
-                try:
-                    item = self._convert(kind, topic, t_ns, raw)
-                except InputError as exc:  # a message that cannot be used (DecodeError, bad quaternion, ...)
-                    self._skip(topic, exc)
-                    continue
-                yield kind, item
+            yield from self._items(by_topic[topic], topic, t_ns, raw)
+
+    def _items(self, kinds: list[str], topic: str, t_ns: int, raw: bytes | memoryview) -> Iterator[tuple[str, Any]]:
+        """`(kind, item)` of one raw message for each kind read from its topic."""
+        for kind in kinds:
+            try:
+                item = self._convert(kind, topic, t_ns, raw)
+            except InputError as exc:  # a message that cannot be used (DecodeError, bad quaternion, ...)
+                self._skip(topic, exc)
+                continue
+            yield kind, item
 
     def _skip(self, topic: str, exc: InputError, n: int = 1) -> None:
         bad = self.stats.undecodable_messages
@@ -541,13 +545,7 @@ class Log:
                         events, triggers = decoded[id(pk)]
                         yield "events", self._clean_events(EventChunk(pk.stamp_ns, pk.frame_id, pk.width, pk.height, events, triggers))
                     continue
-                for kind in by_topic[topic]:
-                    try:
-                        item = self._convert(kind, topic, t_ns, raw)
-                    except InputError as exc:
-                        self._skip(topic, exc)
-                        continue
-                    yield kind, item
+                yield from self._items(by_topic[topic], topic, t_ns, raw)
             buffer.clear()
             packets.clear()
 
