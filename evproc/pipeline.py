@@ -46,7 +46,7 @@ from evproc.tracking import (
     locate_points,
     raw_pixel_map,
 )
-from evproc.types import LABEL_NOISE, LABEL_STATIC
+from evproc.types import LABEL_NOISE, LABEL_STATIC, Odometry
 
 if TYPE_CHECKING:
     from evproc.io.reader import Log, TfTree
@@ -540,6 +540,10 @@ class DetectionPipeline:
             else:
                 self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K, plumb_bob(dcam))
 
+    def _camera_pose(self, odo: Odometry) -> tuple[np.ndarray, np.ndarray]:
+        """(R_world_cam, p_world_cam) of the event camera from a body pose."""
+        return odo.R_world_body @ self.R_body_cam, odo.p_world_m + odo.R_world_body @ self.t_body_cam
+
     def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray
                         ) -> list[tuple[Detection, Located | None]]:
         """The depth-motion cue's regions of the window's depth frame as rectangles in the event
@@ -547,8 +551,7 @@ class DetectionPipeline:
         cue, reg, odo = self.depth_cue, self._registration, w.depth_odometry
         if cue is None or reg is None or w.depth is None or odo is None:
             return []
-        R_wc_d = odo.R_world_body @ self.R_body_cam
-        p_wc_d = odo.p_world_m + odo.R_world_body @ self.t_body_cam
+        R_wc_d, p_wc_d = self._camera_pose(odo)
         frame = DepthPose(int(w.depth.t_ns), w.depth.depth_m, R_wc_d @ reg.R_event_depth,
                           p_wc_d + R_wc_d @ reg.t_event_depth_m)
         before = cue.frames_compared
@@ -587,8 +590,7 @@ class DetectionPipeline:
             st.windows_detected += 1
             odo = w.odometry
             if odo is not None:
-                R_wc = odo.R_world_body @ self.R_body_cam
-                p_wc = odo.p_world_m + odo.R_world_body @ self.t_body_cam
+                R_wc, p_wc = self._camera_pose(odo)
                 p_uav = odo.p_world_m
                 v_uav = odo.v_world_m_s if odo.v_world_m_s is not None else np.zeros(3)
             else:
