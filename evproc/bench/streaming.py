@@ -48,6 +48,9 @@ def run(quick: bool = False) -> list[BenchRow]:
         }
         if _has_command("detect"):
             commands["detect"] = lambda log: ["detect", str(log), "--out", str(Path(tmp) / f"{log.stem}_d"), "--force"]
+            # the depth cue keeps ~1.5 baselines of depth frames
+            commands["detect --depth-cue"] = lambda log: ["detect", str(log), "--depth-cue", "--out",
+                                                          str(Path(tmp) / f"{log.stem}_dc"), "--force"]
         for name, make in commands.items():
             short = _peak_mb(make(logs[short_s]))
             long = _peak_mb(make(logs[long_s]))
