@@ -127,12 +127,30 @@ def _field(raw: memoryview | bytes, endian: str, dtype: str, offset: int, count:
     return np.ndarray(shape=(count,), dtype=dt, buffer=raw, offset=offset, strides=(stride,))
 
 
-def _assemble(x: np.ndarray, y: np.ndarray, sec: np.ndarray, nsec: np.ndarray, pol: np.ndarray) -> Events:
-    t_ns = sec.astype(np.int64)
+def _record_dtype(endian: str, itemsize: int, offsets: tuple[int, int, int, int, int]) -> np.dtype:
+    """Structured dtype of one event record: x, y, sec, nsec, polarity at `offsets`."""
+    formats = [endian + "u2", endian + "u2", endian + "i4", endian + "u4", "u1"]
+    return np.dtype({"names": ["x", "y", "sec", "nsec", "p"], "formats": formats,
+                     "offsets": list(offsets), "itemsize": itemsize})
+
+
+_ROS1_RECORD = _record_dtype("<", ROS1_EVENT_SIZE, (0, 2, 4, 8, 12))
+# CDR, viewed from 2 bytes before event 0 with a 16-byte stride: every event k >= 1 is
+# `x@0 y@2 sec@6 nsec@10 pol@14` of record k; event 0 has sec, nsec, pol at the same places
+# (its x, y at 2, 4 are patched in; record 0's first 2 bytes are the event count's last two).
+# Records are 15 bytes, so the last one ends with the last polarity byte.
+_CDR_RECORD = {e: _record_dtype(e, 15, (0, 2, 6, 10, 14)) for e in "<>"}
+_U2 = {e: np.dtype(e + "u2") for e in "<>"}
+
+
+def _assemble(rec: np.ndarray, x: np.ndarray, y: np.ndarray) -> Events:
+    t_ns = rec["sec"].astype(np.int64)
     t_ns *= NS
-    t_ns += nsec
-    p = np.where(pol != 0, np.int8(1), np.int8(-1))
-    return Events(t_ns, x.astype(np.uint16, copy=False), y.astype(np.uint16, copy=False), p)
+    t_ns += rec["nsec"]
+    p = (rec["p"] != 0).view(np.int8)
+    p *= 2
+    p -= 1
+    return Events(t_ns, x, y, p)
 
 
 def decode_event_array(raw: memoryview | bytes, cdr: bool) -> tuple[EventArrayHeader, Events]:
@@ -145,16 +163,12 @@ def decode_event_array(raw: memoryview | bytes, cdr: bool) -> tuple[EventArrayHe
     if n == 0:
         return head, Events.empty()
     if not cdr:
-        cols = [_field(raw, "<", dt, pos + off, n, ROS1_EVENT_SIZE) for _, off, dt in _ROS1_EVENT]
-        return head, _assemble(*cols)
-    cols = []
-    for (_, off0, dt), (_, offk, _) in zip(_CDR_EVENT0, _CDR_EVENTK, strict=True):
-        out = np.empty(n, dtype=np.dtype(dt).newbyteorder("=") if dt != "u1" else np.uint8)
-        out[0] = _field(raw, endian, dt, pos + off0, 1, 1)[0]
-        if n > 1:
-            out[1:] = _field(raw, endian, dt, pos + 14 + offk, n - 1, CDR_EVENT_PERIOD)
-        cols.append(out)
-    return head, _assemble(*cols)
+        rec = np.ndarray((n,), dtype=_ROS1_RECORD, buffer=raw, offset=pos)
+        return head, _assemble(rec, rec["x"].astype(np.uint16), rec["y"].astype(np.uint16))
+    rec = np.ndarray((n,), dtype=_CDR_RECORD[endian], buffer=raw, offset=pos - 2, strides=(CDR_EVENT_PERIOD,))
+    x, y = rec["x"].astype(np.uint16), rec["y"].astype(np.uint16)
+    x[0], y[0] = np.ndarray((2,), dtype=_U2[endian], buffer=raw, offset=pos)
+    return head, _assemble(rec, x, y)
 
 
 def _split_time(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

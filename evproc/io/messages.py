@@ -120,24 +120,34 @@ def camera_from_msg(msg: Any) -> CameraModel:
 
 def depth_from_msg(msg: Any) -> DepthFrame:
     """`sensor_msgs/Image` 32FC1 (m, NaN invalid) or 16UC1 (mm, 0 invalid) → metres, NaN invalid."""
-    enc = msg.encoding.upper()
-    kinds = {"32FC1": np.dtype("f4"), "16UC1": np.dtype("u2"), "MONO16": np.dtype("u2")}
-    if enc not in kinds:
-        raise DecodeError(f"depth image encoding {msg.encoding!r} is not 32FC1 or 16UC1")
-    dtype = kinds[enc].newbyteorder(">" if msg.is_bigendian else "<")
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    data = np.asarray(msg.data, dtype=np.uint8)
+    return depth_from_image(stamp_ns(msg.header), msg.header.frame_id, msg.encoding, bool(msg.is_bigendian),
+                            int(msg.height), int(msg.width), int(msg.step), np.asarray(msg.data, dtype=np.uint8))
+
+
+_DEPTH_DTYPES = {"32FC1": np.dtype("f4"), "16UC1": np.dtype("u2"), "MONO16": np.dtype("u2")}
+
+
+def depth_from_image(t_ns: int, frame_id: str, encoding: str, is_bigendian: bool, height: int, width: int,
+                     step: int, data: np.ndarray) -> DepthFrame:
+    """The fields of a depth `Image` (`data` uint8) → metres (float32), NaN where invalid (16UC1: 0;
+    32FC1: not finite or <= 0)."""
+    base = _DEPTH_DTYPES.get(encoding.upper())
+    if base is None:
+        raise DecodeError(f"depth image encoding {encoding!r} is not 32FC1 or 16UC1")
+    dtype = base.newbyteorder(">" if is_bigendian else "<")
+    h, w = height, width
     if step < w * dtype.itemsize or data.size < step * h:
         raise DecodeError(f"depth image data too short for {w}x{h} (step {step}, {data.size} bytes)")
     rows = data[: step * h].reshape(h, step)[:, : w * dtype.itemsize]
     img = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
     if dtype.kind == "u":
-        depth = img.astype(np.float32) * np.float32(1e-3)
-        depth[img == 0] = np.nan
+        depth = img.astype(np.float32)
+        depth *= np.float32(1e-3)
+        np.copyto(depth, np.float32(np.nan), where=img == 0)
     else:
         depth = img.astype(np.float32)
-        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
-    return DepthFrame(t_ns=stamp_ns(msg.header), frame_id=msg.header.frame_id, depth_m=depth)
+        np.copyto(depth, np.float32(np.nan), where=~((depth > 0) & (depth < np.inf)))
+    return DepthFrame(t_ns=t_ns, frame_id=frame_id, depth_m=depth)
 
 
 def transforms_from_msg(msg: Any) -> list[Transform]:

@@ -423,6 +423,12 @@ class Log:
                     return std_codecs.decode_imu(raw, self.cdr) if msgtype == std_codecs.IMU_TYPE else std_codecs.decode_odometry(raw, self.cdr)
                 except DecodeError as exc:
                     raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc.message}", self.path) from None
+        if kind == "depth" and self._std_fast.get(self.topics[topic].msgtype):
+            try:
+                return std_codecs.decode_depth_image(raw, self.cdr)
+            except DecodeError as exc:
+                raise DecodeError(f"cannot decode a {std_codecs.IMAGE_TYPE} message on {topic}: {exc.message}",
+                                  self.path) from None
         msg = self.deserialize(topic, raw)
         if kind == "imu":
             return messages.imu_from_msg(msg)
@@ -451,12 +457,10 @@ class Log:
             return chunk
         index: np.ndarray | None = None
         width, height = self.sensor_size(chunk)
-        if width and height:
-            inside = (ev.x < width) & (ev.y < height)
-            if not inside.all():
-                index = np.flatnonzero(inside)
-                st.events_outside_sensor += len(ev) - index.shape[0]
-                ev = ev.select(index)
+        if width and height and (int(ev.x.max()) >= width or int(ev.y.max()) >= height):
+            index = np.flatnonzero((ev.x < width) & (ev.y < height))
+            st.events_outside_sensor += len(ev) - index.shape[0]
+            ev = ev.select(index)
         if len(ev) > 1 and bool((ev.t_ns[1:] < ev.t_ns[:-1]).any()):
             order = np.argsort(ev.t_ns, kind="stable")
             index = order if index is None else index[order]

@@ -1,4 +1,5 @@
-"""Struct codecs for the high-rate standard messages: `sensor_msgs/Imu` and `nav_msgs/Odometry`.
+"""Struct codecs for the high-rate standard messages: `sensor_msgs/Imu`, `nav_msgs/Odometry` and
+`sensor_msgs/Image` (depth).
 
 A generic deserialiser spends ~50 µs on one of these (1 kHz IMU + 1 kHz odometry: a second per
 10 s of log); their layouts are fixed, so they are read here with one `struct.unpack_from` each.
@@ -10,6 +11,8 @@ decode (tests/io/test_std_codecs.py). Layouts, after the `Header` (see `event_co
 - Odometry: child_frame_id (string), pose (position 3 f8, orientation 4 f8), covariance (36 f8),
   twist (linear 3 f8, angular 3 f8), covariance (36 f8): 85 float64.
 In CDR the float64 block is 8-aligned relative to the payload; in ROS 1 it is packed.
+- Image: height, width (u32), encoding (string), is_bigendian (u8), step (u32, 4-aligned in CDR),
+  data (u32 length + bytes): read as a view of the message, without the generic decoder's copy.
 """
 
 from __future__ import annotations
@@ -20,12 +23,14 @@ from typing import Any
 import numpy as np
 
 from evproc.geometry import quat_rows
-from evproc.io.event_codecs import _cdr_align, _check_size, _string, parse_header_cdr, parse_header_ros1
+from evproc.io.event_codecs import _cdr_align, _check_size, _need, _string, parse_header_cdr, parse_header_ros1
+from evproc.io.messages import depth_from_image
 from evproc.io.typestore import same_definitions
-from evproc.types import ImuSample, Odometry
+from evproc.types import DepthFrame, ImuSample, Odometry
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+IMAGE_TYPE = "sensor_msgs/msg/Image"
 # every type whose layout the codecs assume, per fast type
 LAYOUT_TYPES = {
     IMU_TYPE: (IMU_TYPE, "std_msgs/msg/Header", "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Vector3"),
@@ -33,6 +38,7 @@ LAYOUT_TYPES = {
                     "geometry_msgs/msg/Pose", "geometry_msgs/msg/Point", "geometry_msgs/msg/Quaternion",
                     "geometry_msgs/msg/TwistWithCovariance", "geometry_msgs/msg/Twist",
                     "geometry_msgs/msg/Vector3"),
+    IMAGE_TYPE: (IMAGE_TYPE, "std_msgs/msg/Header"),
 }  # fmt: skip
 _IMU = {e: struct.Struct(e + "37d") for e in "<>"}
 _ODOM = {e: struct.Struct(e + "85d") for e in "<>"}
@@ -76,3 +82,22 @@ def decode_odometry(raw: memoryview | bytes, cdr: bool) -> Odometry:
     vx, vy, vz = f[43], f[44], f[45]
     v_world = [r[0] * vx + r[1] * vy + r[2] * vz for r in R]
     return Odometry(stamp_ns, np.array(f[0:3]), np.array(R), np.array(v_world), np.array(f[46:49]))
+
+
+def decode_depth_image(raw: memoryview | bytes, cdr: bool) -> DepthFrame:
+    """A serialised `sensor_msgs/Image` → `DepthFrame` (as `messages.depth_from_msg`)."""
+    endian, stamp_ns, frame_id, pos = _header(raw, cdr)
+    if cdr:
+        pos = _cdr_align(pos, 4)
+    _need(raw, pos + 8, "Image height and width")
+    height, width = struct.unpack_from(endian + "II", raw, pos)
+    encoding, pos = _string(raw, pos + 8, endian, cdr)
+    _need(raw, pos + 1, "Image is_bigendian")
+    big = raw[pos] != 0
+    pos = _cdr_align(pos + 1, 4) if cdr else pos + 1
+    _need(raw, pos + 8, "Image step and data length")
+    step, size = struct.unpack_from(endian + "II", raw, pos)
+    pos += 8
+    _check_size(raw, pos + size, cdr, f"{size} bytes of Image data")
+    data = np.frombuffer(raw, dtype=np.uint8, count=size, offset=pos)
+    return depth_from_image(stamp_ns, frame_id, encoding, big, height, width, step, data)

@@ -95,8 +95,60 @@ def test_truncated_padded_and_zero_quaternion():
 def test_layout_check_refuses_a_changed_definition():
     from rosbags.typesys import get_types_from_msg
 
-    assert std_codecs.layout_is_standard(ROS2, ROS2) == {std_codecs.IMU_TYPE: True, std_codecs.ODOMETRY_TYPE: True}
+    assert std_codecs.layout_is_standard(ROS2, ROS2) == {std_codecs.IMU_TYPE: True, std_codecs.ODOMETRY_TYPE: True,
+                                                         std_codecs.IMAGE_TYPE: True}
     store = get_typestore(Stores.EMPTY)  # a log that reuses the name with another layout
     store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.ODOMETRY_TYPE]})
     store.register(get_types_from_msg("std_msgs/Header header\nfloat32[4] orientation", std_codecs.IMU_TYPE))
-    assert std_codecs.layout_is_standard(store, ROS2) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True}
+    assert std_codecs.layout_is_standard(store, ROS2) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True,
+                                                          std_codecs.IMAGE_TYPE: False}
+
+
+def _image(store, rng, k: int, encoding: str, big: bool, pad: int):
+    h, w = 3, 5
+    if encoding == "32FC1":
+        img = rng.uniform(0.2, 20.0, size=(h, w)).astype(np.float32)
+        img.flat[[0, 3, 7, 11]] = [np.nan, 0.0, -1.0, np.inf]
+        dtype = np.dtype(">f4" if big else "<f4")
+    else:
+        img = rng.integers(1, 60000, size=(h, w)).astype(np.uint16)
+        img.flat[[2, 9]] = 0
+        dtype = np.dtype(">u2" if big else "<u2")
+    rows = np.zeros((h, w * dtype.itemsize + pad), dtype=np.uint8)
+    rows[:, : w * dtype.itemsize] = img.astype(dtype).view(np.uint8).reshape(h, -1)
+    return store.types["sensor_msgs/msg/Image"](_header(store, rng, k), h, w, encoding, int(big),
+                                                 w * dtype.itemsize + pad, rows.ravel())
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+@pytest.mark.parametrize("encoding", ["32FC1", "16UC1", "mono16"])
+def test_depth_image_equals_generic(name, cdr, little, encoding):
+    store = ROS2 if cdr else ROS1
+    rng = np.random.default_rng(4)
+    for k in range(5):
+        for big in (False, True):
+            for pad in (0, 3):
+                msg = _image(store, rng, k, encoding, big, pad)
+                raw = _serialise(store, msg, std_codecs.IMAGE_TYPE, cdr, little)
+                ours, ref = std_codecs.decode_depth_image(raw, cdr), messages.depth_from_msg(msg)
+                assert (ours.t_ns, ours.frame_id) == (ref.t_ns, ref.frame_id)
+                assert ours.depth_m.dtype == np.float32 and ours.depth_m.shape == (3, 5)
+                np.testing.assert_array_equal(ours.depth_m, ref.depth_m)  # NaNs at the same places
+                assert np.isnan(ours.depth_m).sum() == (4 if encoding == "32FC1" else 2)
+
+
+def test_depth_image_bad_input():
+    rng = np.random.default_rng(5)
+    raw = _serialise(ROS2, _image(ROS2, rng, 2, "32FC1", False, 0), std_codecs.IMAGE_TYPE, True, True)
+    with pytest.raises(DecodeError, match="truncated"):
+        std_codecs.decode_depth_image(raw[:-4], True)
+    with pytest.raises(DecodeError, match="size mismatch"):
+        std_codecs.decode_depth_image(raw + bytes(8), True)
+    msg = _image(ROS2, rng, 2, "32FC1", False, 0)
+    msg.encoding = "rgb8"
+    with pytest.raises(DecodeError, match="encoding 'rgb8'"):
+        std_codecs.decode_depth_image(_serialise(ROS2, msg, std_codecs.IMAGE_TYPE, True, True), True)
+    msg = _image(ROS2, rng, 2, "16UC1", False, 0)
+    msg.step = 4  # shorter than a row
+    with pytest.raises(DecodeError, match="too short"):
+        std_codecs.decode_depth_image(_serialise(ROS2, msg, std_codecs.IMAGE_TYPE, True, True), True)
