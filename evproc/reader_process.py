@@ -8,9 +8,12 @@ LogRecord)` (its log records, re-emitted here through this process's handlers, s
 redirected logging sees them), and finally `("end", ReadStats, damage, SyncStats)` or `("error",
 ...)`. It sends from its one thread: the pipe's buffer, enlarged to `PIPE_BYTES`, is the
 read-ahead (a few windows), so memory stays bounded. (Pickling in a sender thread fed by a
-queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) Either side's
-death is seen by the other: here through the process sentinel and EOF on the pipe (an
-`InputError`, never a hang), there through a broken pipe (it exits).
+queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) A message is
+one frame (`_frame`): pickle protocol 5 with the arrays of `OOB_MIN_BYTES` or more out of band,
+written from their own memory with one `writev` and read into the buffer the arrays then live in,
+so the events and depth images are copied only by the kernel. Either side's death is seen by the
+other: here through the process sentinel and EOF on the pipe (an `InputError`, never a hang),
+there through a broken pipe (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
 worker); elsewhere the caller reads in-process.
 """
@@ -21,6 +24,8 @@ import dataclasses
 import importlib
 import logging
 import os
+import pickle
+import struct
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
@@ -35,6 +40,79 @@ if TYPE_CHECKING:
 PIPE_BYTES = 1 << 20
 """Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
 process may be this far ahead of the computing one, about four 10 ms windows with depth."""
+OOB_MIN_BYTES = 4096
+"""Arrays at least this large travel out of band (smaller ones inside the pickle)."""
+_HEAD = struct.Struct("<I")  # number of parts (the pickle, then its out-of-band buffers)
+_ALIGN = 64  # every part starts at a multiple of this in the frame
+
+
+def _padded(n: int) -> int:
+    return -(-n // _ALIGN) * _ALIGN
+
+
+def _frame(msg: object) -> list[bytes | memoryview]:
+    """`msg` as one frame: part count, part sizes (u64), then the parts (the pickle, its
+    out-of-band buffers), each padded to `_ALIGN`."""
+    bufs: list[memoryview] = []
+
+    def out_of_band(b: pickle.PickleBuffer) -> bool:
+        try:
+            m = b.raw()
+        except BufferError:  # not contiguous: in band
+            return True
+        if m.nbytes < OOB_MIN_BYTES:
+            return True
+        bufs.append(m)
+        return False
+
+    head = pickle.dumps(msg, protocol=5, buffer_callback=out_of_band)
+    sizes = [len(head), *(m.nbytes for m in bufs)]
+    parts: list[bytes | memoryview] = [_HEAD.pack(len(sizes)) + struct.pack(f"<{len(sizes)}Q", *sizes)]
+    for part, n in zip([head, *bufs], sizes, strict=True):
+        parts.append(part)
+        if _padded(n) > n:
+            parts.append(bytes(_padded(n) - n))
+    return parts
+
+
+def _write_all(fd: int, parts: list[bytes | memoryview]) -> None:
+    """Write every part (one `writev` while the pipe takes it all)."""
+    views = [memoryview(p).cast("B") for p in parts]
+    while views:
+        n = os.writev(fd, views[:1024])  # IOV_MAX
+        while views and n >= views[0].nbytes:
+            n -= views[0].nbytes
+            views.pop(0)
+        if n:
+            views[0] = views[0][n:]
+
+
+def _read_into(fd: int, buf: memoryview) -> None:
+    """Fill `buf` from the pipe; EOFError when the writer is gone first."""
+    got = 0
+    while got < buf.nbytes:
+        n = os.readv(fd, [buf[got:]])
+        if n == 0:
+            raise EOFError
+        got += n
+
+
+def _receive(fd: int) -> Any:
+    """One frame of `_frame` → the message; EOFError when the writer died before or within it."""
+    count_buf = bytearray(_HEAD.size)
+    _read_into(fd, memoryview(count_buf))
+    (count,) = _HEAD.unpack(count_buf)
+    sizes_buf = bytearray(8 * count)
+    _read_into(fd, memoryview(sizes_buf))
+    sizes = struct.unpack(f"<{count}Q", sizes_buf)
+    rest = memoryview(bytearray(sum(_padded(n) for n in sizes)))  # parts aligned as the buffer is
+    _read_into(fd, rest)
+    pos = 0
+    parts = []
+    for n in sizes:
+        parts.append(rest[pos : pos + n])
+        pos += _padded(n)
+    return pickle.loads(parts[0], buffers=parts[1:])
 
 
 def can_fork() -> bool:
@@ -48,7 +126,7 @@ def can_fork() -> bool:
 class _SendHandler(logging.Handler):
     """The reader's log records, formatted and sent."""
 
-    def __init__(self, send: Callable[[tuple[str, Any]], None]) -> None:
+    def __init__(self, send: Callable[[tuple[Any, ...]], None]) -> None:
         super().__init__()
         self.send = send
 
@@ -58,7 +136,7 @@ class _SendHandler(logging.Handler):
         self.send(("log", record))
 
 
-def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchronizer, send: Any, recv: Any) -> None:
+def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int) -> None:
     """The reader process: open the log anew, synchronise, send windows, then its counters."""
     import signal
 
@@ -66,16 +144,19 @@ def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchr
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's terminate() ends it at once
-    recv.close()  # so that the parent's death breaks our pipe
+    os.close(rfd)  # so that the parent's death breaks our pipe
 
-    def put(msg: tuple[str, Any]) -> None:
+    def put(msg: tuple[Any, ...]) -> None:
         try:
-            send.send(msg)
-        except (BrokenPipeError, EOFError, OSError):  # the parent is gone
-            os._exit(0)
+            parts = _frame(msg)
         except Exception as exc:  # noqa: BLE001 - an object that does not pickle
-            send.send(("error", "builtins", "RuntimeError", f"reader process: cannot send {msg[0]}: {exc}", None))
+            parts = _frame(("error", "builtins", "RuntimeError", f"reader process: cannot send {msg[0]}: {exc}", None))
+            _write_all(wfd, parts)
             os._exit(1)
+        try:
+            _write_all(wfd, parts)
+        except OSError:  # the parent is gone (BrokenPipeError)
+            os._exit(0)
 
     root = logging.getLogger()
     for handler in list(root.handlers):
@@ -92,7 +173,7 @@ def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchr
     except BaseException as exc:  # noqa: BLE001 - sent to the parent, raised there
         cls = type(exc)
         put(("error", cls.__module__, cls.__qualname__, getattr(exc, "message", str(exc)), getattr(exc, "path", None)))
-    send.close()
+    os.close(wfd)
 
 
 def _error(module: str, name: str, text: str, path: str | None) -> BaseException:
@@ -111,20 +192,26 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
     (`L.path`, `L.io_config`) on the other core. At the end, `L.stats`, `L.damage` and
     `sync.stats` hold the reader's counters, as if it had run here; its errors are raised here."""
     import multiprocessing
+    import select
     from multiprocessing.connection import wait
 
     ctx = multiprocessing.get_context("fork")
-    recv, send = ctx.Pipe(duplex=False)
+    rfd, wfd = os.pipe()
     try:
         import fcntl
 
-        fcntl.fcntl(send.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+        fcntl.fcntl(wfd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
     except OSError:  # above /proc/sys/fs/pipe-max-size: the default buffer
         pass
-    proc = ctx.Process(target=_reader_main, args=(str(L.path), L.io_config, tuple(kinds), sync, send, recv),
+    proc = ctx.Process(target=_reader_main, args=(str(L.path), L.io_config, tuple(kinds), sync, wfd, rfd),
                        name="evproc-reader", daemon=True)  # fmt: skip
-    proc.start()
-    send.close()  # only the reader writes: its death is EOF here
+    try:
+        proc.start()
+    except BaseException:
+        os.close(rfd)
+        raise
+    finally:
+        os.close(wfd)  # only the reader writes: its death is EOF here
 
     depth = None  # the last window's depth frame
 
@@ -133,13 +220,13 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
 
     try:
         while True:
-            wait([recv, proc.sentinel])
-            if not recv.poll():  # the reader is gone and nothing is left to read
+            wait([rfd, proc.sentinel])
+            if not select.select([rfd], [], [], 0)[0]:  # the reader is gone and nothing is left to read
                 proc.join()
                 raise died()
             try:
-                msg = recv.recv()
-            except (EOFError, OSError):  # OSError: "got end of file during message"
+                msg = _receive(rfd)
+            except (EOFError, OSError):  # the reader ended before or within a message
                 proc.join()
                 raise died() from None
             kind = msg[0]
@@ -158,7 +245,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
             else:
                 raise _error(*msg[1:])
     finally:
-        recv.close()
+        os.close(rfd)
         if proc.is_alive():
             proc.terminate()
         proc.join()

@@ -332,23 +332,22 @@ def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch, forked
 
 @FORK
 def test_read_ahead_process_dying_mid_message_is_an_error_not_a_hang(spin_log, monkeypatch, forked):
-    import multiprocessing.connection as mpc
     import os
-    import pickle
-    import struct
 
-    real_send = mpc.Connection.send
+    from evproc import reader_process
+
+    real_write = reader_process._write_all
     sent = {"n": 0}
 
-    def half_send(self, obj):  # the reader is killed half-way through its second message
+    def half_write(fd, parts):  # the reader is killed half-way through its second message
         sent["n"] += 1
         if sent["n"] == 2:
-            buf = pickle.dumps(obj)
-            self._send(struct.pack("!i", len(buf)) + buf[: len(buf) // 2])
+            data = b"".join(bytes(p) for p in parts)
+            os.write(fd, data[: len(data) // 2])
             os._exit(9)
-        return real_send(self, obj)
+        return real_write(fd, parts)
 
-    monkeypatch.setattr(mpc.Connection, "send", half_send)
+    monkeypatch.setattr(reader_process, "_write_all", half_write)
     with pytest.raises(InputError, match="reader process ended unexpectedly \\(exit code 9\\)"):
         run(spin_log, read_ahead_process=True)
 

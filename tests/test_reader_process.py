@@ -1,0 +1,79 @@
+"""The reader process's frames (`reader_process._frame` / `_receive`) over a real pipe."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from evproc import reader_process as rp
+from evproc.types import DepthFrame, Events
+
+
+def _through_pipe(msgs: list[object]) -> list[object]:
+    """Send `msgs` from a thread through a pipe with the default (64 kB) buffer, receive them here."""
+    rfd, wfd = os.pipe()
+
+    def writer() -> None:
+        for m in msgs:
+            rp._write_all(wfd, rp._frame(m))
+        os.close(wfd)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        out = [rp._receive(rfd) for _ in msgs]
+        with pytest.raises(EOFError):  # the writer closed its end: EOF, not a hang
+            rp._receive(rfd)
+    finally:
+        t.join()
+        os.close(rfd)
+    return out
+
+
+def test_frames_round_trip_large_small_and_strided_arrays():
+    rng = np.random.default_rng(0)
+    n = 50_000  # 400 kB of times: larger than the pipe buffer, so writev is partial
+    ev = Events(np.sort(rng.integers(0, 10**9, n)), rng.integers(0, 240, n).astype(np.uint16),
+                rng.integers(0, 180, n).astype(np.uint16), rng.choice(np.array([-1, 1], np.int8), n))
+    depth = DepthFrame(5, "depth", rng.uniform(0.3, 9.0, (180, 240)).astype(np.float32))
+    small = np.arange(3.0)
+    strided = np.arange(40_000, dtype=np.float64)[::3]  # not contiguous: pickled in band
+    fortran = np.asfortranarray(rng.normal(size=(300, 40)))
+    msgs = [("window", ev, depth, small, strided, fortran), ("log", "text"), ("end", None, {"k": [1, 2]})]
+    got = _through_pipe(msgs)
+    assert got[1:] == msgs[1:]
+    g_ev, g_depth, g_small, g_strided, g_fortran = got[0][1:]
+    for name in ("t_ns", "x", "y", "p"):
+        a, b = getattr(g_ev, name), getattr(ev, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+        assert a.ctypes.data % 16 == 0  # the frame keeps the arrays aligned
+    assert (g_depth.t_ns, g_depth.frame_id) == (5, "depth") and np.array_equal(g_depth.depth_m, depth.depth_m)
+    assert g_depth.depth_m.dtype == np.float32 and g_depth.depth_m.flags.writeable
+    np.testing.assert_array_equal(g_small, small)
+    np.testing.assert_array_equal(g_strided, strided)
+    np.testing.assert_array_equal(g_fortran, fortran)
+    g_ev.t_ns[0] = -1  # received arrays are the receiver's own (writable)
+
+
+def test_large_arrays_travel_out_of_band():
+    big = np.zeros(rp.OOB_MIN_BYTES // 8 + 1)
+    parts = rp._frame(("window", big, np.zeros(4)))
+    table = bytes(parts[0])
+    (count,) = rp._HEAD.unpack_from(table)
+    assert count == 2  # the pickle and the one large array; the small one is inside the pickle
+    assert any(isinstance(p, memoryview) and p.nbytes == big.nbytes for p in parts)
+
+
+def test_a_frame_cut_short_is_eof():
+    rfd, wfd = os.pipe()
+    data = b"".join(bytes(p) for p in rp._frame(("window", np.arange(10_000.0))))
+    os.write(wfd, data[: len(data) // 3])
+    os.close(wfd)
+    try:
+        with pytest.raises(EOFError):
+            rp._receive(rfd)
+    finally:
+        os.close(rfd)
