@@ -429,6 +429,12 @@ class Log:
             except DecodeError as exc:
                 raise DecodeError(f"cannot decode a {std_codecs.IMAGE_TYPE} message on {topic}: {exc.message}",
                                   self.path) from None
+        if kind == "obstacles" and self._std_fast.get(self.topics[topic].msgtype):
+            try:
+                return std_codecs.decode_obstacles(raw, self.cdr, t_ns)
+            except DecodeError as exc:
+                raise DecodeError(f"cannot decode a {std_codecs.MARKER_ARRAY_TYPE} message on {topic}: "
+                                  f"{exc.message}", self.path) from None
         msg = self.deserialize(topic, raw)
         if kind == "imu":
             return messages.imu_from_msg(msg)

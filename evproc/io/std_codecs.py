@@ -1,5 +1,5 @@
-"""Struct codecs for the high-rate standard messages: `sensor_msgs/Imu`, `nav_msgs/Odometry` and
-`sensor_msgs/Image` (depth).
+"""Struct codecs for the high-rate standard messages: `sensor_msgs/Imu`, `nav_msgs/Odometry`,
+`sensor_msgs/Image` (depth) and `visualization_msgs/MarkerArray` (ground-truth obstacles).
 
 A generic deserialiser spends ~50 µs on one of these (1 kHz IMU + 1 kHz odometry: a second per
 10 s of log); their layouts are fixed, so they are read here with one `struct.unpack_from` each.
@@ -13,6 +13,11 @@ decode (tests/io/test_std_codecs.py). Layouts, after the `Header` (see `event_co
 In CDR the float64 block is 8-aligned relative to the payload; in ROS 1 it is packed.
 - Image: height, width (u32), encoding (string), is_bigendian (u8), step (u32, 4-aligned in CDR),
   data (u32 length + bytes): read as a view of the message, without the generic decoder's copy.
+- MarkerArray: a u32 count of `Marker`s, each read field by field (`_Cursor`, CDR alignment
+  rules) up to the pose and scale that `ObstacleSet` needs, the rest skipped: ROS 1 (Noetic) ends
+  with points, colors, text, mesh_resource, mesh_use_embedded_materials; ROS 2 (Humble) has
+  texture_resource, texture (`CompressedImage`), uv_coordinates after colors and mesh_file before
+  the last bool.
 """
 
 from __future__ import annotations
@@ -23,14 +28,23 @@ from typing import Any
 import numpy as np
 
 from evproc.geometry import quat_rows
-from evproc.io.event_codecs import _cdr_align, _check_size, _need, _string, parse_header_cdr, parse_header_ros1
-from evproc.io.messages import depth_from_image
+from evproc.io.event_codecs import (
+    _cdr_align,
+    _check_size,
+    _need,
+    _string,
+    cdr_endian,
+    parse_header_cdr,
+    parse_header_ros1,
+)
+from evproc.io.messages import MARKER_ADD, MARKER_SPHERE, OBSTACLE_NS, depth_from_image
 from evproc.io.typestore import same_definitions
-from evproc.types import DepthFrame, ImuSample, Odometry
+from evproc.types import DepthFrame, ImuSample, Obstacle, ObstacleSet, Odometry
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 IMAGE_TYPE = "sensor_msgs/msg/Image"
+MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
 # every type whose layout the codecs assume, per fast type
 LAYOUT_TYPES = {
     IMU_TYPE: (IMU_TYPE, "std_msgs/msg/Header", "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Vector3"),
@@ -39,14 +53,23 @@ LAYOUT_TYPES = {
                     "geometry_msgs/msg/TwistWithCovariance", "geometry_msgs/msg/Twist",
                     "geometry_msgs/msg/Vector3"),
     IMAGE_TYPE: (IMAGE_TYPE, "std_msgs/msg/Header"),
+    MARKER_ARRAY_TYPE: (MARKER_ARRAY_TYPE, "visualization_msgs/msg/Marker", "std_msgs/msg/Header",
+                        "geometry_msgs/msg/Pose", "geometry_msgs/msg/Point", "geometry_msgs/msg/Quaternion",
+                        "geometry_msgs/msg/Vector3", "std_msgs/msg/ColorRGBA", "builtin_interfaces/msg/Duration",
+                        "sensor_msgs/msg/CompressedImage", "visualization_msgs/msg/UVCoordinate",
+                        "visualization_msgs/msg/MeshFile"),
 }  # fmt: skip
+"""Types a fast decoder assumes. Those the reference store lacks (ROS 1 has no MeshFile) are not
+compared: the compared type that would hold them is then defined without them."""
 _IMU = {e: struct.Struct(e + "37d") for e in "<>"}
 _ODOM = {e: struct.Struct(e + "85d") for e in "<>"}
 
 
 def layout_is_standard(store: Any, reference: Any) -> dict[str, bool]:
     """Per fast type: are the definitions in `store` (the log's) those of `reference` (rosbags' store)?"""
-    return {msgtype: same_definitions(store.fielddefs, reference.fielddefs, names) for msgtype, names in LAYOUT_TYPES.items()}
+    ref = reference.fielddefs
+    return {msgtype: same_definitions(store.fielddefs, ref, [n for n in names if n in ref])
+            for msgtype, names in LAYOUT_TYPES.items()}
 
 
 def _header(raw: memoryview | bytes, cdr: bool) -> tuple[str, int, str, int]:
@@ -101,3 +124,81 @@ def decode_depth_image(raw: memoryview | bytes, cdr: bool) -> DepthFrame:
     _check_size(raw, pos + size, cdr, f"{size} bytes of Image data")
     data = np.frombuffer(raw, dtype=np.uint8, count=size, offset=pos)
     return depth_from_image(stamp_ns, frame_id, encoding, big, height, width, step, data)
+
+
+class _Cursor:
+    """Sequential reads of a serialised message: CDR (each primitive aligned to its size relative
+    to the payload, after the 4-byte encapsulation header) or packed ROS 1."""
+
+    __slots__ = ("cdr", "endian", "pos", "raw")
+
+    def __init__(self, raw: memoryview | bytes, endian: str, cdr: bool, pos: int) -> None:
+        self.raw, self.endian, self.cdr, self.pos = raw, endian, cdr, pos
+
+    def _at(self, size: int, n: int) -> int:
+        pos = _cdr_align(self.pos, size) if self.cdr and size > 1 else self.pos
+        _need(self.raw, pos + size * n, "Marker field")
+        self.pos = pos + size * n
+        return pos
+
+    def unpack(self, fmt: struct.Struct, size: int) -> tuple[Any, ...]:
+        """`fmt` (of primitives all `size` bytes) at the next `size`-aligned position."""
+        pos = self._at(size, fmt.size // size)
+        return fmt.unpack_from(self.raw, pos)
+
+    def string(self) -> str:
+        text, self.pos = _string(self.raw, _cdr_align(self.pos, 4) if self.cdr else self.pos, self.endian, self.cdr)
+        return text
+
+    def sequence(self, size: int, per_element: int) -> None:
+        """Skip a sequence of elements of `per_element` primitives of `size` bytes."""
+        (n,) = self.unpack(_U32[self.endian], 4)
+        if n:
+            self._at(size, per_element * n)
+
+    def header(self) -> int:
+        if not self.cdr:
+            self._at(4, 1)  # seq
+        sec, nsec = self.unpack(_I32_U32[self.endian], 4)
+        self.string()
+        return sec * 1_000_000_000 + nsec
+
+
+_U32 = {e: struct.Struct(e + "I") for e in "<>"}
+_I32_U32 = {e: struct.Struct(e + "iI") for e in "<>"}
+_ID_TYPE_ACTION = {e: struct.Struct(e + "3i") for e in "<>"}
+_POSE_SCALE = {e: struct.Struct(e + "10d") for e in "<>"}
+
+
+def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleSet:
+    """A serialised `visualization_msgs/MarkerArray` → `ObstacleSet` (as `messages.obstacles_from_msg`)."""
+    endian = cdr_endian(raw) if cdr else "<"
+    c = _Cursor(raw, endian, cdr, 4 if cdr else 0)
+    (count,) = c.unpack(_U32[endian], 4)
+    stamps: list[int] = []
+    obstacles = []
+    for _ in range(count):
+        stamps.append(c.header())
+        ns = c.string()
+        marker_id, marker_type, action = c.unpack(_ID_TYPE_ACTION[endian], 4)
+        f = c.unpack(_POSE_SCALE[endian], 8)  # position, orientation, scale
+        c._at(4, 4 + 2)  # color (4 f4), lifetime (i32, u32)
+        c._at(1, 1)  # frame_locked
+        c.sequence(8, 3)  # points
+        c.sequence(4, 4)  # colors
+        if cdr:
+            c.string()  # texture_resource
+            c.header()  # texture: CompressedImage
+            c.string()
+            c.sequence(1, 1)
+            c.sequence(4, 2)  # uv_coordinates
+        c.string()  # text
+        c.string()  # mesh_resource
+        if cdr:
+            c.string()  # mesh_file
+            c.sequence(1, 1)
+        c._at(1, 1)  # mesh_use_embedded_materials
+        if marker_type == MARKER_SPHERE and ns == OBSTACLE_NS and action == MARKER_ADD:
+            obstacles.append(Obstacle(int(marker_id), np.array(f[0:3]), float(f[7]) / 2.0))
+    _check_size(raw, c.pos, cdr, f"{count} markers")
+    return ObstacleSet(t_ns=stamps[0] if stamps else t_ns, obstacles=tuple(obstacles))

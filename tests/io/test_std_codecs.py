@@ -95,13 +95,13 @@ def test_truncated_padded_and_zero_quaternion():
 def test_layout_check_refuses_a_changed_definition():
     from rosbags.typesys import get_types_from_msg
 
-    assert std_codecs.layout_is_standard(ROS2, ROS2) == {std_codecs.IMU_TYPE: True, std_codecs.ODOMETRY_TYPE: True,
-                                                         std_codecs.IMAGE_TYPE: True}
+    assert std_codecs.layout_is_standard(ROS2, ROS2) == dict.fromkeys(std_codecs.LAYOUT_TYPES, True)
     store = get_typestore(Stores.EMPTY)  # a log that reuses the name with another layout
     store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.ODOMETRY_TYPE]})
     store.register(get_types_from_msg("std_msgs/Header header\nfloat32[4] orientation", std_codecs.IMU_TYPE))
     assert std_codecs.layout_is_standard(store, ROS2) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True,
-                                                          std_codecs.IMAGE_TYPE: False}
+                                                          std_codecs.IMAGE_TYPE: False,
+                                                          std_codecs.MARKER_ARRAY_TYPE: False}
 
 
 def _image(store, rng, k: int, encoding: str, big: bool, pad: int):
@@ -152,3 +152,70 @@ def test_depth_image_bad_input():
     msg.step = 4  # shorter than a row
     with pytest.raises(DecodeError, match="too short"):
         std_codecs.decode_depth_image(_serialise(ROS2, msg, std_codecs.IMAGE_TYPE, True, True), True)
+
+
+def _marker(store, rng, k: int, ns: str, mtype: int, action: int, extras: bool):
+    t = store.types
+    P, Q, V = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"], t["geometry_msgs/msg/Vector3"]
+    C, D = t["std_msgs/msg/ColorRGBA"], t["builtin_interfaces/msg/Duration"]
+    n = 3 if extras else 0
+    fields = dict(
+        header=_header(store, rng, k), ns=ns, id=int(rng.integers(0, 1000)), type=mtype, action=action,
+        pose=t["geometry_msgs/msg/Pose"](P(*rng.normal(size=3)), Q(*rng.normal(size=4))),
+        scale=V(*rng.uniform(0.1, 2.0, size=3)), color=C(*rng.uniform(size=4).astype(np.float32)),
+        lifetime=D(int(rng.integers(0, 9)), int(rng.integers(0, 10**9))), frame_locked=bool(extras),
+        points=[P(*rng.normal(size=3)) for _ in range(n)],
+        colors=[C(*rng.uniform(size=4).astype(np.float32)) for _ in range(n)],
+        text="label" * k, mesh_resource="package://m" * (k % 2), mesh_use_embedded_materials=extras)
+    if store is ROS2:
+        fields.update(
+            texture_resource="tex" * (k % 3),
+            texture=t["sensor_msgs/msg/CompressedImage"](_header(store, rng, k + 1), "png" * (k % 2),
+                                                          np.arange(k * 5, dtype=np.uint8)),
+            uv_coordinates=[t["visualization_msgs/msg/UVCoordinate"](*rng.uniform(size=2).astype(np.float32))
+                            for _ in range(n)],
+            mesh_file=t["visualization_msgs/msg/MeshFile"]("f" * k, np.arange(k, dtype=np.uint8)))
+    return t["visualization_msgs/msg/Marker"](**fields)
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+def test_obstacles_equal_generic(name, cdr, little):
+    from evproc.io.messages import MARKER_ADD, MARKER_SPHERE, OBSTACLE_NS
+
+    store = ROS2 if cdr else ROS1
+    rng = np.random.default_rng(6)
+    kinds = [(OBSTACLE_NS, MARKER_SPHERE, MARKER_ADD), ("other", MARKER_SPHERE, MARKER_ADD),
+             (OBSTACLE_NS, 1, MARKER_ADD), (OBSTACLE_NS, MARKER_SPHERE, 2)]
+    n_obstacles = 0
+    for k in range(7):
+        markers = [_marker(store, rng, k + j, *kinds[(k + j) % len(kinds)], extras=bool((k + j) % 2))
+                   for j in range(1 + k % 4)]
+        msg = store.types[std_codecs.MARKER_ARRAY_TYPE](markers)
+        raw = _serialise(store, msg, std_codecs.MARKER_ARRAY_TYPE, cdr, little)
+        ours, ref = std_codecs.decode_obstacles(raw, cdr, 77), messages.obstacles_from_msg(msg, 77)
+        assert ours.t_ns == ref.t_ns and len(ours.obstacles) == len(ref.obstacles)
+        for a, b in zip(ours.obstacles, ref.obstacles, strict=True):
+            assert (a.id, a.radius_m) == (b.id, b.radius_m)
+            np.testing.assert_array_equal(a.centre_world_m, b.centre_world_m)
+        n_obstacles += len(ours.obstacles)
+    assert n_obstacles >= 2  # the filter kept some and dropped others
+
+
+def test_obstacles_bad_input_and_layout_check():
+    from evproc.io.messages import MARKER_ADD, MARKER_SPHERE, OBSTACLE_NS
+
+    rng = np.random.default_rng(7)
+    msg = ROS2.types[std_codecs.MARKER_ARRAY_TYPE]([_marker(ROS2, rng, 3, OBSTACLE_NS, MARKER_SPHERE, MARKER_ADD, True)])
+    raw = _serialise(ROS2, msg, std_codecs.MARKER_ARRAY_TYPE, True, True)
+    for cut in (8, len(raw) // 2, len(raw) - 1):
+        with pytest.raises(DecodeError, match="truncated"):
+            std_codecs.decode_obstacles(raw[:cut], True, 0)
+    with pytest.raises(DecodeError, match="size mismatch"):
+        std_codecs.decode_obstacles(raw + bytes(8), True, 0)
+    assert std_codecs.layout_is_standard(ROS1, ROS1)[std_codecs.MARKER_ARRAY_TYPE]  # no MeshFile in ROS 1
+    # a ROS 2 log with ROS 1's Marker (no texture, no mesh_file) is not read with the ROS 2 layout
+    store = get_typestore(Stores.EMPTY)
+    marker = "visualization_msgs/msg/Marker"
+    store.register({marker: ROS1.fielddefs[marker]})
+    store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.MARKER_ARRAY_TYPE] if n != marker})
+    assert not std_codecs.layout_is_standard(store, ROS2)[std_codecs.MARKER_ARRAY_TYPE]
