@@ -313,7 +313,7 @@ class _IndexedMcap:
             record = self.handle.read(ci.chunk_length)
             if len(record) < ci.chunk_length:
                 raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} truncated")
-            buf = _mcap_chunk_records(record, zstd)
+            buf = memoryview(_mcap_chunk_records(record, zstd))  # messages are views: no copy each
             offset, pos, end, index = ci.chunk_start_offset, 0, len(buf), 0
             while pos < end:
                 opcode, length = record_head.unpack_from(buf, pos)
