@@ -36,7 +36,7 @@ from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import plumb_bob, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
-from evproc.reader_process import can_fork, read_ahead
+from evproc.reader_process import can_fork, opencv_threads, read_ahead
 from evproc.sync import LABEL_MISSING, Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Located,
@@ -314,13 +314,18 @@ class CompensationPipeline:
     def windows(self) -> Iterator[tuple[Window, str]]:
         """Synchronised windows (static events only with `static_only`) and their segment."""
         L = self.log
-        reg = self.setup.depth
-        st = self.stats
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
-            source = read_ahead(L, self.setup.kinds, self.sync)
+            with opencv_threads(1):  # the reader has the other core
+                yield from self._prepared(read_ahead(L, self.setup.kinds, self.sync))
         else:
-            source = self.sync.windows(L.iter_streams(self.setup.kinds))
+            yield from self._prepared(self.sync.windows(L.iter_streams(self.setup.kinds)))
+
+    def _prepared(self, source: Iterator[Window]) -> Iterator[tuple[Window, str]]:
+        """The windows of `source` through the pipeline's own filters (static-only events, depth
+        frames of the wrong size), with their segment."""
+        reg = self.setup.depth
+        st = self.stats
         for w in source:
             if self.cfg.static_only and w.labels is not None:
                 keep = np.flatnonzero(w.labels == LABEL_STATIC)
