@@ -416,25 +416,13 @@ class Log:
             stamp, _frame, labels = event_codecs.decode_labels(raw, self.cdr)
             index = self._label_index.pop(stamp, None)
             return EventLabels(stamp, labels if index is None or index.shape[0] > labels.shape[0] else labels[index])
-        if kind in ("imu", "odometry"):
-            msgtype = self.topics[topic].msgtype
-            if self._std_fast.get(msgtype):
-                try:
-                    return std_codecs.decode_imu(raw, self.cdr) if msgtype == std_codecs.IMU_TYPE else std_codecs.decode_odometry(raw, self.cdr)
-                except DecodeError as exc:
-                    raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc.message}", self.path) from None
-        if kind == "depth" and self._std_fast.get(self.topics[topic].msgtype):
+        msgtype = self.topics[topic].msgtype
+        fast = std_codecs.DECODERS.get(msgtype) if self._std_fast.get(msgtype) else None
+        if fast is not None:  # imu, odometry, depth, obstacles
             try:
-                return std_codecs.decode_depth_image(raw, self.cdr)
+                return fast(raw, self.cdr, t_ns)
             except DecodeError as exc:
-                raise DecodeError(f"cannot decode a {std_codecs.IMAGE_TYPE} message on {topic}: {exc.message}",
-                                  self.path) from None
-        if kind == "obstacles" and self._std_fast.get(self.topics[topic].msgtype):
-            try:
-                return std_codecs.decode_obstacles(raw, self.cdr, t_ns)
-            except DecodeError as exc:
-                raise DecodeError(f"cannot decode a {std_codecs.MARKER_ARRAY_TYPE} message on {topic}: "
-                                  f"{exc.message}", self.path) from None
+                raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc.message}", self.path) from None
         msg = self.deserialize(topic, raw)
         if kind == "imu":
             return messages.imu_from_msg(msg)

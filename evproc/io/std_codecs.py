@@ -23,6 +23,7 @@ In CDR the float64 block is 8-aligned relative to the payload; in ROS 1 it is pa
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -88,14 +89,14 @@ def _floats(raw: memoryview | bytes, pos: int, endian: str, cdr: bool, layout: d
     return fmt.unpack_from(raw, pos)
 
 
-def decode_imu(raw: memoryview | bytes, cdr: bool) -> ImuSample:
+def decode_imu(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> ImuSample:  # noqa: ARG001
     """A serialised `sensor_msgs/Imu` (CDR or ROS 1) → `ImuSample` (IMU frame, rad/s, m/s²)."""
     endian, stamp_ns, frame_id, pos = _header(raw, cdr)
     f = _floats(raw, pos, endian, cdr, _IMU, "Imu fields")
     return ImuSample(stamp_ns, frame_id, np.array(f[13:16]), np.array(f[25:28]))
 
 
-def decode_odometry(raw: memoryview | bytes, cdr: bool) -> Odometry:
+def decode_odometry(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> Odometry:  # noqa: ARG001
     """A serialised `nav_msgs/Odometry` → `Odometry`: pose in W, twist in the child (body) frame as
     ROS has it, so `v_world = R_world_body · v_body` and `omega_body` is kept in B."""
     endian, stamp_ns, _frame_id, pos = _header(raw, cdr)
@@ -107,7 +108,7 @@ def decode_odometry(raw: memoryview | bytes, cdr: bool) -> Odometry:
     return Odometry(stamp_ns, np.array(f[0:3]), np.array(R), np.array(v_world), np.array(f[46:49]))
 
 
-def decode_depth_image(raw: memoryview | bytes, cdr: bool) -> DepthFrame:
+def decode_depth_image(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> DepthFrame:  # noqa: ARG001
     """A serialised `sensor_msgs/Image` → `DepthFrame` (as `messages.depth_from_msg`)."""
     endian, stamp_ns, frame_id, pos = _header(raw, cdr)
     if cdr:
@@ -202,3 +203,11 @@ def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleS
             obstacles.append(Obstacle(int(marker_id), np.array(f[0:3]), float(f[7]) / 2.0))
     _check_size(raw, c.pos, cdr, f"{count} markers")
     return ObstacleSet(t_ns=stamps[0] if stamps else t_ns, obstacles=tuple(obstacles))
+
+
+DECODERS: dict[str, Callable[[memoryview | bytes, bool, int], Any]] = {
+    IMU_TYPE: decode_imu, ODOMETRY_TYPE: decode_odometry, IMAGE_TYPE: decode_depth_image,
+    MARKER_ARRAY_TYPE: decode_obstacles,
+}
+"""The fast decoder of each type, `(raw, cdr, log time ns) → item` (the log time is the stamp of
+an empty `MarkerArray`); used where `layout_is_standard` holds."""
