@@ -191,17 +191,22 @@ class DepthMotionCue:
         self.K_depth = np.asarray(K_depth, dtype=np.float64)
         self.D_depth = None if D_depth is None else np.asarray(D_depth, dtype=np.float64)
         self._frames: deque[DepthPose] = deque()
-        self._last: tuple[int, list[ApproachRegion]] | None = None
+        self._found: dict[int, list[ApproachRegion]] = {}
+        """Regions of the frames seen within the buffer's span, by time: a frame seen again (the
+        next window's, or a late repeat) is not compared again."""
         self.frames_compared = 0
 
     def regions(self, frame: DepthPose) -> list[ApproachRegion]:
         """Regions of `frame` (cached: windows sharing a depth frame get the same regions)."""
-        if self._last is not None and self._last[0] == frame.t_ns:
-            return self._last[1]
+        cached = self._found.get(frame.t_ns)
+        if cached is not None:
+            return cached
         base_ns = self.cfg.baseline_ms * 1e6
         keep_ns = 1.5 * base_ns
         while self._frames and frame.t_ns - self._frames[0].t_ns > keep_ns:
             self._frames.popleft()
+        for t in [t for t in self._found if frame.t_ns - t > keep_ns]:
+            del self._found[t]
         older = [f for f in self._frames if frame.t_ns - f.t_ns >= 0.5 * base_ns]
         found: list[ApproachRegion] = []
         if older:
@@ -210,5 +215,5 @@ class DepthMotionCue:
             self.frames_compared += 1
         if not self._frames or frame.t_ns > self._frames[-1].t_ns:
             self._frames.append(frame)
-        self._last = (frame.t_ns, found)
+        self._found[frame.t_ns] = found
         return found

@@ -31,7 +31,7 @@ from evproc.compensation import (
     density_rows,
 )
 from evproc.config import CompensationConfig, DetectionConfig
-from evproc.depth_cue import DepthMotionCue, DepthPose, to_detection
+from evproc.depth_cue import ApproachRegion, DepthMotionCue, DepthPose, to_detection
 from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import plumb_bob, so3_exp
@@ -549,10 +549,9 @@ class DetectionPipeline:
         """(R_world_cam, p_world_cam) of the event camera from a body pose."""
         return odo.R_world_body @ self.R_body_cam, odo.p_world_m + odo.R_world_body @ self.t_body_cam
 
-    def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray
-                        ) -> list[tuple[Detection, Located | None]]:
-        """The depth-motion cue's regions of the window's depth frame as rectangles in the event
-        camera at the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
+    def _cue_regions(self, w: Window) -> list[ApproachRegion]:
+        """The depth-motion cue's regions of the window's depth frame (W), [] without the cue,
+        depth or the pose at the frame; each frame goes into the cue's buffer."""
         cue, reg, odo = self.depth_cue, self._registration, w.depth_odometry
         if cue is None or reg is None or w.depth is None or odo is None:
             return []
@@ -562,8 +561,14 @@ class DetectionPipeline:
         before = cue.frames_compared
         regions = cue.regions(frame)
         self.stats.depth_cue_frames += cue.frames_compared - before
+        return regions
+
+    def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray
+                        ) -> list[tuple[Detection, Located | None]]:
+        """The depth-motion cue's regions of the window's depth frame as rectangles in the event
+        camera at the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
         out: list[tuple[Detection, Located | None]] = []
-        for r in regions:
+        for r in self._cue_regions(w):
             d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, 0)
             if d is not None:
                 out.append((d, locate_points(r.points_world_m, self.K, R_wc, p_wc, self.det_cfg.depth)))
@@ -587,7 +592,8 @@ class DetectionPipeline:
         st = self.stats
         for res in self.compensation:
             w, comp = res.window, res.compensation
-            if comp is None:
+            if comp is None:  # not compensated (IMU gap): no detection, but the cue keeps its history
+                self._cue_regions(w)
                 yield DetectionWindowResult(res, None, None, None, None, None)
                 continue
             warped = comp.results[self.method][0]

@@ -111,6 +111,9 @@ def test_cue_compares_with_the_frame_about_the_baseline_before_and_forgets_older
     assert all(len(f) == 1 for f in found[6:])
     again = cue.regions(render(29 / 60.0, ball_at(29 / 60.0), noise_rel=0.01, seed=29))
     assert again is found[-1]  # a window sharing the depth frame gets the same regions
+    late = cue.regions(render(27 / 60.0, ball_at(27 / 60.0), noise_rel=0.01, seed=27))
+    assert late is found[27] and cue.frames_compared == 27  # a late repeat: neither compared nor counted again
+    assert len(cue._found) <= 10  # the cache forgets with the buffer
 
 
 def test_distorted_depth_camera_still_scene_gives_nothing():

@@ -224,3 +224,16 @@ def test_depth_cue_without_depth_says_so(tmp_path):
     _, pipe = run(log, depth_cue=DepthCueConfig(enabled=True))
     assert pipe.depth_cue is None
     assert any("depth cue: needs a usable depth stream and odometry" in n for n in pipe.summary()["notes"])
+
+
+def test_depth_cue_keeps_its_history_through_windows_skipped_for_an_imu_gap(ball_log):
+    """Windows not compensated (every one here: a 0.5 ms gap limit on a 1 kHz IMU) detect
+    nothing, but their depth frames still enter the cue, which needs no IMU."""
+    from evproc.config import DepthCueConfig
+
+    with open_log(ball_log) as L:
+        pipe = DetectionPipeline(L, CompensationConfig(imu_max_gap_ms=0.5),
+                                 DetectionConfig(depth_cue=DepthCueConfig(enabled=True)), "nonlinear")
+        results = list(pipe)
+    assert all(r.perception is None for r in results) and pipe.stats.windows_detected == 0
+    assert pipe.stats.depth_cue_frames >= 3  # compared, although no window was detected
