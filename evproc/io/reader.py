@@ -24,7 +24,15 @@ from evproc.io import event_codecs, messages, std_codecs
 from evproc.io.backends import Backend, TopicInfo, open_backend
 from evproc.io.errors import DecodeError, LogFormatError
 from evproc.io.packet_codecs import PACKET_TYPES, EventPacketMsg, PacketDecoder, parse_event_packet
-from evproc.io.typestore import ROS1_STORE, ROS2_STORE, add_missing, bundled_types, register_embedded, same_definitions
+from evproc.io.typestore import (
+    ROS1_STORE,
+    ROS2_STORE,
+    add_missing,
+    bundled_types,
+    embedded_types,
+    log_typestore,
+    same_definitions,
+)
 from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
 
 logger = logging.getLogger(__name__)
@@ -135,11 +143,10 @@ class Log:
     def _build_typestore(self) -> Any:
         from rosbags.typesys import get_typestore
 
-        store = get_typestore(ROS2_STORE if self.cdr else ROS1_STORE)
         embedded = {
             t.msgtype: (t.definition, t.definition_encoding) for t in self.topics.values() if t.definition
         }
-        self._undefined = register_embedded(store, embedded)
+        store = log_typestore(get_typestore(ROS2_STORE if self.cdr else ROS1_STORE), embedded_types(embedded))
         add_missing(store, bundled_types())
         return store
 

@@ -94,19 +94,42 @@ def parse_embedded(msgtype: str, text: str, encoding: str) -> dict[str, object]:
     return types
 
 
-def register_embedded(typestore: Typestore, defs: dict[str, tuple[str, str]]) -> list[str]:
-    """Register embedded definitions `{msgtype: (text, encoding)}` for types the store lacks.
-
-    Returns the types that could not be parsed (they stay undecodable; logged, not fatal).
-    """
-    failed: list[str] = []
+def embedded_types(defs: dict[str, tuple[str, str]]) -> dict[str, object]:
+    """Field definitions of every type in the embedded definitions `{msgtype: (text, encoding)}`
+    (the first definition of a type wins). One that cannot be parsed is logged and left out: its
+    type is then decoded with the store's definition, if any."""
+    types: dict[str, object] = {}
     for msgtype, (text, encoding) in defs.items():
-        if msgtype in typestore.fielddefs or not text:
+        if not text:
             continue
         try:
-            types = parse_embedded(msgtype, text, encoding)
-            add_missing(typestore, types)
+            parsed = parse_embedded(msgtype, text, encoding)
         except Exception as exc:  # rosbags raises several unrelated classes on bad definitions
             logger.warning("cannot parse the embedded definition of %s: %s", msgtype, str(exc).splitlines()[0][:200])
-            failed.append(msgtype)
-    return failed
+            continue
+        for name, fields in parsed.items():
+            types.setdefault(name, fields)
+    return types
+
+
+def log_typestore(base: Typestore, embedded: dict[str, object]) -> Typestore:
+    """The store to decode a log with: `base` (rosbags' store of its ROS version) plus the log's
+    own definitions, which describe its bytes and so take precedence where they differ (a ROS 2
+    Foxy `Marker` has no texture fields); `base` itself when none differs (the usual case: no
+    copy of its 150 types)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    differ = [n for n in embedded if n in base.fielddefs and not same_definitions(embedded, base.fielddefs, [n])]
+    if not differ:
+        add_missing(base, embedded)
+        return base
+    store = get_typestore(Stores.EMPTY)
+    try:
+        store.register(embedded)  # type: ignore[arg-type]
+    except Exception as exc:  # noqa: BLE001 - rosbags' classes; the store's definitions then
+        logger.warning("cannot use the log's own definitions of %s: %s", ", ".join(sorted(differ)), exc)
+        add_missing(base, embedded)
+        return base
+    logger.debug("the log redefines %s: its own definitions are used", ", ".join(sorted(differ)))
+    add_missing(store, dict(base.fielddefs))
+    return store

@@ -54,3 +54,35 @@ def test_shared_recordings_open():
         assert log.topics["/event_camera/events"].msgtype == "event_camera_msgs/msg/EventPacket"
         msg = next(log.deserialize(t, raw) for t, _ts, raw in log._backend.messages(["/event_camera/events"]))
         assert (msg.encoding, msg.width, msg.height) == ("libcaer_cmp", 346, 260)
+
+
+def test_a_log_s_own_definitions_win_over_the_store_s(tmp_path):
+    """A ROS 2 Foxy log: its `Marker` has no texture fields (Humble's has). The obstacles decode with
+    the log's embedded definition, and the struct decoder (Humble's layout) is not used on them."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from evproc.io import messages, std_codecs
+    from evproc.types import Obstacle, ObstacleSet
+
+    foxy = get_typestore(Stores.ROS2_FOXY)
+    text, _ = foxy.generate_msgdef(std_codecs.MARKER_ARRAY_TYPE)
+    sets = [ObstacleSet(1_000 + k, (Obstacle(3, np.array([1.0, 2.0 + k, 3.0]), 0.25),)) for k in range(3)]
+    path = tmp_path / "foxy.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema(std_codecs.MARKER_ARRAY_TYPE, "ros2msg", text.encode())
+        cid = w.register_channel("/ground_truth/obstacles", "cdr", sid)
+        for s in sets:
+            raw = bytes(foxy.serialize_cdr(messages.obstacles_to_msg(foxy, s, "world"), std_codecs.MARKER_ARRAY_TYPE))
+            w.add_message(cid, log_time=s.t_ns, data=raw, publish_time=s.t_ns)
+        w.finish()
+    with open_log(path) as log:
+        assert not log._std_fast[std_codecs.MARKER_ARRAY_TYPE]
+        got = [item for _k, item in log.iter_streams(["obstacles"])]
+        assert log.stats.undecodable_messages == {}
+    assert [g.t_ns for g in got] == [s.t_ns for s in sets]
+    for g, s in zip(got, sets, strict=True):
+        assert [o.id for o in g.obstacles] == [3] and g.obstacles[0].radius_m == 0.25
+        np.testing.assert_array_equal(g.obstacles[0].centre_world_m, s.obstacles[0].centre_world_m)
