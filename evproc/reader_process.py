@@ -10,8 +10,8 @@ redirected logging sees them), and finally `("end", ReadStats, damage, SyncStats
 read-ahead (a few windows), so memory stays bounded. (Pickling in a sender thread fed by a
 queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) A message is
 one frame (`_frame`): pickle protocol 5 with the arrays of `OOB_MIN_BYTES` or more out of band,
-written from their own memory with one `writev` and read into the buffer the arrays then live in,
-so the events and depth images are copied only by the kernel. Either side's death is seen by the
+written from their own memory with one `writev` and each read into its own buffer, which the
+array then lives in, so the events and depth images are copied only by the kernel. Either side's death is seen by the
 other: here through the process sentinel and EOF on the pipe (an `InputError`, never a hang),
 there through a broken pipe (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
@@ -44,7 +44,6 @@ process may be this far ahead of the computing one, about four 10 ms windows wit
 OOB_MIN_BYTES = 4096
 """Arrays at least this large travel out of band (smaller ones inside the pickle)."""
 _HEAD = struct.Struct("<I")  # number of parts (the pickle, then its out-of-band buffers)
-_ALIGN = 64  # every part starts at a multiple of this in the frame
 
 
 @contextmanager
@@ -62,13 +61,9 @@ def opencv_threads(n: int) -> Iterator[None]:
         cv2.setNumThreads(before)
 
 
-def _padded(n: int) -> int:
-    return -(-n // _ALIGN) * _ALIGN
-
-
 def _frame(msg: object) -> list[bytes | memoryview]:
     """`msg` as one frame: part count, part sizes (u64), then the parts (the pickle, its
-    out-of-band buffers), each padded to `_ALIGN`."""
+    out-of-band buffers)."""
     bufs: list[memoryview] = []
 
     def out_of_band(b: pickle.PickleBuffer) -> bool:
@@ -83,12 +78,7 @@ def _frame(msg: object) -> list[bytes | memoryview]:
 
     head = pickle.dumps(msg, protocol=5, buffer_callback=out_of_band)
     sizes = [len(head), *(m.nbytes for m in bufs)]
-    parts: list[bytes | memoryview] = [_HEAD.pack(len(sizes)) + struct.pack(f"<{len(sizes)}Q", *sizes)]
-    for part, n in zip([head, *bufs], sizes, strict=True):
-        parts.append(part)
-        if _padded(n) > n:
-            parts.append(bytes(_padded(n) - n))
-    return parts
+    return [_HEAD.pack(len(sizes)) + struct.pack(f"<{len(sizes)}Q", *sizes), head, *bufs]
 
 
 def _write_all(fd: int, parts: list[bytes | memoryview]) -> None:
@@ -120,14 +110,11 @@ def _receive(fd: int) -> Any:
     (count,) = _HEAD.unpack(count_buf)
     sizes_buf = bytearray(8 * count)
     _read_into(fd, memoryview(sizes_buf))
-    sizes = struct.unpack(f"<{count}Q", sizes_buf)
-    rest = memoryview(bytearray(sum(_padded(n) for n in sizes)))  # parts aligned as the buffer is
-    _read_into(fd, rest)
-    pos = 0
     parts = []
-    for n in sizes:
-        parts.append(rest[pos : pos + n])
-        pos += _padded(n)
+    for n in struct.unpack(f"<{count}Q", sizes_buf):  # each array its own buffer (aligned by malloc)
+        part = memoryview(bytearray(n))
+        _read_into(fd, part)
+        parts.append(part)
     return pickle.loads(parts[0], buffers=parts[1:])
 
 
@@ -208,7 +195,6 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
     (`L.path`, `L.io_config`) on the other core. At the end, `L.stats`, `L.damage` and
     `sync.stats` hold the reader's counters, as if it had run here; its errors are raised here."""
     import multiprocessing
-    import select
     from multiprocessing.connection import wait
 
     ctx = multiprocessing.get_context("fork")
@@ -237,7 +223,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
     try:
         while True:
             wait([rfd, proc.sentinel])
-            if not select.select([rfd], [], [], 0)[0]:  # the reader is gone and nothing is left to read
+            if not wait([rfd], 0):  # the reader is gone and nothing is left to read (poll: any fd number)
                 proc.join()
                 raise died()
             try:

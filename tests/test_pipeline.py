@@ -384,3 +384,21 @@ def test_read_ahead_process_log_records_reach_this_process(spin_log, monkeypatch
         results, _ = run(spin_log, read_ahead_process=True)
     assert len(results) == STILL + SPIN
     assert [r.getMessage() for r in caplog.records if r.name == "evproc.io.reader"] == ["reader says 42"]
+
+
+@FORK
+def test_read_ahead_process_works_with_fd_numbers_above_1024(spin_log, forked):
+    """select() cannot watch fd numbers >= 1024; the pipe is watched with poll."""
+    import os
+    import resource
+
+    soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < 1200:
+        pytest.skip(f"open-file limit {soft} < 1200")
+    held = [os.open(os.devnull, os.O_RDONLY) for _ in range(1100)]
+    try:
+        results, _ = run(spin_log, read_ahead_process=True)
+    finally:
+        for fd in held:
+            os.close(fd)
+    assert len(results) == STILL + SPIN

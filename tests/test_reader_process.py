@@ -33,6 +33,16 @@ def _through_pipe(msgs: list[object]) -> list[object]:
     return out
 
 
+def _buffer_bytes(a: np.ndarray) -> int:
+    """Size of the memory block that array `a` keeps alive."""
+    base: object = a
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    if isinstance(base, memoryview):
+        base = base.obj
+    return len(base) if isinstance(base, (bytes, bytearray)) else base.nbytes  # type: ignore[union-attr]
+
+
 def test_frames_round_trip_large_small_and_strided_arrays():
     rng = np.random.default_rng(0)
     n = 50_000  # 400 kB of times: larger than the pipe buffer, so writev is partial
@@ -49,13 +59,14 @@ def test_frames_round_trip_large_small_and_strided_arrays():
     for name in ("t_ns", "x", "y", "p"):
         a, b = getattr(g_ev, name), getattr(ev, name)
         assert a.dtype == b.dtype and np.array_equal(a, b)
-        assert a.ctypes.data % 16 == 0  # the frame keeps the arrays aligned
+        assert a.ctypes.data % 16 == 0  # each array in its own (malloc-aligned) buffer
     assert (g_depth.t_ns, g_depth.frame_id) == (5, "depth") and np.array_equal(g_depth.depth_m, depth.depth_m)
     assert g_depth.depth_m.dtype == np.float32 and g_depth.depth_m.flags.writeable
     np.testing.assert_array_equal(g_small, small)
     np.testing.assert_array_equal(g_strided, strided)
     np.testing.assert_array_equal(g_fortran, fortran)
     g_ev.t_ns[0] = -1  # received arrays are the receiver's own (writable)
+    assert _buffer_bytes(g_depth.depth_m) == depth.depth_m.nbytes  # a kept depth frame pins nothing else
 
 
 def test_large_arrays_travel_out_of_band():

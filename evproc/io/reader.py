@@ -301,6 +301,8 @@ class Log:
     def deserialize(self, topic: str, raw: bytes | memoryview) -> Any:
         """Generic decode of one message of `topic` with the log's type store (`DecodeError` if bad)."""
         msgtype = self.topics[topic].msgtype
+        if isinstance(raw, memoryview):  # rosbags' arrays would be views pinning the whole chunk
+            raw = bytes(raw)
         try:
             if self.cdr:
                 return self.typestore.deserialize_cdr(raw, msgtype)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import random
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
@@ -128,3 +129,25 @@ def test_truncated_chunk_raises(tmp_path: Path) -> None:
         source.size = source.summary.chunk_indexes[3].chunk_start_offset + 20  # as if the file ended there
         with pytest.raises(ValueError):
             list(source.messages(TOPICS))
+
+
+def test_generic_decodes_do_not_pin_the_decompressed_chunk(tmp_path):
+    """MCAP messages are views of their chunk; what the generic (rosbags) path keeps, such as the
+    CameraInfo matrices, must own its memory rather than hold the whole chunk."""
+    from evproc.io.reader import open_log
+    from evproc.io.writer import LogWriter
+    from evproc.types import CameraModel, ImuSample
+
+    cam = CameraModel(240, 180, np.array([[200.0, 0, 120], [0, 200, 90], [0, 0, 1]]), np.zeros(5), "plumb_bob", "cam")
+    path = tmp_path / "c.mcap"
+    with LogWriter(path, "mcap") as wr:
+        wr.write_camera_info("/dvs/camera_info", 1, cam)
+        for k in range(2000):  # a chunk much larger than the CameraInfo
+            wr.write_imu("/dvs/imu", ImuSample(10**9 + k * 10**6, "imu", np.ones(3), np.ones(3)))
+    with open_log(path) as L:
+        for a in (L.camera.K, L.camera.D):
+            base = a
+            while isinstance(base, np.ndarray) and base.base is not None:
+                base = base.base
+            owner = base.obj if isinstance(base, memoryview) else base
+            assert (len(owner) if isinstance(owner, (bytes, bytearray)) else owner.nbytes) < 1000
