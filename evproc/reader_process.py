@@ -11,15 +11,16 @@ read-ahead (a few windows), so memory stays bounded. (Pickling in a sender threa
 queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) A message is
 one frame (`_frame`): pickle protocol 5 with the arrays of `OOB_MIN_BYTES` or more out of band,
 written from their own memory with one `writev` and each read into its own buffer, which the
-array then lives in, so the events and depth images are copied only by the kernel. Either side's death is seen by the
-other: here through the process sentinel and EOF on the pipe (an `InputError`, never a hang),
-there through a broken pipe (it exits).
+array then lives in, so the events and depth images are copied only by the kernel. Either
+side's death is seen by the other: here through the process sentinel and EOF on the pipe (an
+`InputError`, never a hang), there through a broken pipe (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
 worker); elsewhere the caller reads in-process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import logging
@@ -29,7 +30,6 @@ import struct
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 from evproc.errors import EvprocError, InputError
@@ -46,7 +46,7 @@ OOB_MIN_BYTES = 4096
 _HEAD = struct.Struct("<I")  # number of parts (the pickle, then its out-of-band buffers)
 
 
-@contextmanager
+@contextlib.contextmanager
 def opencv_threads(n: int) -> Iterator[None]:
     """OpenCV's thread count set to `n` inside the block (restored after). While the reader process
     or other sweep tasks keep the cores busy, OpenCV's own threads on 240×180 images only wait for
@@ -154,7 +154,8 @@ def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchr
             parts = _frame(msg)
         except Exception as exc:  # noqa: BLE001 - an object that does not pickle
             parts = _frame(("error", "builtins", "RuntimeError", f"reader process: cannot send {msg[0]}: {exc}", None))
-            _write_all(wfd, parts)
+            with contextlib.suppress(OSError):  # the parent may be gone too
+                _write_all(wfd, parts)
             os._exit(1)
         try:
             _write_all(wfd, parts)
