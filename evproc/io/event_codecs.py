@@ -23,10 +23,6 @@ from evproc.types import Events
 
 NS = 1_000_000_000
 
-# (field, offset within the record, dtype char) for the fields of one event
-_ROS1_EVENT = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "i4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
-_CDR_EVENT0 = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 4, "i4"), ("nsec", 8, "u4"), ("p", 12, "u1"))
-_CDR_EVENTK = (("x", 0, "u2"), ("y", 2, "u2"), ("sec", 6, "i4"), ("nsec", 10, "u4"), ("p", 14, "u1"))
 ROS1_EVENT_SIZE = 13
 CDR_EVENT_PERIOD = 16
 
@@ -122,11 +118,6 @@ def _check_size(raw: memoryview | bytes, end: int, cdr: bool, what: str) -> None
         raise DecodeError(f"message size mismatch: content ends at byte {end}, message has {len(raw)}")
 
 
-def _field(raw: memoryview | bytes, endian: str, dtype: str, offset: int, count: int, stride: int) -> np.ndarray:
-    dt = np.dtype(dtype).newbyteorder(endian) if dtype != "u1" else np.dtype("u1")
-    return np.ndarray(shape=(count,), dtype=dt, buffer=raw, offset=offset, strides=(stride,))
-
-
 def _record_dtype(endian: str, itemsize: int, offsets: tuple[int, int, int, int, int]) -> np.dtype:
     """Structured dtype of one event record: x, y, sec, nsec, polarity at `offsets`."""
     formats = [endian + "u2", endian + "u2", endian + "i4", endian + "u4", "u1"]
@@ -201,18 +192,19 @@ def encode_event_array(
     if n == 0:
         return bytes(head)
     sec, nsec = _split_time(events.t_ns)
-    pol = (events.p > 0).astype(np.uint8)
+    cols = {"x": events.x, "y": events.y, "sec": sec, "nsec": nsec, "p": (events.p > 0).astype(np.uint8)}
     if not cdr:
         body = np.zeros(n * ROS1_EVENT_SIZE, dtype=np.uint8)
-        for (_, off, dt), col in zip(_ROS1_EVENT, (events.x, events.y, sec, nsec, pol), strict=True):
-            _field(body, "<", dt, off, n, ROS1_EVENT_SIZE)[:] = col
+        rec = np.ndarray((n,), dtype=_ROS1_RECORD, buffer=body)
+        for name, col in cols.items():
+            rec[name] = col
         return bytes(head) + body.tobytes()
-    body = np.zeros(13 + CDR_EVENT_PERIOD * (n - 1), dtype=np.uint8)
-    for (_, off0, dt), (_, offk, _), col in zip(_CDR_EVENT0, _CDR_EVENTK, (events.x, events.y, sec, nsec, pol), strict=True):
-        _field(body, "<", dt, off0, 1, 1)[:] = col[:1]
-        if n > 1:
-            _field(body, "<", dt, 14 + offk, n - 1, CDR_EVENT_PERIOD)[:] = col[1:]
-    return bytes(head) + body.tobytes()
+    buf = np.zeros(2 + 13 + CDR_EVENT_PERIOD * (n - 1), dtype=np.uint8)  # from 2 bytes before event 0
+    rec = np.ndarray((n,), dtype=_CDR_RECORD["<"], buffer=buf, strides=(CDR_EVENT_PERIOD,))
+    for name, col in cols.items():
+        rec[name] = col
+    np.ndarray((2,), dtype=_U2["<"], buffer=buf, offset=2)[:] = (events.x[0], events.y[0])  # event 0's x, y
+    return bytes(head) + buf[2:].tobytes()
 
 
 def decode_labels(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, np.ndarray]:
