@@ -279,8 +279,11 @@ class Synchronizer:
                     return
             self._unlabelled.popleft()
             n = len(chunk.events)
-            if lab is not None and lab.labels.shape[0] == n:
+            n_message = n if chunk.kept is None else chunk.message_events
+            if lab is not None and lab.labels.shape[0] == n_message:
                 labels = np.asarray(lab.labels, dtype=np.uint16)
+                if chunk.kept is not None:  # the events the reader kept, in its order
+                    labels = labels[chunk.kept]
             else:
                 self.stats.chunks_missing_labels += 1
                 log.debug("events message stamped %d ns: no matching labels message", stamp)

@@ -80,6 +80,9 @@ class EventChunk:
     """Events of one message with the message's metadata (size may be 0 where unknown).
 
     `triggers`: external-trigger events of the message (driver packet formats), else None.
+    `kept`: positions in the message of `events` (events outside the sensor dropped, out-of-order
+    ones stable-sorted), None when they are the message's events in its order; `message_events`:
+    the message's event count then (its `EventLabels` are per message event).
     """
 
     stamp_ns: int
@@ -88,6 +91,8 @@ class EventChunk:
     height: int
     events: Events
     triggers: Triggers | None = None
+    kept: np.ndarray | None = None
+    message_events: int = 0
 
 
 @dataclass(frozen=True, slots=True)

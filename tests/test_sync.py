@@ -225,3 +225,37 @@ def test_params_from_config_and_validation():
         SyncParams(window_ns=0)
     with pytest.raises(UsageError):
         SyncParams(window_ns=10, lookahead_ns=1, depth_max_dt_ns=5)
+
+
+@pytest.mark.parametrize("labels_first", [False, True])
+@pytest.mark.parametrize("drop", [False, True])
+def test_labels_follow_the_events_the_reader_kept_and_sorted(tmp_path, labels_first, drop):
+    """Through a real log: the reader sorts an unsorted message (and drops an event outside the
+    sensor); the labels, whether their message comes before or after the events', stay aligned."""
+    from evproc.io.reader import open_log
+    from evproc.io.writer import LogWriter
+    from evproc.types import CameraModel, Events
+
+    n = 20
+    t = T0 + np.arange(n)[::-1].astype(np.int64) * 100_000  # reversed: unsorted
+    x = np.arange(n, dtype=np.uint16)  # event i: x = i, label i + 1
+    if drop:
+        x[3] = 500  # outside the 240-wide sensor
+    ev = Events(t, x, np.zeros(n, np.uint16), np.ones(n, np.int8))
+    labels = (np.arange(n) + 1).astype(np.uint16)
+    cam = CameraModel(240, 180, np.array([[200.0, 0, 119.5], [0, 200.0, 89.5], [0, 0, 1]]), np.zeros(5), "plumb_bob", "dvs")
+    path = tmp_path / "l.mcap"
+    with LogWriter(path, "mcap") as wr:
+        wr.write_camera_info("/dvs/camera_info", T0 - 30 * MS, cam)
+        stamp = T0 + 5 * MS
+        writes = [lambda: wr.write_events("/dvs/events", stamp, "dvs", 240, 180, ev),
+                  lambda: wr.write_labels("/ground_truth/event_labels", stamp, "dvs", labels)]
+        for write in writes[::-1] if labels_first else writes:
+            write()
+    with open_log(path) as L:
+        wins, st = run(L.iter_streams(["events", "event_labels"]), window_ns=10 * MS, with_labels=True)
+    got_x = np.concatenate([w.events.x for w in wins]).astype(int)
+    got_labels = np.concatenate([w.labels for w in wins]).astype(int)
+    assert len(got_x) == n - drop and np.all(np.diff(np.concatenate([w.events.t_ns for w in wins])) >= 0)
+    np.testing.assert_array_equal(got_labels, got_x + 1)
+    assert st.chunks_missing_labels == 0

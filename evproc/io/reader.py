@@ -125,7 +125,6 @@ class Log:
         self.damage: str | None = backend.damage
         """What of a damaged container could not be read (also logged as a warning), or None."""
         self.stats = ReadStats()
-        self._label_index: dict[int, np.ndarray] = {}
         self._decoders: dict[str, PacketDecoder] = {}
         self.typestore = self._build_typestore()
         self._event_fast = self._event_layout_is_known()
@@ -421,10 +420,9 @@ class Log:
     def _convert(self, kind: str, topic: str, t_ns: int, raw: bytes | memoryview) -> Any:
         if kind == "events":
             return self._clean_events(self.decode_events(topic, raw, self._decoders))
-        if kind == "event_labels":
+        if kind == "event_labels":  # per message event: aligned with the kept events by the sync
             stamp, _frame, labels = event_codecs.decode_labels(raw, self.cdr)
-            index = self._label_index.pop(stamp, None)
-            return EventLabels(stamp, labels if index is None or index.shape[0] > labels.shape[0] else labels[index])
+            return EventLabels(stamp, labels)
         msgtype = self.topics[topic].msgtype
         fast = std_codecs.DECODERS.get(msgtype) if self._std_fast.get(msgtype) else None
         if fast is not None:  # imu, odometry, depth, obstacles
@@ -450,8 +448,8 @@ class Log:
     def _clean_events(self, chunk: EventChunk) -> EventChunk:
         """Drop events outside the sensor and sort out-of-order ones (stable), counting both.
 
-        The same selection is applied to the `EventLabels` of the same stamp, so labels stay
-        aligned with their events. Polarity is inverted here when configured.
+        The selection is kept in the chunk (`kept`), so that the sync can apply it to the message's
+        `EventLabels` whichever of the two comes first. Polarity is inverted here when configured.
         """
         ev, st = chunk.events, self.stats
         st.event_messages += 1
@@ -471,14 +469,11 @@ class Log:
             st.events_unsorted_messages += 1
         if self.io_config.polarity_inverted:
             ev = Events(ev.t_ns, ev.x, ev.y, (-ev.p).astype(np.int8))
-        if index is not None and self.streams["event_labels"] is not None:
-            self._label_index[chunk.stamp_ns] = index
-            while len(self._label_index) > 1024:  # labels that never came: keep the map bounded
-                self._label_index.pop(next(iter(self._label_index)))
         st.events += len(ev)
         if chunk.triggers is not None:
             st.triggers += len(chunk.triggers)
-        return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev, chunk.triggers)
+        return EventChunk(chunk.stamp_ns, chunk.frame_id, chunk.width, chunk.height, ev, chunk.triggers,
+                          index, len(chunk.events))
 
     def sensor_size(self, chunk: EventChunk | None = None) -> tuple[int, int]:
         """(width, height) of the event sensor: CameraInfo, else the events messages, else (0, 0)."""
