@@ -51,11 +51,15 @@ def test_row_out_of_order_inside_message_sorted_labels_follow(tmp_path):
     with open_log(path) as log:
         items = list(log.iter_streams(["events", "event_labels"]))
         assert log.stats.events_unsorted_messages == 1
-    first = items[0][1].events
-    np.testing.assert_array_equal(first.t_ns, [1, 3, 4, 5])
-    np.testing.assert_array_equal(first.x, [4, 2, 3, 1])
-    labels = items[1][1].labels  # originally 0..3 in message order: follow the sort
-    np.testing.assert_array_equal(labels, [3, 1, 2, 0])
+    first = items[0][1]
+    np.testing.assert_array_equal(first.events.t_ns, [1, 3, 4, 5])
+    np.testing.assert_array_equal(first.events.x, [4, 2, 3, 1])
+    np.testing.assert_array_equal(first.kept, [3, 1, 2, 0])  # which message events, in which order
+    from evproc.sync import Synchronizer, SyncParams
+
+    windows = list(Synchronizer(SyncParams(window_ns=100, with_labels=True)).windows(items))
+    labels = np.concatenate([w.labels for w in windows])  # originally 0..3 in message order: follow the sort
+    np.testing.assert_array_equal(labels[:4], [3, 1, 2, 0])
 
 
 def test_row_duplicate_timestamps_kept_in_order(tmp_path):
