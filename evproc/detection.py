@@ -106,7 +106,8 @@ def mean_timestamp_image(
     """Normalised mean-timestamp image (SPEC §5.1, Falanga et al. 2020).
 
     T̄(x) = mean(t_i − t_start) over the events at pixel x; ρ(x) = (T̄(x) − mean_active T̄)/Δt with
-    Δt = t_end − t_start. Returns (ρ float32 H×W, 0 at pixels without events; counts int32 H×W).
+    Δt = t_end − t_start (ρ = 0 when Δt = 0: a batch of events at one time). Returns (ρ float32
+    H×W, 0 at pixels without events; counts int32 H×W).
     Events outside the image are ignored; times outside the window are clipped to its bounds.
     """
     rho, counts, _ = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
@@ -128,14 +129,15 @@ def _mean_timestamp(
     pages of large temporaries and scattered boolean masks cost more than the arithmetic.
     """
     dt_ns = int(t_end_ns) - int(t_start_ns)
-    if dt_ns <= 0:
-        raise UsageError(f"window must have positive length, got {dt_ns} ns")
+    if dt_ns < 0:
+        raise UsageError(f"window must not end before it starts, got {dt_ns} ns")
     n_pix = width * height
     idx, inside = pixel_index(x, y, width, height)
     if not inside.all():
         idx = idx[inside]
         t_ns = np.asarray(t_ns)[inside]
-    rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns)
+    # a window of no duration (a batch of events at one time) has no temporal information: ρ = 0
+    rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns if dt_ns else 0.0)
     np.clip(rel, 0.0, 1.0, out=rel)  # events outside the window count at its bounds
     # One scatter for counts and sums: each event adds _PACK + rel, rel in [0, 1], so a pixel
     # holds _PACK·count + Σrel with Σrel ≤ count < _PACK: floor(·/_PACK) is the count, and T̄ is

@@ -237,3 +237,15 @@ def test_depth_cue_keeps_its_history_through_windows_skipped_for_an_imu_gap(ball
         results = list(pipe)
     assert all(r.perception is None for r in results) and pipe.stats.windows_detected == 0
     assert pipe.stats.depth_cue_frames >= 3  # compared, although no window was detected
+
+
+def test_batch_windows_with_a_last_batch_of_one_event(ball_log):
+    """`batch_events` leaving one event for the last window (t_start = t_end): the run completes."""
+    with open_log(ball_log) as L:
+        n_events = L.count_events()
+        pipe = DetectionPipeline(L, CompensationConfig(batch_events=n_events - 1), DetectionConfig(), "nonlinear")
+        results = list(pipe)
+    last = results[-1].compensation.window
+    assert len(results) == 2 and len(last.events) == 1 and last.t_start_ns == last.t_end_ns
+    assert results[-1].perception is not None and results[-1].perception.result.detections == []
+    assert pipe.metrics()["windows"] == 2

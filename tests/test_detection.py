@@ -55,7 +55,9 @@ def test_mean_timestamp_image_integer_coordinates_and_empty():
     rho, counts = mean_timestamp_image(np.empty(0), np.empty(0), np.empty(0, np.int64), 0, 10, 3, 2)
     assert not rho.any() and not counts.any()
     with pytest.raises(UsageError):
-        mean_timestamp_image(x, y, np.array([0, 10]), 10, 10, 3, 2)
+        mean_timestamp_image(x, y, np.array([0, 10]), 10, 9, 3, 2)
+    rho, counts = mean_timestamp_image(x, y, np.array([10, 10]), 10, 10, 3, 2)  # no duration: ρ = 0
+    assert counts[0, 2] == 2 and not rho.any()
 
 
 def test_smoothing_keeps_mass_and_spreads():
@@ -219,3 +221,19 @@ def test_mean_timestamp_counts_stay_exact_at_the_window_bounds():
     x = np.array([0.0, 1.0])
     rho, counts = mean_timestamp_image(x, np.zeros(2), np.array([-5, 10]) * MS, 0, 10 * MS, 2, 1)
     assert counts.tolist() == [[1, 1]] and rho[0, 1] - rho[0, 0] == pytest.approx(1.0)
+
+
+def test_a_window_of_no_duration_detects_nothing_and_does_not_fail():
+    """A batch of events at one time (`batch_events`: t_start = t_end) has no temporal
+    information: ρ = 0, nothing is detected; a window ending before it starts is refused."""
+    from evproc.config import DetectionConfig
+    from evproc.detection import detect
+
+    x = np.array([10.0, 11.0, 50.0])
+    y = np.array([10.0, 10.0, 60.0])
+    t = np.full(3, 7_000, np.int64)
+    res = detect(x, y, t, 7_000, 7_000, 240, 180, 0.5, 1.0, DetectionConfig())
+    assert res.detections == [] and not np.any(res.rho)
+    assert res.counts.sum() == 3
+    with pytest.raises(UsageError, match="must not end before it starts"):
+        detect(x, y, t, 7_000, 6_999, 240, 180, 0.5, 1.0, DetectionConfig())
