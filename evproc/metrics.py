@@ -1,18 +1,20 @@
 """Scoring detection and tracking against simulator ground truth (SPEC §5, ground-truth metrics).
 
 Per window the caller gives the compensated event positions (undistorted px) with their labels
-(obstacle id, 0 static scene, 65535 noise), the detector's output, the ground-truth obstacles at the
+(obstacle id, 0 static scene, 65535 noise, 65534 unknown: the labels message was lost, never
+scored), the detector's output, the ground-truth obstacles at the
 window end (W), the camera position at the window end (W), and optionally the 3D detections, the
 confirmed tracks and their collision predictions. `GroundTruthScorer.result()` gives `metrics.json`.
 
 - event level: an event is positive when its label is an obstacle id, predicted positive when its
   pixel is dynamic (in a kept component); noise events are excluded.
-- object level: a detection matches the obstacle owning ≥ `majority_fraction` of the (non-noise)
-  events inside its rectangle, else it is a false positive; an obstacle with ≥ `presence_min_events`
+- object level: a detection matches the obstacle owning ≥ `majority_fraction` of the events
+  inside its rectangle (noise included, as SPEC §5 has it), else it is a false positive; an obstacle with ≥ `presence_min_events`
   events in the window is present; precision = matched / detections, recall = detected / present.
 - 3D: each track is assigned the obstacle its detections matched most often; error = distance
-  between the track's position and that obstacle's centre at the same time; speed error =
-  |‖v_track‖ − ‖v_obstacle‖| with the obstacle's velocity from consecutive windows.
+  between the track's position and that obstacle's centre at the same time (the window end: the
+  sync interpolates the ground truth there); speed error = |‖v_track‖ − ‖v_obstacle‖| with the
+  obstacle's velocity from the ground truth around the window end (else from consecutive windows).
 - first detection: the first window where a confirmed track is assigned to the obstacle; range
   from the camera and time before the closest approach (minimum camera–obstacle distance over the
   windows scored); likewise the first collision warning of such a track.
@@ -28,13 +30,13 @@ import numpy as np
 from evproc.config import ScoringConfig
 from evproc.detection import Detection, pixel_index
 from evproc.tracking import CollisionPrediction, Located, TrackState
-from evproc.types import LABEL_NOISE, LABEL_STATIC, Obstacle
+from evproc.types import LABEL_MISSING, LABEL_NOISE, LABEL_STATIC, Obstacle
 
 
 def event_confusion(
     x: np.ndarray, y: np.ndarray, labels: np.ndarray, dynamic: np.ndarray
 ) -> tuple[int, int, int]:
-    """(TP, FP, FN) of "event lies on a dynamic pixel" against labels, noise excluded.
+    """(TP, FP, FN) of "event lies on a dynamic pixel" against labels, noise (and unknown) excluded.
 
     `x, y`: event positions (px, rounded to the nearest pixel; outside the image = not dynamic);
     `labels`: per event; `dynamic`: H×W bool.
@@ -44,7 +46,7 @@ def event_confusion(
     labels = np.asarray(labels)
     pred = np.zeros(labels.shape, dtype=bool)
     pred[inside] = dynamic.ravel()[idx[inside]]
-    keep = labels != LABEL_NOISE
+    keep = (labels != LABEL_NOISE) & (labels != LABEL_MISSING)
     truth = (labels != LABEL_STATIC) & keep
     pred &= keep
     tp = int(np.count_nonzero(pred & truth))
@@ -56,7 +58,7 @@ def event_confusion(
 def present_obstacles(labels: np.ndarray, min_events: int) -> dict[int, int]:
     """Obstacle id → event count, for the obstacles with at least `min_events` events."""
     labels = np.asarray(labels)
-    ids, counts = np.unique(labels[(labels != LABEL_NOISE) & (labels != LABEL_STATIC)],
+    ids, counts = np.unique(labels[(labels != LABEL_NOISE) & (labels != LABEL_STATIC) & (labels != LABEL_MISSING)],
                             return_counts=True)
     return {int(i): int(c) for i, c in zip(ids, counts, strict=True) if c >= min_events}
 
@@ -68,10 +70,11 @@ def match_detections(
     detections: Sequence[Detection],
     majority_fraction: float,
 ) -> list[int | None]:
-    """For each detection, the obstacle id owning ≥ `majority_fraction` of the non-noise events
-    inside its rectangle (event positions rounded to the nearest pixel), else None."""
+    """For each detection, the obstacle id owning ≥ `majority_fraction` of the events inside its
+    rectangle, noise included (event positions rounded to the nearest pixel; events of unknown
+    label left out), else None."""
     labels = np.asarray(labels)
-    keep = labels != LABEL_NOISE
+    keep = labels != LABEL_MISSING
     xr = np.rint(np.asarray(x, dtype=np.float64)[keep])
     yr = np.rint(np.asarray(y, dtype=np.float64)[keep])
     lab = labels[keep]
@@ -83,7 +86,8 @@ def match_detections(
             out.append(None)
             continue
         inside_lab = lab[inside]
-        ids, counts = np.unique(inside_lab[inside_lab != LABEL_STATIC], return_counts=True)
+        ids, counts = np.unique(inside_lab[(inside_lab != LABEL_STATIC) & (inside_lab != LABEL_NOISE)],
+                                return_counts=True)
         if ids.size == 0:
             out.append(None)
             continue
@@ -234,9 +238,12 @@ class GroundTruthScorer:
             self._near.present += len(near_present)
             self._near.detected += len(detected & near_present)
 
+        given = {o.id: o.velocity_world_m_s for o in obstacles if o.velocity_world_m_s is not None}
         for k, c in centres.items():
             h = self._obstacles.setdefault(k, _ObstacleHistory())
-            if h.last_centre is not None and h.last_t_ns is not None and t_end_ns > h.last_t_ns:
+            if k in given:
+                h.velocity = np.asarray(given[k], dtype=np.float64)
+            elif h.last_centre is not None and h.last_t_ns is not None and t_end_ns > h.last_t_ns:
                 h.velocity = (c - h.last_centre) / ((t_end_ns - h.last_t_ns) * 1e-9)
             h.last_centre, h.last_t_ns = c, int(t_end_ns)
             if k in ranges and ranges[k] < h.closest_range_m:

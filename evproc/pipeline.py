@@ -46,7 +46,7 @@ from evproc.tracking import (
     locate_points,
     raw_pixel_map,
 )
-from evproc.types import LABEL_NOISE, LABEL_STATIC, Odometry
+from evproc.types import LABEL_STATIC, Odometry
 
 if TYPE_CHECKING:
     from evproc.io.reader import Log, TfTree
@@ -633,11 +633,8 @@ class DetectionPipeline:
             st.collision_windows += any(c.collision for c in wp.collisions)
             score = None
             if self.scorer is not None and w.labels is not None:
-                labels = w.labels
-                missing = labels == LABEL_MISSING
-                if missing.any():
-                    st.events_unlabelled += int(np.count_nonzero(missing))
-                    labels = np.where(missing, LABEL_NOISE, labels)
+                labels = w.labels  # LABEL_MISSING (a lost labels message): not scored
+                st.events_unlabelled += int(np.count_nonzero(labels == LABEL_MISSING))
                 obstacles = w.obstacles.obstacles if w.obstacles is not None else ()
                 score = self.scorer.add_window(
                     t_end_ns=w.t_end_ns, duration_ns=w.t_end_ns - w.t_start_ns, x=x, y=y,

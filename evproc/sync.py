@@ -25,12 +25,20 @@ import numpy as np
 from evproc.config import CompensationConfig
 from evproc.errors import UsageError
 from evproc.geometry import slerp, so3_exp
-from evproc.types import DepthFrame, EventChunk, EventLabels, Events, ObstacleSet, Odometry, Segment
+from evproc.types import (
+    LABEL_MISSING,
+    DepthFrame,
+    EventChunk,
+    EventLabels,
+    Events,
+    Obstacle,
+    ObstacleSet,
+    Odometry,
+    Segment,
+)
 
 log = logging.getLogger(__name__)
 
-LABEL_MISSING = 65534
-"""Label given to events whose `EventLabels` message never arrived (not an obstacle id)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,7 +67,8 @@ class Window:
     segment: str | None
     """Motion segment active at `t_end_ns` (last `Segment` at or before it)."""
     obstacles: ObstacleSet | None = None
-    """Latest ground-truth obstacle set at or before `t_end_ns`."""
+    """Ground-truth obstacles at `t_end_ns`, interpolated between the sets around it
+    (`Synchronizer._obstacles_at`)."""
     depth_odometry: Odometry | None = None
     """Pose/velocity at the depth frame's own time `depth.t_ns` (as `odometry`) when
     `SyncParams.depth_pose`, else None (also without depth or pose). The depth-motion cue compares
@@ -398,12 +407,7 @@ class Synchronizer:
                 segment = s.name
             else:
                 break
-        obstacles = None
-        for o in self._obstacles:
-            if o.t_ns <= t_end:
-                obstacles = o
-            else:
-                break
+        obstacles = self._obstacles_at(t_end)
         st = self.stats
         st.windows += 1
         st.windows_without_depth += depth is None
@@ -426,6 +430,32 @@ class Synchronizer:
             obstacles=obstacles,
             depth_odometry=depth_odom,
         )
+
+    def _obstacles_at(self, t: int) -> ObstacleSet | None:
+        """Ground-truth obstacles at `t`: linear between the sets just before (or at) and after it,
+        each obstacle in both with its velocity from the two (SPEC §5: "at the same time"); the
+        latest set at or before `t` as it is when no later one is buffered; None before the first."""
+        before = after = None
+        for o in self._obstacles:
+            if o.t_ns <= t:
+                before = o
+            else:
+                after = o
+                break
+        if before is None or after is None:
+            return before
+        dt_ns = after.t_ns - before.t_ns
+        a = (t - before.t_ns) / dt_ns
+        later = {o.id: o for o in after.obstacles}
+        out = []
+        for o in before.obstacles:
+            n = later.get(o.id)
+            if n is None:
+                out.append(o)
+                continue
+            c0, c1 = np.asarray(o.centre_world_m, float), np.asarray(n.centre_world_m, float)
+            out.append(Obstacle(o.id, c0 + a * (c1 - c0), o.radius_m, (c1 - c0) * (1e9 / dt_ns)))
+        return ObstacleSet(t_ns=t, obstacles=tuple(out))
 
     def _imu_for(self, t_start: int, t_end: int) -> tuple[np.ndarray, np.ndarray, bool]:
         if not self._imu:

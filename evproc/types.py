@@ -165,11 +165,13 @@ class Odometry:
 
 @dataclass(frozen=True, slots=True)
 class Obstacle:
-    """A ground-truth sphere: marker `id`, centre in W (m), radius (m), velocity in W if known."""
+    """A ground-truth sphere: marker `id`, centre in W (m), radius (m), velocity in W (m/s) if known
+    (interpolated between two ground-truth sets, `sync`)."""
 
     id: int
     centre_world_m: np.ndarray
     radius_m: float
+    velocity_world_m_s: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,3 +200,5 @@ class Segment:
 
 LABEL_STATIC = 0
 LABEL_NOISE = 65535
+LABEL_MISSING = 65534
+"""Label of events whose `EventLabels` message never arrived (unknown: not scored; not an obstacle id)."""

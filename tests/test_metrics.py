@@ -40,18 +40,24 @@ def test_present_obstacles_threshold():
 
 
 def test_match_detections_majority():
-    # 6 obstacle-1 events and 4 static inside the first rectangle; 4 vs 6 in the second
-    xa = np.full(10, 10.0)
-    xb = np.full(10, 50.0)
-    x = np.concatenate([xa, xb, [10.0] * 5, [90.0] * 3, [70.0] * 4])
+    """SPEC §5: the obstacle owning >= 50 % of the events inside the rectangle, noise included;
+    events whose labels message was lost (unknown) are left out."""
+    from evproc.types import LABEL_MISSING
+
+    groups = [  # (x of the rectangle, labels of the events in it)
+        (10.0, [1] * 6 + [0] * 4),                    # 60 %: obstacle 1
+        (30.0, [1] * 6 + [0] * 4 + [NOISE] * 5),      # 40 % once noise counts: none
+        (50.0, [2] * 4 + [0] * 6),                    # 40 %: none
+        (90.0, [NOISE] * 3),                          # noise is no obstacle
+        (70.0, [5] * 2 + [0] * 2),                    # exactly 50 %: obstacle 5
+        (110.0, [7] * 2 + [0] * 2 + [LABEL_MISSING] * 5),  # unknown left out: 50 %
+    ]
+    x = np.concatenate([np.full(len(lab), gx) for gx, lab in groups])
     y = np.full(x.size, 20.0)
-    lab = np.concatenate([[1] * 6 + [0] * 4, [2] * 4 + [0] * 6, [NOISE] * 5, [NOISE] * 3,
-                          [5] * 2 + [0] * 2]).astype(np.uint16)
-    dets = [_det(10, 20, 4, 4), _det(50, 20, 4, 4), _det(90, 20, 4, 4), _det(70, 20, 4, 4),
-            _det(130, 20, 4, 4)]
-    # noise is left out of the count; exactly 50 % matches; an empty rectangle does not
-    assert match_detections(x, y, lab, dets, 0.5) == [1, None, None, 5, None]
-    assert match_detections(x, y, lab, dets, 0.6) == [1, None, None, None, None]
+    lab = np.concatenate([lab for _gx, lab in groups]).astype(np.uint16)
+    dets = [_det(gx, 20, 4, 4) for gx, _lab in groups] + [_det(130, 20, 4, 4)]  # the last one empty
+    assert match_detections(x, y, lab, dets, 0.5) == [1, None, None, None, 5, 7, None]
+    assert match_detections(x, y, lab, dets, 0.6) == [1, None, None, None, None, None, None]
 
 
 def _track(tid, p, v, det_index, misses=0):
@@ -138,3 +144,38 @@ def test_scorer_empty_is_null_not_nan():
     assert r["event"]["precision"] is None and r["object"]["recall"] is None
     assert r["position_error_m"]["median"] is None and r["first_detection_range_m"] is None
     json.dumps(r)
+
+
+def test_speed_error_uses_the_ground_truth_velocity_when_given():
+    """Irregular window ends (batch mode) and a perfect track: with the obstacle's own velocity
+    the speed error is 0; differencing window ends would make it depend on their spacing."""
+    from evproc.config import ScoringConfig
+    from evproc.metrics import GroundTruthScorer
+
+    v = np.array([10.0, 0.0, 0.0])
+    sc = GroundTruthScorer(ScoringConfig())
+    x, y = np.full(30, 50.0), np.full(30, 50.0)
+    lab = np.ones(30, np.uint16)
+    t_prev = 0
+    for t in np.cumsum(np.random.default_rng(1).integers(2_000_000, 9_000_000, 40)):
+        c = np.array([0.0, 5.0, 0.0]) + v * t * 1e-9
+        sc.add_window(t_end_ns=int(t), duration_ns=int(t - t_prev), x=x, y=y, labels=lab,
+                      dynamic=np.zeros((100, 100), bool), detections=[_det(50, 50, 10, 10)],
+                      obstacles=[Obstacle(1, c, 0.2, v.copy())], p_world_cam=np.zeros(3), located=[None],
+                      tracks=[_track(1, c, v, 0)], tracker_inputs=[0])
+        t_prev = t
+    r = sc.result()
+    assert r["speed_error_m_s"]["median"] == pytest.approx(0.0, abs=1e-9)
+    assert r["position_error_m"]["median"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_events_of_unknown_label_are_not_scored():
+    from evproc.types import LABEL_MISSING
+
+    dyn = np.zeros((10, 10), bool)
+    dyn[2, 2] = True
+    x = np.array([2.0, 2.0, 2.0, 5.0, 5.0])
+    y = np.array([2.0, 2.0, 2.0, 5.0, 5.0])
+    lab = np.array([1, LABEL_MISSING, NOISE, 1, LABEL_MISSING], np.uint16)
+    assert event_confusion(x, y, lab, dyn) == (1, 0, 1)  # the unknown and noise events count nowhere
+    assert present_obstacles(np.array([LABEL_MISSING] * 30 + [4] * 20, np.uint16), 20) == {4: 20}

@@ -259,3 +259,32 @@ def test_labels_follow_the_events_the_reader_kept_and_sorted(tmp_path, labels_fi
     assert len(got_x) == n - drop and np.all(np.diff(np.concatenate([w.events.t_ns for w in wins])) >= 0)
     np.testing.assert_array_equal(got_labels, got_x + 1)
     assert st.chunks_missing_labels == 0
+
+
+def test_obstacles_are_interpolated_at_the_window_end():
+    """Ground truth at 200 Hz, windows ending 2.5 ms after a set: the centre at the window end and
+    the velocity from the two sets around it (an obstacle only in the earlier set stays as it is)."""
+    from evproc.types import Events, Obstacle, ObstacleSet
+
+    def centre(t_ns):
+        return np.array([1.0, 2.0, 3.0]) + np.array([10.0, -4.0, 0.0]) * (t_ns - T0) * 1e-9
+
+    items = []
+    for k in range(12):  # sets every 5 ms from T0 - 2.5 ms; obstacle 9 only in the first ones
+        t = T0 - 2_500_000 + k * 5 * MS
+        obs = [Obstacle(3, centre(t), 0.2)] + ([Obstacle(9, np.zeros(3), 0.5)] if k < 3 else [])
+        items.append(("obstacles", ObstacleSet(t, tuple(obs))))
+    ev_t = T0 + np.arange(0, 50 * MS, MS // 2, dtype=np.int64)
+    ev = Events(ev_t, np.zeros(ev_t.size, np.uint16), np.zeros(ev_t.size, np.uint16), np.ones(ev_t.size, np.int8))
+    items.append(("events", EventChunk(int(ev_t[-1]), "dvs", 240, 180, ev)))
+    items.sort(key=lambda kv: kv[1].t_ns if kv[0] == "obstacles" else kv[1].stamp_ns)
+    wins, _ = run(items, window_ns=10 * MS)
+    w0 = wins[0]
+    assert w0.t_end_ns == T0 + 10 * MS and w0.obstacles.t_ns == w0.t_end_ns
+    (o3, o9) = w0.obstacles.obstacles
+    np.testing.assert_allclose(o3.centre_world_m, centre(w0.t_end_ns), atol=1e-12)
+    np.testing.assert_allclose(o3.velocity_world_m_s, [10.0, -4.0, 0.0], atol=1e-9)
+    assert o9.velocity_world_m_s is None and not o9.centre_world_m.any()
+    for w in wins[1:-1]:
+        c = {o.id: o for o in w.obstacles.obstacles}[3]
+        np.testing.assert_allclose(c.centre_world_m, centre(w.t_end_ns), atol=1e-12)
