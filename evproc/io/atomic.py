@@ -25,11 +25,34 @@ def _missing_folders(folder: Path) -> list[Path]:
     return missing[::-1]
 
 
+OUTPUT_MARKERS = ("config.yaml", "metadata.yaml")
+"""A folder holding one of these was written by evproc (its outputs carry the resolved
+`config.yaml`; a ROS 2 bag its `metadata.yaml`): `--force` may replace it."""
+
+
+def _check_replaceable(final: Path) -> None:
+    """`final` exists: raise `OutputError` unless `--force` may replace it, i.e. it is a file, a
+    symbolic link (the link is replaced, not its target), an empty folder or an evproc output
+    folder. Never a device, pipe or socket, nor a folder of other files (`--out ~` must not
+    delete a home folder)."""
+    if final.is_symlink() or final.is_file():
+        return
+    if final.is_dir():
+        if any(True for _ in final.iterdir()) and not any((final / m).is_file() for m in OUTPUT_MARKERS):
+            raise OutputError(f"is a folder that evproc did not write (no {' or '.join(OUTPUT_MARKERS)}): "
+                              "not overwritten; remove it or choose another output", final)
+        return
+    raise OutputError("is not a regular file or folder (a device, pipe or socket): not overwritten", final)
+
+
 def check_writable(final: Path, overwrite: bool) -> None:
-    """Raise `OutputError` if `final` exists (and not `overwrite`) or its folder could not be made
-    or written. Creates nothing (a run that fails later leaves no empty folders behind)."""
-    if final.exists() and not overwrite:
-        raise OutputError("exists already (use --force to overwrite)", final)
+    """Raise `OutputError` if `final` exists (and not `overwrite`, or it may not be replaced:
+    `_check_replaceable`) or its folder could not be made or written. Creates nothing (a run that
+    fails later leaves no empty folders behind)."""
+    if final.exists() or final.is_symlink():
+        if not overwrite:
+            raise OutputError("exists already (use --force to overwrite)", final)
+        _check_replaceable(final)
     parent = final.parent
     missing = _missing_folders(parent)
     existing = missing[0].parent if missing else parent
@@ -64,9 +87,13 @@ def atomic_output(final: str | Path, overwrite: bool = False) -> Iterator[Path]:
         yield tmp
         if not tmp.exists():
             raise OutputError("nothing was written", final)
-        if final.exists():
+        if final.exists() or final.is_symlink():
             if not overwrite:
                 raise OutputError("appeared while writing (use --force to overwrite)", final)
+            _check_replaceable(final)
+            if tmp.is_dir() != (final.is_dir() and not final.is_symlink()):
+                what = "a folder" if tmp.is_dir() else "a file"
+                raise OutputError(f"the output is {what}, unlike what is there: not overwritten", final)
             _remove(final)
         os.replace(tmp, final)
         done = True

@@ -71,6 +71,12 @@ def test_existing_output_needs_force(spin_log, tmp_path):
     assert code == 0, err
     assert {r["method"] for r in read_csv(out / "density.csv")} == {"none", "linear"}
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.")]  # no temporary left
+    mine = tmp_path / "mine"  # --force never deletes a folder evproc did not write
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    code, _, err = run("compensate", spin_log, "--out", mine, "--methods", "none", "--force")
+    assert code == 3 and "is a folder that evproc did not write" in err and len(err.strip().splitlines()) == 1
+    assert (mine / "notes.txt").read_text() == "keep" and sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
 
 
 def test_without_imu_runs_none_and_says_what_it_skipped(tmp_path):

@@ -1,0 +1,91 @@
+"""Atomic outputs (`evproc.io.atomic`): nothing half-written, nothing replaced without `--force`,
+and with it only what evproc may replace."""
+
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+
+from evproc.errors import OutputError
+from evproc.io.atomic import atomic_output, check_writable
+
+
+def _write_folder(final, overwrite=True):
+    with atomic_output(final, overwrite=overwrite) as tmp:
+        tmp.mkdir()
+        (tmp / "config.yaml").write_text("a: 1\n")
+
+
+def test_a_failed_run_leaves_nothing_and_an_existing_output_needs_force(tmp_path):
+    final = tmp_path / "new" / "out"
+    with pytest.raises(RuntimeError), atomic_output(final) as tmp:
+        tmp.mkdir()
+        raise RuntimeError
+    assert not (tmp_path / "new").exists()  # the folders it made are gone too
+    _write_folder(final, overwrite=False)
+    with pytest.raises(OutputError, match="exists already"):
+        check_writable(final, overwrite=False)
+    _write_folder(final)  # an evproc output folder: replaced with --force
+    assert sorted(p.name for p in final.parent.iterdir()) == ["out"]
+
+
+def test_force_replaces_files_links_and_empty_or_evproc_folders(tmp_path):
+    f = tmp_path / "f.txt"
+    f.write_text("old")
+    with atomic_output(f, overwrite=True) as tmp:
+        tmp.write_text("new")
+    assert f.read_text() == "new"
+    target = tmp_path / "target.txt"
+    target.write_text("keep")
+    link = tmp_path / "link.txt"
+    link.symlink_to(target)
+    with atomic_output(link, overwrite=True) as tmp:
+        tmp.write_text("new")
+    assert target.read_text() == "keep" and not link.is_symlink() and link.read_text() == "new"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _write_folder(empty)
+    assert (empty / "config.yaml").is_file()
+
+
+def test_force_never_replaces_a_folder_of_other_files(tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "thesis.tex").write_text("years of work")
+    with pytest.raises(OutputError, match="did not write"):
+        check_writable(home, overwrite=True)
+    with pytest.raises(OutputError, match="did not write"):
+        _write_folder(home)
+    assert (home / "thesis.tex").read_text() == "years of work"
+
+
+def test_force_never_replaces_a_folder_by_a_file_or_a_file_by_a_folder(tmp_path):
+    out = tmp_path / "out"
+    _write_folder(out)
+    with pytest.raises(OutputError, match="the output is a file"), atomic_output(out, overwrite=True) as tmp:
+        tmp.write_text("x")
+    assert (out / "config.yaml").is_file()
+    f = tmp_path / "f"
+    f.write_text("data")
+    with pytest.raises(OutputError, match="the output is a folder"):
+        _write_folder(f)
+    assert f.read_text() == "data"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f", "out"]  # no temporary left
+
+
+def test_force_never_replaces_a_pipe_or_socket(tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(OutputError, match="not a regular file or folder"):
+        check_writable(fifo, overwrite=True)
+    sock_path = tmp_path / "s"
+    s = socket.socket(socket.AF_UNIX)
+    try:
+        s.bind(str(sock_path))
+        with pytest.raises(OutputError, match="not a regular file or folder"):
+            check_writable(sock_path, overwrite=True)
+    finally:
+        s.close()
+    assert fifo.exists() and sock_path.exists()
