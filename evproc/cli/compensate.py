@@ -116,7 +116,7 @@ def compensate(log: Path, methods: str | None, window_ms: float | None, batch_ev
         over["static_only"] = True
     cfg.compensation = dataclasses.replace(cfg.compensation, **over)
     out = out if out is not None else default_out(log)
-    check_writable(out, force)
+    check_writable(out, force, [log])
     run_compensate(log, cfg, out, images, force)
 
 
@@ -142,7 +142,7 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
         pipe = CompensationPipeline(L, cfg.compensation)
         used = dataclasses.replace(cfg, compensation=pipe.cfg)
         methods = list(pipe.cfg.methods)
-        with atomic_output(out, overwrite=force) as tmp:
+        with atomic_output(out, overwrite=force, inputs=[log_path]) as tmp:
             tmp.mkdir()
             table_rows: list[dict[str, object]] = []
             picker = _ImagePicker(n_images, L.start_ns, L.end_ns, tmp / "images", pipe)

@@ -107,7 +107,7 @@ def detect(log: Path, method: str, threshold: str | None, window_ms: float | Non
         cfg.detection = dataclasses.replace(
             cfg.detection, depth_cue=dataclasses.replace(cfg.detection.depth_cue, enabled=depth_cue))
     out = out if out is not None else default_out(log)
-    check_writable(out, force)
+    check_writable(out, force, [log])
     run_detect(log, cfg, method, out, force)
 
 
@@ -132,7 +132,7 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
     with open_log(log_path, cfg.io) as L:
         pipe = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
         used = dataclasses.replace(cfg, compensation=pipe.cfg)
-        with atomic_output(out, overwrite=force) as tmp:
+        with atomic_output(out, overwrite=force, inputs=[log_path]) as tmp:
             tmp.mkdir()
             (tmp / "tracks").mkdir()
             tum = _TumWriter(tmp / "tracks")

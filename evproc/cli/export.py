@@ -29,7 +29,7 @@ def export(log: Path, out: Path, relative: bool, force: bool, **kwargs: object) 
     with open_log(log, io_config_from(kwargs)) as opened:
         opened.require("events")
         chunks = (item for _kind, item in opened.iter_streams(["events"]))
-        with atomic_output(out, overwrite=force) as tmp:
+        with atomic_output(out, overwrite=force, inputs=[log]) as tmp:
             triggers = 0
             if suffix == ".npz":
                 written, triggers = exporter.write_npz(tmp, chunks)

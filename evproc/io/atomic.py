@@ -10,7 +10,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from evproc.errors import OutputError
@@ -45,10 +45,21 @@ def _check_replaceable(final: Path) -> None:
     raise OutputError("is not a regular file or folder (a device, pipe or socket): not overwritten", final)
 
 
-def check_writable(final: Path, overwrite: bool) -> None:
+def _check_not_input(final: Path, inputs: Iterable[str | Path]) -> None:
+    """Raise `OutputError` if `final` is one of `inputs` or a folder holding one."""
+    out = final.resolve()
+    for item in inputs:
+        src = Path(item).resolve()
+        if out == src or out in src.parents:
+            raise OutputError(f"is {'the' if out == src else 'a folder holding the'} input {item}: not overwritten",
+                              final)
+
+
+def check_writable(final: Path, overwrite: bool, inputs: Iterable[str | Path] = ()) -> None:
     """Raise `OutputError` if `final` exists (and not `overwrite`, or it may not be replaced:
-    `_check_replaceable`) or its folder could not be made or written. Creates nothing (a run that
-    fails later leaves no empty folders behind)."""
+    `_check_replaceable`), is or holds one of `inputs` (the run's logs), or its folder could not be
+    made or written. Creates nothing (a run that fails later leaves no empty folders behind)."""
+    _check_not_input(final, inputs)
     if final.exists() or final.is_symlink():
         if not overwrite:
             raise OutputError("exists already (use --force to overwrite)", final)
@@ -70,10 +81,12 @@ def _remove(path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_output(final: str | Path, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary path with `final`'s name; on success move it to `final` (file or folder)."""
+def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> Iterator[Path]:
+    """Yield a temporary path with `final`'s name; on success move it to `final` (file or folder).
+    `inputs`: paths the output must neither be nor hold (`check_writable`)."""
     final = Path(final)
-    check_writable(final, overwrite)
+    inputs = list(inputs)
+    check_writable(final, overwrite, inputs)
     created = _missing_folders(final.parent)  # made here, removed again if the run fails
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -90,6 +103,7 @@ def atomic_output(final: str | Path, overwrite: bool = False) -> Iterator[Path]:
         if final.exists() or final.is_symlink():
             if not overwrite:
                 raise OutputError("appeared while writing (use --force to overwrite)", final)
+            _check_not_input(final, inputs)
             _check_replaceable(final)
             if tmp.is_dir() != (final.is_dir() and not final.is_symlink()):
                 what = "a folder" if tmp.is_dir() else "a file"

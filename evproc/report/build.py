@@ -298,7 +298,7 @@ def build_report(logs: Sequence[Path], out: Path, cfg: Config, plan_seeds: int =
     for log_path in logs:  # fail fast, before minutes of work, on a log that cannot be used
         with open_log(log_path, cfg.io) as L:
             L.require("events", "camera_info")
-    with atomic_output(out, overwrite=force) as tmp:
+    with atomic_output(out, overwrite=force, inputs=logs) as tmp:
         tmp.mkdir()
         title = "evproc report: " + ", ".join(p.name for p in logs)
         doc = Document(title)

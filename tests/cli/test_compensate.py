@@ -79,6 +79,20 @@ def test_existing_output_needs_force(spin_log, tmp_path):
     assert (mine / "notes.txt").read_text() == "keep" and sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
 
 
+def test_force_never_overwrites_the_input(spin_log, tmp_path):
+    import shutil
+
+    log = tmp_path / "in.mcap"
+    shutil.copy(spin_log, log)
+    data = log.read_bytes()
+    for command, out in (("compensate", log), ("detect", log), ("detect", tmp_path)):
+        args = ["--methods", "none"] if command == "compensate" else []
+        code, _, err = run(command, log, "--out", out, *args, "--force")
+        assert code == 3 and "input" in err and "not overwritten" in err, (command, err)
+        assert len(err.strip().splitlines()) == 1
+    assert log.read_bytes() == data
+
+
 def test_without_imu_runs_none_and_says_what_it_skipped(tmp_path):
     log = write_spin_log(tmp_path / "noimu.mcap", imu=False, events_per_window=300)
     code, _, err = run("compensate", log, "--out", tmp_path / "out")
