@@ -261,8 +261,10 @@ class Log:
             if cfg.camera_info_topic not in infos:
                 raise StreamMissingError(f"camera info topic {cfg.camera_info_topic} is not a usable CameraInfo", self.path)
             event_topic = cfg.camera_info_topic
-        else:
-            event_topic = self._match_camera(infos, self.events_frame, self.events_size, ("dvs", "event"), exclude=("depth",))
+        else:  # never the depth camera's (same size in many rigs): not its frame, not a "depth" topic
+            others = {k: v for k, v in infos.items()
+                      if not (depth_frame and v.frame_id.lstrip("/") == depth_frame != self.events_frame)}
+            event_topic = self._match_camera(others, self.events_frame, self.events_size, ("dvs", "event"), exclude=("depth",))
         depth_topic = self._match_camera(
             {k: v for k, v in infos.items() if k != event_topic}, depth_frame, None, ("depth",)
         )
@@ -281,14 +283,15 @@ class Log:
         infos: dict[str, CameraModel], frame: str | None, size: tuple[int, int] | None,
         words: tuple[str, ...], exclude: tuple[str, ...] = (),
     ) -> str | None:  # fmt: skip
-        """The CameraInfo whose frame_id is `frame`, else whose size is `size`, else by topic name."""
+        """The CameraInfo whose frame_id is `frame`, else whose size is `size`, else by topic name
+        (the last two never on a topic named with a word of `exclude`)."""
         if frame:
             for name, cam in infos.items():
                 if cam.frame_id.lstrip("/") == frame:
                     return name
         if size:
             for name, cam in infos.items():
-                if (cam.width, cam.height) == size:
+                if (cam.width, cam.height) == size and not any(x in name.lower() for x in exclude):
                     return name
         for word in words:
             for name in infos:

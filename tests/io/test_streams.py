@@ -57,6 +57,24 @@ def test_camera_found_by_frame_not_topic_name(tmp_path):
         assert log.streams["camera_info"] == "/cam1/info" and log.camera.width == 346
 
 
+def test_the_depth_camera_info_is_never_taken_for_the_event_camera(tmp_path):
+    """A log whose event CameraInfo is missing but whose depth camera has the same size: no event
+    camera (a clear error later), rather than the depth camera's calibration."""
+    from evproc.types import DepthFrame
+
+    path = tmp_path / "nocam.mcap"
+    ev = Events(np.array([1, 2]), np.array([1, 2], np.uint16), np.array([1, 2], np.uint16), np.array([1, -1], np.int8))
+    with LogWriter(path) as w:
+        w.write_camera_info("/camera/depth/camera_info", 0, _cam(240, 180, "depth_optical"))
+        w.write_depth("/camera/depth/image_rect_raw", DepthFrame(3, "depth_optical", np.ones((180, 240), np.float32)))
+        w.write_events("/dvs/events", 5, "dvs_optical", 240, 180, ev)
+    with open_log(path) as log:
+        assert log.camera is None and log.streams["camera_info"] is None
+        assert log.streams["depth_camera_info"] == "/camera/depth/camera_info"
+        with pytest.raises(InputError, match="no CameraInfo for the event camera"):
+            log.require("camera_info")
+
+
 def _write_long(path, fmt: str, messages_n: int) -> None:
     rng = np.random.default_rng(0)
     n = 2000
