@@ -7,6 +7,7 @@ configuration as `config.yaml` (`dump_yaml`), which `load_yaml` reads back uncha
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -500,6 +501,8 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise InputError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -512,8 +515,23 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+_RANGES: dict[str, tuple[str, Any]] = {
+    "SimConfig.events_period_s": ("> 0", lambda v: v > 0),
+    "SimConfig.imu_rate_hz": ("> 0", lambda v: v > 0),
+    "SimConfig.depth_rate_hz": ("> 0", lambda v: v > 0),
+    "CompensationConfig.window_ms": ("> 0", lambda v: v > 0),
+    "CompensationConfig.depth_max_dt_ms": (">= 0", lambda v: v >= 0),
+    "CompensationConfig.imu_max_gap_ms": ("> 0", lambda v: v > 0),
+    "DepthLookupConfig.bin_m": ("> 0", lambda v: v > 0),
+    "DetectionConfig.smoothing_sigma_px": ("in [0, 20] px", lambda v: 0 <= v <= 20),
+    "KinematicUavConfig.dt_s": ("> 0", lambda v: v > 0),
+}
+"""Value ranges checked when a configuration file sets the key (a zero time step or a huge blur
+kernel would divide by zero, hang or exhaust the memory instead of failing with a message)."""
+
+
 def from_dict(cls: type, data: Any, where: str = "config") -> Any:
-    """Plain dict → dataclass `cls`, checking names and types; missing keys keep their defaults."""
+    """Plain dict → dataclass `cls`, checking names, types and `_RANGES`; missing keys keep their defaults."""
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
@@ -522,6 +540,10 @@ def from_dict(cls: type, data: Any, where: str = "config") -> Any:
     if unknown:
         raise InputError(f"{where}: unknown key(s) {', '.join(unknown)}")
     kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    for k, v in kwargs.items():
+        rule = _RANGES.get(f"{cls.__name__}.{k}")
+        if rule is not None and v is not None and not rule[1](v):
+            raise InputError(f"{where}.{k}: must be {rule[0]}, got {v!r}")
     return cls(**kwargs)
 
 
@@ -537,6 +559,8 @@ def load_yaml(path: str | Path, cls: type = Config) -> Any:
         data = yaml.safe_load(path.read_text()) or {}
     except OSError as exc:
         raise InputError(f"cannot read configuration: {exc.strerror}", path) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text file (YAML expected)", path) from None
     except yaml.YAMLError as exc:
         raise InputError(f"not valid YAML: {str(exc).splitlines()[0]}", path) from None
     try:
