@@ -175,10 +175,17 @@ class Log:
                 continue
         return None
 
-    def _choose(self, kind: str, override: str | None, candidates: list[str], prefer: tuple[str, ...] = ()) -> str | None:
+    def _choose(self, kind: str, override: str | None, candidates: list[str], prefer: tuple[str, ...] = (),
+                types: tuple[str, ...] = ()) -> str | None:
+        """The topic of `kind`: `override` (which must be one of `types`, when given), else the
+        first candidate with a word of `prefer` in its name, else the first candidate."""
         if override is not None:
             if override not in self.topics:
                 raise StreamMissingError(f"{kind} topic {override} is not in the log", self.path)
+            msgtype = self.topics[override].msgtype
+            if types and msgtype not in types:
+                raise StreamMissingError(f"{kind} topic {override} carries {msgtype}, not {' or '.join(types)}",
+                                         self.path)
             return override
         for word in prefer:
             for name in candidates:
@@ -189,24 +196,26 @@ class Log:
     def _find_streams(self) -> None:
         cfg, s = self.io_config, self.streams
         candidates = self._topics_of(*EVENT_TYPES, *PACKET_TYPES)
-        s["events"] = self._choose("events", cfg.events_topic, candidates, ("event",))
+        s["events"] = self._choose("events", cfg.events_topic, candidates, ("event",), (*EVENT_TYPES, *PACKET_TYPES))
         if s["events"] is not None:
             self._peek_events(s["events"])
-        s["imu"] = self._choose("IMU", cfg.imu_topic, self._topics_of("sensor_msgs/msg/Imu"), ("dvs", "event", "imu"))
+        s["imu"] = self._choose("IMU", cfg.imu_topic, self._topics_of("sensor_msgs/msg/Imu"), ("dvs", "event", "imu"),
+                                ("sensor_msgs/msg/Imu",))
         if s["imu"] is not None:
             first = self._first(s["imu"])
             self.imu_frame = first.header.frame_id.lstrip("/") if first is not None else None
         images = self._topics_of("sensor_msgs/msg/Image")
         if cfg.depth_topic is None:
             images = [t for t in images if self._is_depth(t)]
-        s["depth"] = self._choose("depth", cfg.depth_topic, images, ("depth",))
+        s["depth"] = self._choose("depth", cfg.depth_topic, images, ("depth",), ("sensor_msgs/msg/Image",))
         depth_frame = None
         if s["depth"] is not None:
             first = self._first(s["depth"])
             depth_frame = first.header.frame_id.lstrip("/") if first is not None else None
         self._find_cameras(depth_frame)
         odo = self._topics_of("nav_msgs/msg/Odometry") or self._topics_of("geometry_msgs/msg/PoseStamped")
-        s["odometry"] = self._choose("odometry", cfg.odometry_topic, odo, ("ground_truth", "odom"))
+        s["odometry"] = self._choose("odometry", cfg.odometry_topic, odo, ("ground_truth", "odom"),
+                                     ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped"))
         s["obstacles"] = self._choose("obstacles", None, self._topics_of("visualization_msgs/msg/MarkerArray"), ("obstacle",))
         s["event_labels"] = self._choose("event labels", None, self._topics_of("evproc_msgs/msg/EventLabels"))
         segs = [t for t in self._topics_of("std_msgs/msg/String") if "segment" in t.lower()]

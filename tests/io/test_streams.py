@@ -101,3 +101,22 @@ def test_iteration_memory_does_not_grow_with_length(tmp_path, fmt, name):
         assert count == 2000 * messages_n
     # 8x the log, same working set (one message and one chunk); 16 MB of 8x data would be ~6x
     assert peaks[1] < 1.5 * peaks[0] + 2e6, peaks
+
+
+@pytest.mark.parametrize(("option", "topic", "kind"), [
+    ("imu_topic", "/dvs/events", "IMU"), ("events_topic", "/imu", "events"),
+    ("depth_topic", "/cam/info", "depth"), ("odometry_topic", "/imu", "odometry"),
+    ("imu_topic", "/nowhere", "IMU"),
+])
+def test_a_topic_override_of_the_wrong_type_is_refused(tmp_path, option, topic, kind):
+    from evproc.config import IoConfig
+    from evproc.types import ImuSample
+
+    path = tmp_path / "t.mcap"
+    ev = Events(np.array([1, 2]), np.array([1, 2], np.uint16), np.array([1, 2], np.uint16), np.array([1, -1], np.int8))
+    with LogWriter(path) as w:
+        w.write_camera_info("/cam/info", 0, _cam(240, 180, "dvs"))
+        w.write_events("/dvs/events", 5, "dvs", 240, 180, ev)
+        w.write_imu("/imu", ImuSample(6, "imu", np.zeros(3), np.zeros(3)))
+    with pytest.raises(InputError, match=f"{kind} topic {topic} (carries|is not in the log)"):
+        open_log(path, IoConfig(**{option: topic}))
