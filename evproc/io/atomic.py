@@ -7,6 +7,7 @@ when `overwrite` is set (the CLI's `--force`).
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -25,6 +26,8 @@ def _missing_folders(folder: Path) -> list[Path]:
     return missing[::-1]
 
 
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
+"""Write errors that are the output's (a full disk or quota, a too large file, a read-only disk)."""
 OUTPUT_MARKERS = ("config.yaml", "metadata.yaml")
 """A folder holding one of these was written by evproc (its outputs carry the resolved
 `config.yaml`; a ROS 2 bag its `metadata.yaml`): `--force` may replace it."""
@@ -97,7 +100,12 @@ def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[s
     tmp = tmpdir / final.name
     done = False
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as exc:
+            if exc.errno in _FULL:  # the output's disk, whichever write found it
+                raise OutputError(f"cannot write: {exc.strerror}", final) from None
+            raise
         if not tmp.exists():
             raise OutputError("nothing was written", final)
         if final.exists() or final.is_symlink():

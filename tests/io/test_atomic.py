@@ -89,3 +89,15 @@ def test_force_never_replaces_a_pipe_or_socket(tmp_path):
     finally:
         s.close()
     assert fifo.exists() and sock_path.exists()
+
+
+def test_a_full_disk_is_an_output_error_naming_the_output(tmp_path):
+    import errno
+
+    final = tmp_path / "out.npz"
+    with pytest.raises(OutputError, match="cannot write") as err, atomic_output(final):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    assert err.value.path == str(final) or str(err.value.path) == str(final)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing left
+    with pytest.raises(OSError, match="other"), atomic_output(final):  # other errors are left as they are
+        raise OSError(errno.EIO, "other")
