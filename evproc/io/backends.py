@@ -72,7 +72,10 @@ class Rosbag1Backend(Backend):
         self._scan: _Ros1Scan | None = None
         self._reader = Reader(path)
         try:
-            self._reader.open()
+            try:
+                self._reader.open()
+            except (AssertionError, IndexError, KeyError, ValueError, struct.error) as exc:  # rosbags' checks on a damaged index
+                raise ReaderError(f"damaged index: {type(exc).__name__} {exc}".strip()) from None
         except ReaderError as exc:  # unindexed (recording cut short) or damaged index: scan records
             self._scan = _Ros1Scan(path, f"damaged ROS 1 bag ({exc})")
             self.topics, self.start_ns, self.end_ns = self._scan.topics, self._scan.start_ns, self._scan.end_ns

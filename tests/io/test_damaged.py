@@ -85,3 +85,22 @@ def test_random_corruption_never_escapes(tmp_path_factory, kind, damage):
             pass
     finally:
         shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.mark.parametrize("kind", ["rosbag1", "rosbag1-rosbags"])
+def test_zeroed_runs_in_a_ros1_index_are_damage_not_a_crash(tmp_path, content, kind):
+    """Zeros over each index record in turn (rosbags asserts on their sizes): an `EvprocError`
+    or a read of what is intact, with the damage said, never another exception."""
+    path, _ = _write(kind, tmp_path, content)
+    data = path.read_bytes()
+    starts = [i for i in range(len(data)) if data.startswith(b"op=\x04", i)][:4]  # index data records
+    assert starts
+    for i in starts:
+        bad = bytearray(data)
+        bad[max(0, i - 40): i + 80] = bytes(len(bad[max(0, i - 40): i + 80]))
+        path.write_bytes(bytes(bad))
+        try:
+            with open_log(path) as log:
+                _events(log)
+        except EvprocError:
+            pass
