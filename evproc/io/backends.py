@@ -309,6 +309,7 @@ class _IndexedMcap:
         pending: list[tuple[int, int, int, str, bytes]] = []  # log time, chunk offset, record index, topic, data
         record_head, message_head = _RECORD_HEAD, _MESSAGE_HEAD
         zstd = zstandard.ZstdDecompressor()
+        found = dict.fromkeys(wanted, 0)
         for k, ci in enumerate(chunks):
             if ci.chunk_start_offset + ci.chunk_length > self.size:
                 raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} beyond the end of the file")
@@ -331,6 +332,7 @@ class _IndexedMcap:
                     topic = wanted.get(channel_id)
                     if topic is not None:
                         pending.append((log_time, offset, index, topic, buf[pos + 22 : stop]))
+                        found[channel_id] += 1
                 pos = stop
                 index += 1
             pending.sort()
@@ -340,6 +342,12 @@ class _IndexedMcap:
             for log_time, _off, _i, topic, data in pending[:cut]:
                 yield topic, log_time, data
             del pending[:cut]
+        # a chunk whose bytes were damaged may parse as fewer (or no) messages: the summary counts them
+        listed = self.summary.statistics.channel_message_counts if self.summary.statistics else {}
+        lost = {wanted[c]: int(listed[c]) - n for c, n in found.items() if c in listed and int(listed[c]) > n}
+        if lost:
+            raise ValueError("messages listed in the summary are missing from their chunks (damaged): "
+                             + ", ".join(f"{n} on {t}" for t, n in sorted(lost.items())))
 
     def _library_messages(self, topics: list[str]) -> Iterator[RawMessage]:
         for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):

@@ -122,6 +122,25 @@ def test_damaged_chunk_raises(tmp_path: Path, compression: CompressionType) -> N
     assert 0 < len(got) < 400
 
 
+def test_a_chunk_that_parses_as_fewer_messages_is_damage(tmp_path: Path) -> None:
+    """Uncompressed chunk whose first message record's opcode is zeroed: it parses as an unknown
+    record, so the chunk silently lacks a message; the summary's counts show it."""
+    path = _write(tmp_path / "z.mcap", _monotonic(400, 9), CompressionType.NONE)
+    with path.open("rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes  # type: ignore[union-attr]
+    target = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    body = target.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + len(target.compression) + 8
+    assert data[body] == 0x05
+    data[body] = 0x00  # no longer a message record
+    path.write_bytes(bytes(data))
+    got: list[tuple[str, int, bytes]] = []
+    with path.open("rb") as fh, pytest.raises(ValueError, match="missing from their chunks"):
+        for message in _IndexedMcap(path, fh).messages(TOPICS):
+            got.append(message)
+    assert len(got) == 399  # all the others, before the damage is said
+
+
 def test_truncated_chunk_raises(tmp_path: Path) -> None:
     path = _write(tmp_path / "t.mcap", _monotonic(400, 8))
     with path.open("rb") as fh:
