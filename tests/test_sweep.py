@@ -200,3 +200,17 @@ def test_task_row_carries_the_parameters(tmp_path):
     row = task_row(t, "abc", "runs/abc")
     assert row["sim_scenario"] == "ball" and row["sim_seed"] == 3 and row["sim_duration_s"] == 2.0
     assert row["methods"] == "none" and row["out"] == "runs/abc" and row["log"].endswith(".mcap")
+
+
+def test_a_bad_scheduler_address_or_file_is_an_input_error(tmp_path):
+    from evproc.cli.sweep import DaskRunner
+    from evproc.errors import InputError
+
+    bad_json = tmp_path / "s.json"
+    bad_json.write_text('{"address": ')
+    no_address = tmp_path / "t.json"
+    no_address.write_text('{"id": 1}')
+    for where, message in (("bogus", "cannot start or reach the Dask cluster"), (str(bad_json), "JSON expected"),
+                           (str(no_address), 'no "address"')):
+        with pytest.raises(InputError, match=message), DaskRunner(1, where):
+            pass

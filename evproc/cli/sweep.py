@@ -229,6 +229,16 @@ class SerialRunner:
                 yield f, None, exc
 
 
+def _check_scheduler_file(path: Path) -> None:
+    """A Dask scheduler file is JSON with the scheduler's `address`; else `InputError`."""
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"not a Dask scheduler file (JSON expected): {' '.join(str(exc).split())}", path) from None
+    if not isinstance(info, dict) or not isinstance(info.get("address"), str):
+        raise InputError("not a Dask scheduler file: no \"address\"", path)
+
+
 class DaskRunner:
     """A local `dask.distributed` cluster (`workers` processes, one thread each, loopback) or a
     client of the scheduler at `scheduler` (address or scheduler file)."""
@@ -261,6 +271,7 @@ class DaskRunner:
                 self.description = f"local cluster, {self.workers} worker processes"
             else:
                 if Path(self.scheduler).is_file():
+                    _check_scheduler_file(Path(self.scheduler))
                     self.client = Client(scheduler_file=self.scheduler, timeout="30s")
                 else:
                     self.client = Client(self.scheduler, timeout="30s")
@@ -271,10 +282,11 @@ class DaskRunner:
                                 "which makes evproc's numpy work up to 1.5x slower; unset it in the workers' "
                                 "Dask configuration (see the README, sweeps)")
                 self.description = f"scheduler {self.client.scheduler.address}, {len(workers)} workers"
-        except (OSError, TimeoutError) as exc:
+        except (OSError, TimeoutError, ValueError, KeyError, TypeError) as exc:  # a bad address or scheduler file
             self.__exit__()
             where = self.scheduler or "local cluster"
-            raise InputError(f"cannot start or reach the Dask cluster: {exc}", where) from None
+            text = " ".join(str(exc).split()) or type(exc).__name__
+            raise InputError(f"cannot start or reach the Dask cluster: {text}", where) from None
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -398,6 +410,7 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
     """Run every task of `grid` on `runner`, write `results.csv`, `summary.md` and `sweep.json` into
     `out`; → (rows in grid order, sweep info)."""
     from evproc.config import dump_yaml
+    from evproc.io.atomic import remove_stale_temporaries
     from evproc.sweep import (
         STATUS_CACHED,
         STATUS_FAILED,
@@ -411,6 +424,8 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
     token = uuid.uuid4().hex[:8]  # Dask keys unique to this sweep on a shared cluster
     tasks = expand(grid)
     (out / "runs").mkdir(parents=True, exist_ok=True)
+    if remove_stale_temporaries(out / "runs"):  # an earlier sweep here was killed mid-task
+        logging.getLogger(__name__).info("removed the temporaries of interrupted tasks in %s", out / "runs")
     recorded = list(dict.fromkeys(t.log.path for t in tasks if t.log is not None and not t.log.simulated))
     hashes = dict(zip(recorded, runner.gather([runner.submit(hash_log, p, key=f"hash-{k}-{token}")
                                                for k, p in enumerate(recorded)])))

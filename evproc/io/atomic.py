@@ -26,6 +26,8 @@ def _missing_folders(folder: Path) -> list[Path]:
     return missing[::-1]
 
 
+TMP_SUFFIX = ".evproc-tmp"
+"""Suffix of the hidden temporary sibling an output is written into (`.<name>.<random><suffix>`)."""
 _FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
 """Write errors that are the output's (a full disk or quota, a too large file, a read-only disk)."""
 OUTPUT_MARKERS = ("config.yaml", "metadata.yaml")
@@ -93,7 +95,7 @@ def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[s
     created = _missing_folders(final.parent)  # made here, removed again if the run fails
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmpdir = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".evproc-tmp", dir=final.parent))
+        tmpdir = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=TMP_SUFFIX, dir=final.parent))
     except OSError as exc:
         _remove_empty(created)
         raise OutputError(f"cannot write in the output folder: {exc.strerror}", final.parent) from None
@@ -132,3 +134,14 @@ def _remove_empty(folders: list[Path]) -> None:
             folder.rmdir()
         except OSError:
             return
+
+
+def remove_stale_temporaries(folder: Path) -> int:
+    """Remove the temporaries (`.*` + `TMP_SUFFIX`) an interrupted run left in `folder` (killed
+    before it could clean up); returns how many. Only for folders a single run owns (a sweep's `runs/`)."""
+    n = 0
+    for path in folder.glob(f".*{TMP_SUFFIX}"):
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+            n += 1
+    return n

@@ -101,3 +101,13 @@ def test_a_full_disk_is_an_output_error_naming_the_output(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing left
     with pytest.raises(OSError, match="other"), atomic_output(final):  # other errors are left as they are
         raise OSError(errno.EIO, "other")
+
+
+def test_stale_temporaries_of_a_killed_run_are_removed(tmp_path):
+    from evproc.io.atomic import TMP_SUFFIX, remove_stale_temporaries
+
+    (tmp_path / f".abc.x1{TMP_SUFFIX}" / "abc").mkdir(parents=True)  # as a SIGKILL leaves it
+    (tmp_path / "abc").mkdir()  # a finished output: kept
+    (tmp_path / f"visible{TMP_SUFFIX}").mkdir()  # not hidden: not ours, kept
+    assert remove_stale_temporaries(tmp_path) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["abc", f"visible{TMP_SUFFIX}"]
