@@ -22,7 +22,7 @@ def io_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--odometry-topic", default=None, help="Odometry or PoseStamped topic."),
         click.option("--polarity-inverted", is_flag=True, help="Invert polarity (Gazebo DVS plugin logs)."),
         click.option(
-            "--camera", "camera_file", default=None, type=click.Path(dir_okay=False),
+            "--camera", "camera_file", default=None, type=click.Path(),
             help="Event camera calibration YAML (width, height, K, D) for logs without CameraInfo.",
         ),
     ]

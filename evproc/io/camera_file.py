@@ -61,6 +61,8 @@ def load_camera_yaml(path: str | Path, frame_id: str = "") -> CameraModel:
         data = yaml.safe_load(path.read_text())
     except OSError as exc:
         raise InputError(f"cannot read camera file: {exc.strerror}", path) from None
+    except UnicodeDecodeError:
+        raise InputError("camera file is not a text file (YAML expected)", path) from None
     except yaml.YAMLError as exc:
         raise InputError(f"camera file is not valid YAML: {str(exc).splitlines()[0]}", path) from None
     try:

@@ -44,3 +44,15 @@ def test_ros_camera_calibration_layout():
 def test_invalid_files_are_input_errors(data, message):
     with pytest.raises(InputError, match=message):
         camera_from_dict(data)
+
+
+def test_a_folder_or_binary_file_is_an_input_error(tmp_path):
+    from evproc.errors import InputError
+    from evproc.io.camera_file import load_camera_yaml
+
+    with pytest.raises(InputError, match="cannot read camera file"):
+        load_camera_yaml(tmp_path)
+    binary = tmp_path / "c.yaml"
+    binary.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(InputError, match="not a text file"):
+        load_camera_yaml(binary)
