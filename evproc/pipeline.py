@@ -36,7 +36,7 @@ from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import plumb_bob, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
-from evproc.reader_process import can_fork, opencv_threads, read_ahead
+from evproc.reader_process import can_fork, read_ahead
 from evproc.sync import LABEL_MISSING, Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Located,
@@ -316,8 +316,7 @@ class CompensationPipeline:
         L = self.log
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
-            with opencv_threads(1):  # the reader has the other core
-                yield from self._prepared(read_ahead(L, self.setup.kinds, self.sync))
+            yield from self._prepared(read_ahead(L, self.setup.kinds, self.sync))
         else:
             yield from self._prepared(self.sync.windows(L.iter_streams(self.setup.kinds)))
 

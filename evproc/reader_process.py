@@ -46,21 +46,6 @@ OOB_MIN_BYTES = 4096
 _HEAD = struct.Struct("<I")  # number of parts (the pickle, then its out-of-band buffers)
 
 
-@contextlib.contextmanager
-def opencv_threads(n: int) -> Iterator[None]:
-    """OpenCV's thread count set to `n` inside the block (restored after). While the reader process
-    or other sweep tasks keep the cores busy, OpenCV's own threads on 240×180 images only wait for
-    a core: one thread made `evproc detect` about 10 % faster (median 1.64 against 1.85 s, 4 pairs)."""
-    import cv2
-
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(n)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
-
-
 def _frame(msg: object) -> list[bytes | memoryview]:
     """`msg` as one frame: part count, part sizes (u64), then the parts (the pickle, its
     out-of-band buffers)."""

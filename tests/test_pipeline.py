@@ -14,7 +14,6 @@ from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import so3_exp, so3_log
 from evproc.io.reader import open_log
 from evproc.io.writer import LogWriter
-from evproc import pipeline
 from evproc.pipeline import R_CAM_FLU, CompensationPipeline, classify_motion, parse_imu_to_camera
 from evproc.reader_process import can_fork
 from evproc.types import DepthFrame, Events, ImuSample, Odometry, Segment, Transform
@@ -295,21 +294,7 @@ def test_can_fork_refuses_threads_and_daemons():
 @FORK
 def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path, forked):
     path = write_spin_log(tmp_path / "gap.mcap", imu_gap_ms=(35.0, 52.0), labels=True)
-    import cv2
-
-    threads = cv2.getNumThreads()
-    seen = []
-    real = pipeline.CompensationPipeline._prepared
-
-    def watch(self, source):  # OpenCV runs on one thread while the reader has the other core
-        for item in real(self, source):
-            seen.append(cv2.getNumThreads())
-            yield item
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline.CompensationPipeline, "_prepared", watch)
-        ahead, pipe_a = run(path, read_ahead_process=True)
-    assert set(seen) == {1} and cv2.getNumThreads() == threads
+    ahead, pipe_a = run(path, read_ahead_process=True)
     here, pipe_h = run(path, read_ahead_process=False)
     _same_windows([r for r in ahead if r.compensation], [r for r in here if r.compensation])
     depth_ns = [r.window.depth.t_ns for r in ahead if r.window.depth is not None]

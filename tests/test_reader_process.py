@@ -88,13 +88,3 @@ def test_a_frame_cut_short_is_eof():
             rp._receive(rfd)
     finally:
         os.close(rfd)
-
-
-def test_opencv_threads_is_set_inside_and_restored_after():
-    import cv2
-
-    before = cv2.getNumThreads()
-    with pytest.raises(RuntimeError), rp.opencv_threads(1):
-        assert cv2.getNumThreads() == 1
-        raise RuntimeError
-    assert cv2.getNumThreads() == before

@@ -136,7 +136,6 @@ def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> d
     `spec`: stage, argv (options), log (path or None), config_yaml, config_overrides (bool), row (the
     parameter part), run_dir. `log_ready`: the result of the log's generation task, if any."""
     from evproc.io.atomic import atomic_output
-    from evproc.reader_process import opencv_threads
     from evproc.sweep import STATUS_FAILED, STATUS_OK, read_metrics
 
     row = dict(spec["row"])
@@ -152,8 +151,7 @@ def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> d
         cfg_path.parent.mkdir(parents=True, exist_ok=True)
         cfg_path.write_text(spec["config_yaml"])
         argv += ["--config", str(cfg_path)]
-    with opencv_threads(1):  # the other workers' tasks have the other cores
-        error, stdout, stderr = run_cli(argv)
+    error, stdout, stderr = run_cli(argv)
     metrics: dict[str, Any] = {}
     if error is None:
         try:
