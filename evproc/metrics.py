@@ -2,15 +2,16 @@
 
 Per window the caller gives the compensated event positions (undistorted px) with their labels
 (obstacle id, 0 static scene, 65535 noise, 65534 unknown: the labels message was lost, never
-scored), the detector's output, the ground-truth obstacles at the
-window end (W), the camera position at the window end (W), and optionally the 3D detections, the
-confirmed tracks and their collision predictions. `GroundTruthScorer.result()` gives `metrics.json`.
+scored), the detector's output, the ground-truth obstacles at the window end (W), the camera
+position at the window end (W), and optionally the 3D detections, the confirmed tracks and their
+collision predictions. `GroundTruthScorer.result()` gives `metrics.json`.
 
 - event level: an event is positive when its label is an obstacle id, predicted positive when its
   pixel is dynamic (in a kept component); noise events are excluded.
 - object level: a detection matches the obstacle owning ≥ `majority_fraction` of the events
-  inside its rectangle (noise included, as SPEC §5 has it), else it is a false positive; an obstacle with ≥ `presence_min_events`
-  events in the window is present; precision = matched / detections, recall = detected / present.
+  inside its rectangle (noise included, as SPEC §5 has it), else it is a false positive; an
+  obstacle with ≥ `presence_min_events` events in the window is present; precision = matched /
+  detections, recall = detected / present.
 - 3D: each track is assigned the obstacle its detections matched most often; error = distance
   between the track's position and that obstacle's centre at the same time (the window end: the
   sync interpolates the ground truth there); speed error = |‖v_track‖ − ‖v_obstacle‖| with the
@@ -58,8 +59,8 @@ def event_confusion(
 def present_obstacles(labels: np.ndarray, min_events: int) -> dict[int, int]:
     """Obstacle id → event count, for the obstacles with at least `min_events` events."""
     labels = np.asarray(labels)
-    ids, counts = np.unique(labels[(labels != LABEL_NOISE) & (labels != LABEL_STATIC) & (labels != LABEL_MISSING)],
-                            return_counts=True)
+    obstacle = (labels != LABEL_NOISE) & (labels != LABEL_STATIC) & (labels != LABEL_MISSING)
+    ids, counts = np.unique(labels[obstacle], return_counts=True)
     return {int(i): int(c) for i, c in zip(ids, counts, strict=True) if c >= min_events}
 
 
