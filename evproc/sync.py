@@ -156,6 +156,18 @@ class _Open:
     last_t_ns: int = 0
 
 
+def _around(items: Iterable[Any], t: int) -> tuple[Any, Any]:
+    """(last item at or before `t`, first after it) of time-ordered items with `t_ns`; None where
+    there is none."""
+    before = None
+    for item in items:
+        if item.t_ns <= t:
+            before = item
+        else:
+            return before, item
+    return before, None
+
+
 def interpolate_odometry(a: Odometry, b: Odometry, t_ns: int) -> Odometry:
     """Pose at `t_ns` between `a` and `b`: position and velocities linear, rotation slerp."""
     span = b.t_ns - a.t_ns
@@ -435,13 +447,7 @@ class Synchronizer:
         """Ground-truth obstacles at `t`: linear between the sets just before (or at) and after it,
         each obstacle in both with its velocity from the two (SPEC §5: "at the same time"); the
         latest set at or before `t` as it is when no later one is buffered; None before the first."""
-        before = after = None
-        for o in self._obstacles:
-            if o.t_ns <= t:
-                before = o
-            else:
-                after = o
-                break
+        before, after = _around(self._obstacles, t)
         if before is None or after is None:
             return before
         dt_ns = after.t_ns - before.t_ns
@@ -490,13 +496,7 @@ class Synchronizer:
         return best
 
     def _odometry_for(self, t_end: int) -> Odometry | None:
-        prev = nxt = None
-        for o in self._odom:
-            if o.t_ns <= t_end:
-                prev = o
-            else:
-                nxt = o
-                break
+        prev, nxt = _around(self._odom, t_end)
         gap = self.p.odometry_max_gap_ns
         if prev is not None and nxt is not None and nxt.t_ns - prev.t_ns <= gap:
             return interpolate_odometry(prev, nxt, t_end)
