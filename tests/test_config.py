@@ -61,3 +61,12 @@ def test_a_binary_config_file_is_an_input_error(tmp_path):
 def test_good_values_load():
     cfg = config.from_dict(Config, {"detection": {"smoothing_sigma_px": 0}, "compensation": {"window_ms": 30}})
     assert cfg.detection.smoothing_sigma_px == 0 and cfg.compensation.window_ms == 30
+
+
+def test_a_key_given_twice_is_refused(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("detection:\n  smoothing_sigma_px: 1\n  smoothing_sigma_px: 3\n")
+    with pytest.raises(InputError, match="given twice"):
+        load_yaml(path)
+    path.write_text("compensation: {window_ms: 20}\ndetection: {smoothing_sigma_px: 1}\n")  # same key in two maps: fine
+    assert load_yaml(path).compensation.window_ms == 20

@@ -26,6 +26,8 @@ def export(log: Path, out: Path, relative: bool, force: bool, **kwargs: object) 
     suffix = out.suffix.lower()
     if suffix not in (".npz", ".txt"):
         raise UsageError(f"{out}: output must end in .npz or .txt")
+    if relative and suffix == ".npz":
+        raise UsageError(f"{out}: --relative is for .txt outputs (.npz keeps the log's times in ns)")
     with open_log(log, io_config_from(kwargs)) as opened:
         opened.require("events")
         chunks = (item for _kind, item in opened.iter_streams(["events"]))

@@ -381,10 +381,11 @@ def check_options(grid: Any, where: Path) -> None:
 def load_grid(path: Path, cache_dir: Path) -> Any:
     import yaml
 
+    from evproc.config import safe_load_unique
     from evproc.sweep import parse_grid
 
     try:
-        data = yaml.safe_load(path.read_text())
+        data = safe_load_unique(path.read_text())
     except FileNotFoundError:
         raise InputError("no such file", path) from None
     except OSError as exc:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from evproc.config import safe_load_unique
 from evproc.errors import InputError
 from evproc.types import CameraModel
 
@@ -58,7 +59,7 @@ def load_camera_yaml(path: str | Path, frame_id: str = "") -> CameraModel:
     """Read a camera file (either layout); errors name the file."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = safe_load_unique(path.read_text())
     except OSError as exc:
         raise InputError(f"cannot read camera file: {exc.strerror}", path) from None
     except UnicodeDecodeError:

@@ -78,6 +78,11 @@ def test_export_refuses_to_clobber(logs, tmp_path):
     assert code == 0 and out.read_bytes() != b"precious"
 
 
+def test_export_relative_is_for_txt_only(logs, tmp_path):
+    code, _, err = run("export", logs["mcap"], "--out", tmp_path / "e.npz", "--relative")
+    assert code == 2 and "--relative is for .txt" in err and not (tmp_path / "e.npz").exists()
+
+
 def _file(name: str, data: bytes):
     def make(p):
         (p / name).write_bytes(data)
