@@ -78,28 +78,23 @@ def _write_all(fd: int, parts: list[bytes | memoryview]) -> None:
             views[0] = views[0][n:]
 
 
-def _read_into(fd: int, buf: memoryview) -> None:
-    """Fill `buf` from the pipe; EOFError when the writer is gone first."""
+def _read(fd: int, n: int) -> memoryview:
+    """The next `n` bytes of the pipe, in a buffer of their own (an array received into it keeps
+    only it alive; malloc aligns it); EOFError when the writer is gone first."""
+    buf = memoryview(bytearray(n))
     got = 0
-    while got < buf.nbytes:
-        n = os.readv(fd, [buf[got:]])
-        if n == 0:
+    while got < n:
+        k = os.readv(fd, [buf[got:]])
+        if k == 0:
             raise EOFError
-        got += n
+        got += k
+    return buf
 
 
 def _receive(fd: int) -> Any:
     """One frame of `_frame` → the message; EOFError when the writer died before or within it."""
-    count_buf = bytearray(_HEAD.size)
-    _read_into(fd, memoryview(count_buf))
-    (count,) = _HEAD.unpack(count_buf)
-    sizes_buf = bytearray(8 * count)
-    _read_into(fd, memoryview(sizes_buf))
-    parts = []
-    for n in struct.unpack(f"<{count}Q", sizes_buf):  # each array its own buffer (aligned by malloc)
-        part = memoryview(bytearray(n))
-        _read_into(fd, part)
-        parts.append(part)
+    (count,) = _HEAD.unpack(_read(fd, _HEAD.size))
+    parts = [_read(fd, n) for n in struct.unpack(f"<{count}Q", _read(fd, 8 * count))]
     return pickle.loads(parts[0], buffers=parts[1:])
 
 
