@@ -571,17 +571,26 @@ def safe_load_unique(text: str) -> Any:
     return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
 
 
+def read_yaml(path: str | Path, what: str) -> Any:
+    """A YAML file's content; `InputError` naming the file when it cannot be read, is not text or
+    not valid YAML (a key given twice included). `what`: the file's role, for the message."""
+    path = Path(path)
+    try:
+        return safe_load_unique(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"cannot read {what}: no such file", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read {what}: {exc.strerror}", path) from None
+    except UnicodeDecodeError:
+        raise InputError(f"{what} is not a text file (YAML expected)", path) from None
+    except yaml.YAMLError as exc:
+        raise InputError(f"{what} is not valid YAML: {str(exc).splitlines()[0]}", path) from None
+
+
 def load_yaml(path: str | Path, cls: type = Config) -> Any:
     """Read a YAML configuration file into `cls` (default `Config`)."""
     path = Path(path)
-    try:
-        data = safe_load_unique(path.read_text()) or {}
-    except OSError as exc:
-        raise InputError(f"cannot read configuration: {exc.strerror}", path) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text file (YAML expected)", path) from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"not valid YAML: {str(exc).splitlines()[0]}", path) from None
+    data = read_yaml(path, "configuration") or {}
     try:
         return from_dict(cls, data)
     except InputError as exc:

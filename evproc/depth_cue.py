@@ -148,11 +148,11 @@ def approach_regions(
 
 def to_detection(
     region: ApproachRegion, R_world_cam: np.ndarray, p_world_cam: np.ndarray, K_event: np.ndarray,
-    width: int, height: int, label: int,
+    width: int, height: int,
 ) -> Detection | None:
     """The region as an oriented rectangle (`cv2.minAreaRect`) in the undistorted pixels (ideal
-    pinhole `K_event`) of the event camera at pose (`R_world_cam`, `p_world_cam`); None when it is
-    not in front of the camera or not on the image."""
+    pinhole `K_event`) of the event camera at pose (`R_world_cam`, `p_world_cam`), label 0 (no
+    component of the event image); None when it is not in front of the camera or not on the image."""
     R = np.asarray(R_world_cam, float)
     P = (region.points_world_m - np.asarray(p_world_cam, float).reshape(3)) @ R
     P = P[P[:, 2] > 1e-3]
@@ -169,7 +169,7 @@ def to_detection(
     x1, y1 = px.max(axis=0)
     bbox = (int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1))
     # sides as pixel extent (a single pixel is 1×1), as the event detector's rectangles
-    return _canonical(cx, cy, rw + 1.0, rh + 1.0, ang, int(px.shape[0]), label, bbox)
+    return _canonical(cx, cy, rw + 1.0, rh + 1.0, ang, int(px.shape[0]), 0, bbox)
 
 
 class DepthMotionCue:

@@ -37,7 +37,7 @@ from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import plumb_bob, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
 from evproc.reader_process import can_fork, read_ahead
-from evproc.sync import LABEL_MISSING, Synchronizer, SyncParams, Window
+from evproc.sync import Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Located,
     Perception,
@@ -46,7 +46,7 @@ from evproc.tracking import (
     locate_points,
     raw_pixel_map,
 )
-from evproc.types import LABEL_STATIC, Odometry
+from evproc.types import LABEL_MISSING, LABEL_STATIC, Odometry
 
 if TYPE_CHECKING:
     from evproc.io.reader import Log, TfTree
@@ -568,9 +568,9 @@ class DetectionPipeline:
         camera at the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
         out: list[tuple[Detection, Located | None]] = []
         for r in self._cue_regions(w):
-            d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, 0)
+            d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height)
             if d is not None:
-                out.append((d, locate_points(r.points_world_m, self.K, R_wc, p_wc, self.det_cfg.depth)))
+                out.append((d, locate_points(r.points_world_m, R_wc, p_wc, self.det_cfg.depth)))
         return out
 
     def _depth_on_grid(self, w: Window) -> np.ndarray | None:

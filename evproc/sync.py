@@ -413,12 +413,8 @@ class Synchronizer:
         depth_odom = None
         if self.p.depth_pose and depth is not None:
             depth_odom = odom if depth.t_ns == t_end else self._odometry_for(int(depth.t_ns))
-        segment = None
-        for s in self._segments:
-            if s.t_ns <= t_end:
-                segment = s.name
-            else:
-                break
+        active, _ = _around(self._segments, t_end)
+        segment = active.name if active is not None else None
         obstacles = self._obstacles_at(t_end)
         st = self.stats
         st.windows += 1

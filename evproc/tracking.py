@@ -241,7 +241,6 @@ def locate(
 
 def locate_points(
     points_world_m: np.ndarray,
-    K: np.ndarray,
     R_world_cam: np.ndarray,
     p_world_cam: np.ndarray,
     cfg: DepthLookupConfig,
@@ -257,7 +256,6 @@ def locate_points(
     P = P[P[:, 2] > 1e-3]
     if P.shape[0] == 0:
         return None
-    K = np.asarray(K, dtype=np.float64)
     z = float(np.median(P[:, 2]))
     xn, yn = float(np.mean(P[:, 0] / P[:, 2])), float(np.mean(P[:, 1] / P[:, 2]))
     b = np.array([xn, yn, 1.0]) / np.sqrt(xn * xn + yn * yn + 1.0)

@@ -90,7 +90,7 @@ def test_ball_coming_head_on_gives_one_region_at_the_ball():
     assert r.points_world_m.shape[0] > 30
     # in the event camera at a later pose (5 ms on): a rectangle around the ball's image
     R_c, p_c = pose(t + 0.005)
-    det = to_detection(r, R_c, p_c, K, W, H, label=0)
+    det = to_detection(r, R_c, p_c, K, W, H)
     assert det is not None
     c = R_c.T @ (ball_at(t) - p_c)
     assert det.cx_px == pytest.approx(K[0, 2] + K[0, 0] * c[0] / c[2], abs=2.0)

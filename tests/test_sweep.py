@@ -214,3 +214,15 @@ def test_a_bad_scheduler_address_or_file_is_an_input_error(tmp_path):
                            (str(no_address), 'no "address"')):
         with pytest.raises(InputError, match=message), DaskRunner(1, where):
             pass
+
+
+def test_a_binary_or_missing_grid_file_is_an_input_error(tmp_path):
+    from evproc.cli.sweep import load_grid
+    from evproc.errors import InputError
+
+    grid = tmp_path / "g.yaml"
+    grid.write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(InputError, match="grid is not a text file"):
+        load_grid(grid, tmp_path / "cache")
+    with pytest.raises(InputError, match="no such file"):
+        load_grid(tmp_path / "none.yaml", tmp_path / "cache")

@@ -330,9 +330,9 @@ def test_locate_points_finds_a_spheres_centre_and_radius_from_its_surface():
         z = d[ys, xs].astype(np.float64)
         pts_cam = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
         R_wc, p_wc = so3_exp(np.array([0.3, -0.5, 1.2])), np.array([4.0, -2.0, 1.0])
-        loc = locate_points(pts_cam @ R_wc.T + p_wc, K, R_wc, p_wc, DepthLookupConfig())
+        loc = locate_points(pts_cam @ R_wc.T + p_wc, R_wc, p_wc, DepthLookupConfig())
         assert loc is not None
         assert np.linalg.norm(loc.p_world_m - (R_wc @ centre_cam + p_wc)) < 0.05
         assert loc.radius_m == pytest.approx(radius, rel=0.1)
         np.testing.assert_allclose(loc.p_cam_m, centre_cam, atol=0.05)
-    assert locate_points(np.array([[0.0, 0.0, -1.0]]), K, np.eye(3), np.zeros(3), DepthLookupConfig()) is None
+    assert locate_points(np.array([[0.0, 0.0, -1.0]]), np.eye(3), np.zeros(3), DepthLookupConfig()) is None

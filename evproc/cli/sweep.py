@@ -379,19 +379,10 @@ def check_options(grid: Any, where: Path) -> None:
 
 
 def load_grid(path: Path, cache_dir: Path) -> Any:
-    import yaml
-
-    from evproc.config import safe_load_unique
+    from evproc.config import read_yaml
     from evproc.sweep import parse_grid
 
-    try:
-        data = safe_load_unique(path.read_text())
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except OSError as exc:
-        raise InputError(f"cannot read the grid: {exc.strerror}", path) from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"not valid YAML: {str(exc).splitlines()[0]}", path) from None
+    data = read_yaml(path, "grid")
     grid = parse_grid(data, path.resolve().parent, cache_dir, path)
     check_options(grid, path)
     return grid

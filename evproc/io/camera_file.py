@@ -13,9 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from evproc.config import safe_load_unique
+from evproc.config import read_yaml
 from evproc.errors import InputError
 from evproc.types import CameraModel
 
@@ -58,14 +57,7 @@ def camera_from_dict(data: Any, frame_id: str = "") -> CameraModel:
 def load_camera_yaml(path: str | Path, frame_id: str = "") -> CameraModel:
     """Read a camera file (either layout); errors name the file."""
     path = Path(path)
-    try:
-        data = safe_load_unique(path.read_text())
-    except OSError as exc:
-        raise InputError(f"cannot read camera file: {exc.strerror}", path) from None
-    except UnicodeDecodeError:
-        raise InputError("camera file is not a text file (YAML expected)", path) from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"camera file is not valid YAML: {str(exc).splitlines()[0]}", path) from None
+    data = read_yaml(path, "camera file")
     try:
         return camera_from_dict(data, frame_id)
     except InputError as exc:
