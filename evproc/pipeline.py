@@ -621,8 +621,7 @@ class DetectionPipeline:
                 v_uav_world_m_s=v_uav,
                 extra=self._cue_detections(w, R_wc, p_wc) if p_wc is not None else ())
             st.detections += len(wp.result.detections)
-            if wp.n_event_detections >= 0:
-                st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections
+            st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections
             st.detections_3d += sum(loc is not None for loc in wp.located)
             st.detections_merged += len(wp.duplicate_of)
             ids = {s.track_id for s in wp.tracks}

@@ -490,13 +490,12 @@ class WindowPerception:
     collisions: list[CollisionPrediction]
     tracker_inputs: list[int]
     duplicate_of: dict[int, int]
-    n_event_detections: int = -1
-    """`result.detections[:n]` come from the events, the rest from the depth-motion cue (−1: all
-    from the events)."""
+    n_event_detections: int
+    """`result.detections[:n]` come from the events, the rest from the depth-motion cue."""
 
     def source(self, i: int) -> str:
         """`events` or `depth`: which detector found `result.detections[i]`."""
-        return "depth" if 0 <= self.n_event_detections <= i else "events"
+        return "depth" if i >= self.n_event_detections else "events"
 
     def detection_rows(self) -> list[dict[str, object]]:
         """`detections.csv` rows (SPEC §8); `t_ns` = window end; empty 3D fields are None."""
@@ -588,7 +587,7 @@ class Perception:
         collisions = [predict_collision(s.position_m, s.velocity_m_s, s.radius_m, p_uav_world_m,
                                         v_uav_world_m_s, self.cfg.collision) for s in tracks]
         return WindowPerception(window, int(t_end_ns), result, located, tracks, collisions,
-                                inputs, duplicate_of, n_events if extra else -1)
+                                inputs, duplicate_of, n_events)
 
 
 def merge_duplicates(
