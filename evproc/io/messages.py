@@ -180,13 +180,20 @@ def odometry_from_msg(msg: Any) -> Odometry:
 
 def obstacles_from_msg(msg: Any, t_ns: int) -> ObstacleSet:
     """SPHERE markers of namespace `obstacle` (scale = diameter) → `ObstacleSet`."""
-    obstacles = tuple(
-        Obstacle(int(m.id), _vec3(m.pose.position), float(m.scale.x) / 2.0)
-        for m in msg.markers
-        if m.type == MARKER_SPHERE and m.ns == OBSTACLE_NS and m.action == MARKER_ADD
-    )
-    stamps = [stamp_ns(m.header) for m in msg.markers]
-    return ObstacleSet(t_ns=stamps[0] if stamps else t_ns, obstacles=obstacles)
+    p = [m.pose.position for m in msg.markers]
+    return obstacle_set([(stamp_ns(m.header), m.ns, int(m.id), int(m.type), int(m.action), (q.x, q.y, q.z),
+                          float(m.scale.x)) for m, q in zip(msg.markers, p, strict=True)], t_ns)
+
+
+def obstacle_set(markers: list[tuple[int, str, int, int, int, tuple[float, float, float], float]],
+                 t_ns: int) -> ObstacleSet:
+    """The markers (stamp ns, ns, id, type, action, position, scale x) of a `MarkerArray` → its
+    `ObstacleSet`: the SPHERE markers of namespace `obstacle` added, radius = scale / 2, stamped with
+    the first marker's stamp (`t_ns`, the log time, when there is none)."""
+    obstacles = tuple(Obstacle(marker_id, np.array(position, dtype=np.float64), diameter / 2.0)
+                      for _s, ns, marker_id, kind, action, position, diameter in markers
+                      if kind == MARKER_SPHERE and ns == OBSTACLE_NS and action == MARKER_ADD)
+    return ObstacleSet(t_ns=markers[0][0] if markers else t_ns, obstacles=obstacles)
 
 
 def segment_from_msg(msg: Any, t_ns: int) -> Segment:

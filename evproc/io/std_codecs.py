@@ -38,9 +38,9 @@ from evproc.io.event_codecs import (
     parse_header_cdr,
     parse_header_ros1,
 )
-from evproc.io.messages import MARKER_ADD, MARKER_SPHERE, OBSTACLE_NS, depth_from_image
+from evproc.io.messages import depth_from_image, obstacle_set
 from evproc.io.typestore import same_definitions
-from evproc.types import DepthFrame, ImuSample, Obstacle, ObstacleSet, Odometry
+from evproc.types import DepthFrame, ImuSample, ObstacleSet, Odometry
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
@@ -176,10 +176,9 @@ def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleS
     endian = cdr_endian(raw) if cdr else "<"
     c = _Cursor(raw, endian, cdr, 4 if cdr else 0)
     (count,) = c.unpack(_U32[endian], 4)
-    stamps: list[int] = []
-    obstacles = []
+    markers = []
     for _ in range(count):
-        stamps.append(c.header())
+        stamp = c.header()
         ns = c.string()
         marker_id, marker_type, action = c.unpack(_ID_TYPE_ACTION[endian], 4)
         f = c.unpack(_POSE_SCALE[endian], 8)  # position, orientation, scale
@@ -199,10 +198,9 @@ def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleS
             c.string()  # mesh_file
             c.sequence(1, 1)
         c._at(1, 1)  # mesh_use_embedded_materials
-        if marker_type == MARKER_SPHERE and ns == OBSTACLE_NS and action == MARKER_ADD:
-            obstacles.append(Obstacle(int(marker_id), np.array(f[0:3]), float(f[7]) / 2.0))
+        markers.append((stamp, ns, marker_id, marker_type, action, f[0:3], f[7]))
     _check_size(raw, c.pos, cdr, f"{count} markers")
-    return ObstacleSet(t_ns=stamps[0] if stamps else t_ns, obstacles=tuple(obstacles))
+    return obstacle_set(markers, t_ns)
 
 
 DECODERS: dict[str, Callable[[memoryview | bytes, bool, int], Any]] = {
