@@ -231,11 +231,16 @@ def locate(
     u, v, r_px = det.cx_px, det.cy_px, 0.5 * det.width_px
     if mode.u_px is not None and mode.v_px is not None:
         u, v, r_px = mode.u_px, mode.v_px, float(np.sqrt(mode.n_pixels / np.pi))
-    ray = bearing(u, v, K)
-    radius = z * r_px / f
+    return _centre(z, bearing(u, v, K), z * r_px / f, R_world_cam, p_world_cam, cfg)
+
+
+def _centre(z: float, ray: np.ndarray, radius: float, R_world_cam: np.ndarray, p_world_cam: np.ndarray,
+            cfg: DepthLookupConfig) -> Located:
+    """The obstacle seen at depth `z` on `ray` (C, z = 1): surface point z·ray, centre
+    `centre_offset_factor`·radius further along the ray; in C and in W."""
+    ray = np.asarray(ray, dtype=np.float64)
     p_cam = z * ray + cfg.centre_offset_factor * radius * ray / np.linalg.norm(ray)
-    p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam,
-                                                                            dtype=np.float64)
+    p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam, dtype=np.float64)
     return Located(z, float(radius), p_cam, p_world)
 
 
@@ -261,8 +266,7 @@ def locate_points(
     b = np.array([xn, yn, 1.0]) / np.sqrt(xn * xn + yn * yn + 1.0)
     lateral = P - np.outer(P @ b, b)
     radius = float(np.sqrt(2.0 * np.mean(np.einsum("ij,ij->i", lateral, lateral))))
-    p_cam = z * np.array([xn, yn, 1.0]) + cfg.centre_offset_factor * radius * b
-    return Located(z, radius, p_cam, R @ p_cam + np.asarray(p_world_cam, dtype=np.float64))
+    return _centre(z, np.array([xn, yn, 1.0]), radius, R, p_world_cam, cfg)
 
 
 # ---------------------------------------------------------------------------------------------
