@@ -112,8 +112,12 @@ class _SendHandler(logging.Handler):
     def __init__(self, send: Callable[[tuple[Any, ...]], None]) -> None:
         super().__init__()
         self.send = send
+        self.muted = False
+        """Drop records (while the log is opened again: the parent logged the same ones)."""
 
     def emit(self, record: logging.LogRecord) -> None:
+        if self.muted:
+            return
         record.msg, record.args = record.getMessage(), None  # picklable whatever the arguments
         record.exc_info = record.exc_text = None
         self.send(("log", record))
@@ -145,9 +149,15 @@ def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchr
     root = logging.getLogger()
     for handler in list(root.handlers):
         root.removeHandler(handler)
-    root.addHandler(_SendHandler(put))
+    handler = _SendHandler(put)
+    root.addHandler(handler)
     try:
-        with open_log(path, io_config) as L:
+        handler.muted = True  # opening is deterministic: its warnings (damage) are the parent's too
+        try:
+            L = open_log(path, io_config)
+        finally:
+            handler.muted = False
+        with L:
             last_depth_ns = None
             for w in sync.windows(L.iter_streams(kinds)):
                 same = w.depth is not None and w.depth.t_ns == last_depth_ns

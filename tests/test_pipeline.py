@@ -387,3 +387,20 @@ def test_read_ahead_process_works_with_fd_numbers_above_1024(spin_log, forked):
         for fd in held:
             os.close(fd)
     assert len(results) == STILL + SPIN
+
+
+@FORK
+def test_read_ahead_process_does_not_repeat_the_warnings_of_opening(tmp_path, caplog, forked):
+    import logging
+
+    path = write_spin_log(tmp_path / "cut.mcap")
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.8)])  # no summary: opened by scanning, with a warning
+    counts = []
+    for ahead in (True, False):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            results, pipe = run(path, read_ahead_process=ahead)
+        assert pipe.reader_process is ahead and 0 < len(results) < STILL + SPIN
+        counts.append(sum("damaged MCAP file" in r.getMessage() for r in caplog.records))
+    assert counts == [1, 1]

@@ -227,6 +227,34 @@ class SerialRunner:
                 yield f, None, exc
 
 
+@contextlib.contextmanager
+def _ctrl_c_ignored():
+    """SIGINT ignored while the local cluster starts (about a second). The worker processes spawned
+    meanwhile inherit the ignoring through exec (a handler or a blocked mask would not survive
+    their start); a Ctrl-C in that second is lost, later ones stop the sweep. Outside the main
+    thread: no change."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def dask_setup(worker: Any) -> None:
+    """Dask preload of the local cluster's workers (`preload=["evproc.cli.sweep"]`): ignore Ctrl-C.
+    The terminal sends SIGINT to the whole process group; this process stops the cluster, and the
+    workers would otherwise each print their KeyboardInterrupt traceback."""
+    import signal
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _check_scheduler_file(path: Path) -> None:
     """A Dask scheduler file is JSON with the scheduler's `address`; else `InputError`."""
     try:
@@ -251,7 +279,8 @@ class DaskRunner:
         import dask
         from distributed import Client, LocalCluster
 
-        if logging.getLogger().getEffectiveLevel() > logging.DEBUG:  # Dask's INFO chatter only with -vv
+        verbose = logging.getLogger().getEffectiveLevel() <= logging.DEBUG
+        if not verbose:  # Dask's INFO chatter only with -vv
             for name in ["distributed", *logging.root.manager.loggerDict]:
                 if name.startswith("distributed"):
                     logging.getLogger(name).setLevel(logging.WARNING)
@@ -259,12 +288,15 @@ class DaskRunner:
             if self.scheduler is None:
                 # no dashboard; the scheduler's HTTP endpoint on a free loopback port, not on :8787
                 # a task whose worker dies is retried once (it may have died with a neighbour), then
-                # reported as failed (KilledWorker) instead of killing worker after worker
-                with dask.config.set(LOCAL_CLUSTER_CONFIG):
+                # reported as failed (KilledWorker) instead of killing worker after worker;
+                # the workers' own log only with -vv: their errors are the tasks' (in the rows) or
+                # the heartbeats that race the cluster's shutdown (a traceback, harmless)
+                with dask.config.set(LOCAL_CLUSTER_CONFIG), _ctrl_c_ignored():
                     self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
                                                 host="127.0.0.1", dashboard_address=None,
-                                                silence_logs=logging.ERROR,
-                                                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+                                                silence_logs=logging.INFO if verbose else logging.CRITICAL,
+                                                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                                preload=[__name__])
                 self.client = Client(self.cluster)
                 self.description = f"local cluster, {self.workers} worker processes"
             else:
@@ -285,6 +317,9 @@ class DaskRunner:
             where = self.scheduler or "local cluster"
             text = " ".join(str(exc).split()) or type(exc).__name__
             raise InputError(f"cannot start or reach the Dask cluster: {text}", where) from None
+        except BaseException:  # Ctrl-C while connecting
+            self.__exit__()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
 import shutil
 import subprocess
 import sys
@@ -122,6 +123,11 @@ def test_default_local_cluster_on_plan_tasks_matches_serial(tmp_path):
     assert float(head_on["apf-rot"]["success_rate"]) == 1.0 and int(head_on["apf-rot"]["runs"]) == 1
 
 
+def _sigint_handler() -> str:
+    h = signal.getsignal(signal.SIGINT)
+    return h.name if isinstance(h, signal.Handlers) else repr(h)
+
+
 def test_a_worker_that_dies_is_a_failed_task_not_a_hang():
     from evproc.cli.sweep import DaskRunner
 
@@ -130,6 +136,12 @@ def test_a_worker_that_dies_is_a_failed_task_not_a_hang():
         ((_, res, exc),) = list(runner.as_completed([runner.submit(os._exit, 1, key="die")]))
         elapsed = time.perf_counter() - t0
         ((_, fine, fine_exc),) = list(runner.as_completed([runner.submit(abs, -3, key="fine")]))
+        runner.client.wait_for_workers(2, timeout=30)
+        # Ctrl-C reaches the whole process group: the workers, the restarted one too, ignore it
+        handlers = runner.client.run(_sigint_handler)
+        main_handler = signal.getsignal(signal.SIGINT)
+    assert len(handlers) == 2 and set(handlers.values()) == {"SIG_IGN"}
+    assert main_handler is not signal.SIG_IGN  # this process's is back as it was
     assert res is None and type(exc).__name__ == "KilledWorker" and elapsed < 30
     assert (fine, fine_exc) == (3, None)  # the cluster goes on
 
