@@ -587,6 +587,7 @@ class Log:
     def _raw_messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         """The backend's messages; damage found while reading ends the stream with a warning."""
         it = self._backend.messages(topics)
+        last_ns = self.start_ns
         while True:
             try:
                 message = next(it)
@@ -595,10 +596,13 @@ class Log:
             except InputError:
                 raise
             except Exception as exc:  # container libraries raise many classes on damaged data
-                text = f"damaged data after {self.stats.event_messages} event messages ({type(exc).__name__}: {exc}); the rest is not read"
+                # where: the log time of the last message read (a count would depend on the topics read)
+                where = f"{(last_ns - self.start_ns) * 1e-9:.3f} s into the log"
+                text = f"damaged data after {where} ({type(exc).__name__}: {exc}); the rest is not read"
                 logger.warning("%s: %s", self.path, text)
                 self.damage = "; ".join(filter(None, [self.damage, text]))
                 return
+            last_ns = message[1]
             yield message
 
     def require(self, *kinds: str) -> None:
