@@ -27,6 +27,8 @@ the last `baseline_ms` ×1.5 of depth frames.
 
 from __future__ import annotations
 
+import math
+
 from collections import deque
 from dataclasses import dataclass
 
@@ -148,11 +150,15 @@ def approach_regions(
 
 def to_detection(
     region: ApproachRegion, R_world_cam: np.ndarray, p_world_cam: np.ndarray, K_event: np.ndarray,
-    width: int, height: int,
+    width: int, height: int, depth_px_area: float = 1.0,
 ) -> Detection | None:
     """The region as an oriented rectangle (`cv2.minAreaRect`) in the undistorted pixels (ideal
     pinhole `K_event`) of the event camera at pose (`R_world_cam`, `p_world_cam`), label 0 (no
-    component of the event image); None when it is not in front of the camera or not on the image."""
+    component of the event image); None when it is not in front of the camera or not on the image.
+
+    `depth_px_area`: the footprint of one depth pixel in event pixels, (fx·fy)_event / (fx·fy)_depth
+    (about the same at any depth). Above 1 the projected points are sparser than the event pixels,
+    so the area counts each point as that footprint and the sides grow by its side, not by 1 px."""
     R = np.asarray(R_world_cam, float)
     P = (region.points_world_m - np.asarray(p_world_cam, float).reshape(3)) @ R
     P = P[P[:, 2] > 1e-3]
@@ -160,16 +166,19 @@ def to_detection(
         return None
     u = K_event[0, 0] * P[:, 0] / P[:, 2] + K_event[0, 2]
     v = K_event[1, 1] * P[:, 1] / P[:, 2] + K_event[1, 2]
-    px = np.unique(np.stack([np.rint(u), np.rint(v)], axis=1).astype(np.int64), axis=0)
-    px = px[(px[:, 0] >= 0) & (px[:, 0] < width) & (px[:, 1] >= 0) & (px[:, 1] < height)]
+    on = (u > -0.5) & (u < width - 0.5) & (v > -0.5) & (v < height - 0.5)
+    px = np.unique(np.stack([np.rint(u[on]), np.rint(v[on])], axis=1).astype(np.int64), axis=0)
     if px.shape[0] == 0:
         return None
+    area, pad = int(px.shape[0]), 1.0  # pixels hit; a point's extent: one pixel
+    if depth_px_area > 1.0:  # sparse points: each stands for its depth pixel's footprint
+        area = max(area, round(int(np.count_nonzero(on)) * float(depth_px_area)))
+        pad = math.sqrt(depth_px_area)
     (cx, cy), (rw, rh), ang = cv2.minAreaRect(px.astype(np.float32))
     x0, y0 = px.min(axis=0)
     x1, y1 = px.max(axis=0)
     bbox = (int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1))
-    # sides as pixel extent (a single pixel is 1×1), as the event detector's rectangles
-    return _canonical(cx, cy, rw + 1.0, rh + 1.0, ang, int(px.shape[0]), 0, bbox)
+    return _canonical(cx, cy, rw + pad, rh + pad, ang, area, 0, bbox)
 
 
 class DepthMotionCue:

@@ -537,12 +537,15 @@ class DetectionPipeline:
             self.notes.append("no /ground_truth/obstacles: every detection is scored as a false positive")
         self._alive: set[int] = set()
         self.depth_cue: DepthMotionCue | None = None
+        self._depth_px_area = 1.0
+        """Footprint of one depth pixel in event pixels, (fx·fy)_event / (fx·fy)_depth (`to_detection`)."""
         if det_cfg.depth_cue.enabled:
             dcam = log_.depth_camera
             if setup.depth is None or dcam is None or not self.has_pose:
                 self.notes.append("depth cue: needs a usable depth stream and odometry, not used")
             else:
                 self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K, plumb_bob(dcam))
+                self._depth_px_area = float(self.K[0, 0] * self.K[1, 1] / (dcam.K[0, 0] * dcam.K[1, 1]))
 
     def _camera_pose(self, odo: Odometry) -> tuple[np.ndarray, np.ndarray]:
         """(R_world_cam, p_world_cam) of the event camera from a body pose."""
@@ -568,7 +571,7 @@ class DetectionPipeline:
         camera at the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
         out: list[tuple[Detection, Located | None]] = []
         for r in self._cue_regions(w):
-            d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height)
+            d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, self._depth_px_area)
             if d is not None:
                 out.append((d, locate_points(r.points_world_m, R_wc, p_wc, self.det_cfg.depth)))
         return out

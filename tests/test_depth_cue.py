@@ -155,3 +155,23 @@ def test_invalid_depth_time_order_and_config_are_refused_or_ignored():
     for bad in (dict(baseline_ms=0.0), dict(max_regions=0), dict(min_filter_px=4)):
         with pytest.raises(UsageError):
             DepthMotionCue(DepthCueConfig(enabled=True, **bad), RAYS, K)
+
+
+def test_a_finer_event_camera_gets_the_region_s_full_area_and_extent():
+    """Event camera with 3× the depth camera's focal length: the depth points land 3 px apart, and
+    each stands for 9 event pixels; the rectangle is as wide as the ball's image, not one point short."""
+    cfg = DepthCueConfig(enabled=True)
+    t = 0.2
+    cur = render(t, ball_at(t), noise_rel=0.01, seed=1)
+    prev = render(t - 0.1, ball_at(t - 0.1), noise_rel=0.01, seed=2)
+    (r,) = approach_regions(cur, prev, RAYS, K, cfg)
+    R_c, p_c = pose(t)
+    K3 = K.copy()
+    K3[:2] *= 3.0
+    coarse = to_detection(r, R_c, p_c, K, W, H)
+    fine = to_detection(r, R_c, p_c, K3, 3 * W, 3 * H, depth_px_area=9.0)
+    assert coarse is not None and fine is not None
+    assert fine.area_px == pytest.approx(9 * coarse.area_px, rel=0.1)
+    assert fine.width_px == pytest.approx(3 * coarse.width_px, rel=0.1)
+    plain = to_detection(r, R_c, p_c, K3, 3 * W, 3 * H)  # without the footprint: a third of the pixels or less
+    assert plain.area_px < 0.2 * fine.area_px
