@@ -10,7 +10,9 @@ import contextlib
 import errno
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -78,11 +80,25 @@ def check_writable(final: Path, overwrite: bool, inputs: Iterable[str | Path] = 
         raise OutputError("output folder is not writable", existing)
 
 
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Ctrl-C and SIGTERM held back until the block is done, then acted on as they would have
+    been: the commit of an output (old one aside, new one in, temporaries gone) is not cut in two.
+    Only the main thread can change handlers; elsewhere nothing is deferred."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda signum, _frame: got.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(got):
+            signal.raise_signal(sig)
 
 
 @contextlib.contextmanager
@@ -110,17 +126,26 @@ def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[s
             raise
         if not tmp.exists():
             raise OutputError("nothing was written", final)
-        if final.exists() or final.is_symlink():
-            if not overwrite:
-                raise OutputError("appeared while writing (use --force to overwrite)", final)
-            _check_not_input(final, inputs)
-            _check_replaceable(final)
-            if tmp.is_dir() != (final.is_dir() and not final.is_symlink()):
-                what = "a folder" if tmp.is_dir() else "a file"
-                raise OutputError(f"the output is {what}, unlike what is there: not overwritten", final)
-            _remove(final)
-        os.replace(tmp, final)
-        done = True
+        with _signals_deferred():
+            aside = None
+            if final.exists() or final.is_symlink():
+                if not overwrite:
+                    raise OutputError("appeared while writing (use --force to overwrite)", final)
+                _check_not_input(final, inputs)
+                _check_replaceable(final)
+                if tmp.is_dir() != (final.is_dir() and not final.is_symlink()):
+                    what = "a folder" if tmp.is_dir() else "a file"
+                    raise OutputError(f"the output is {what}, unlike what is there: not overwritten", final)
+                aside = tmpdir / f"{final.name}.replaced"  # removed with the temporaries
+                os.replace(final, aside)
+            try:
+                os.replace(tmp, final)
+            except OSError:
+                if aside is not None:  # the old output back where it was
+                    os.replace(aside, final)
+                raise
+            done = True
+            shutil.rmtree(tmpdir, ignore_errors=True)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
         if not done:

@@ -111,3 +111,64 @@ def test_stale_temporaries_of_a_killed_run_are_removed(tmp_path):
     (tmp_path / f"visible{TMP_SUFFIX}").mkdir()  # not hidden: not ours, kept
     assert remove_stale_temporaries(tmp_path) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["abc", f"visible{TMP_SUFFIX}"]
+
+
+class _Stop(BaseException):
+    pass
+
+
+def _folder_output(final, text):
+    with atomic_output(final, overwrite=True) as tmp:
+        tmp.mkdir()
+        (tmp / "config.yaml").write_text(text)
+        (tmp / "data.csv").write_text(text)
+
+
+def test_a_signal_during_the_commit_waits_until_the_output_is_in_place(tmp_path, monkeypatch):
+    import signal
+
+    import evproc.io.atomic as atomic
+
+    final = tmp_path / "out"
+    _folder_output(final, "old")
+    real = os.replace
+    calls = []
+
+    def replace_then_signal(a, b):  # SIGTERM between moving the old output aside and the new one in
+        calls.append((a, b))
+        real(a, b)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    def on_term(signum, frame):
+        raise _Stop()
+
+    monkeypatch.setattr(atomic.os, "replace", replace_then_signal)
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        with pytest.raises(_Stop):
+            _folder_output(final, "new")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert len(calls) == 2  # the signal did not cut the commit in two
+    assert (final / "data.csv").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporaries, no old output
+
+
+def test_a_failed_move_into_place_puts_the_old_output_back(tmp_path, monkeypatch):
+    import evproc.io.atomic as atomic
+
+    final = tmp_path / "out"
+    _folder_output(final, "old")
+    real = os.replace
+
+    def second_fails(a, b):
+        if str(a).endswith("out") and ".replaced" not in str(b) and ".replaced" not in str(a):
+            raise OSError(5, "Input/output error")
+        real(a, b)
+
+    monkeypatch.setattr(atomic.os, "replace", second_fails)
+    with pytest.raises(OSError):
+        _folder_output(final, "new")
+    assert (final / "data.csv").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
