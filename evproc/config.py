@@ -525,9 +525,15 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "DepthLookupConfig.bin_m": ("> 0", lambda v: v > 0),
     "DetectionConfig.smoothing_sigma_px": ("in [0, 20] px", lambda v: 0 <= v <= 20),
     "KinematicUavConfig.dt_s": ("> 0", lambda v: v > 0),
+    "CompensationConfig.imu_mean_samples": (">= 1", lambda v: v >= 1),
+    "DepthCueConfig.baseline_ms": ("> 0", lambda v: v > 0),
+    "DepthCueConfig.max_regions": (">= 1", lambda v: v >= 1),
+    "DepthCueConfig.min_filter_px": ("odd (a centred square) or below 2 (none)", lambda v: v < 2 or v % 2 == 1),
 }
 """Value ranges checked when a configuration file sets the key (a zero time step or a huge blur
-kernel would divide by zero, hang or exhaust the memory instead of failing with a message)."""
+kernel would divide by zero, hang or exhaust the memory instead of failing with a message). The
+core classes check what they need again (they are usable without a file), but only here does the
+message name the file."""
 
 
 def from_dict(cls: type, data: Any, where: str = "config") -> Any:

@@ -42,6 +42,10 @@ def test_every_range_rule_names_a_field_and_accepts_its_default():
     ("planning: {uav: {dt_s: -0.01}}", "planning.uav.dt_s: must be > 0"),
     ("sim: {events_period_s: -1}", "sim.events_period_s: must be > 0"),
     ("sim: {imu_rate_hz: 0}", "sim.imu_rate_hz: must be > 0"),
+    ("compensation: {imu_mean_samples: 0}", "compensation.imu_mean_samples: must be >= 1"),
+    ("detection: {depth_cue: {baseline_ms: 0}}", "detection.depth_cue.baseline_ms: must be > 0"),
+    ("detection: {depth_cue: {max_regions: 0}}", "detection.depth_cue.max_regions: must be >= 1"),
+    ("detection: {depth_cue: {min_filter_px: 4}}", "detection.depth_cue.min_filter_px: must be odd"),
 ])
 def test_bad_values_are_refused_naming_the_key_and_the_file(tmp_path, yaml_text, message):
     path = tmp_path / "c.yaml"
