@@ -28,7 +28,6 @@ the last `baseline_ms` ×1.5 of depth frames.
 from __future__ import annotations
 
 import math
-
 from collections import deque
 from dataclasses import dataclass
 

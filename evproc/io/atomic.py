@@ -91,7 +91,8 @@ def _signals_deferred() -> Iterator[None]:
     got: list[int] = []
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda signum, _frame: got.append(signum))
+        if signal.getsignal(sig) is not None:  # None: set outside Python, could not be restored
+            previous[sig] = signal.signal(sig, lambda signum, _frame: got.append(signum))
     try:
         yield
     finally:
