@@ -235,8 +235,8 @@ def _ctrl_c_ignored():
     thread: no change."""
     import signal
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
+        yield  # None: a handler set outside Python, which could not be restored
         return
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -296,7 +296,8 @@ class DaskRunner:
                                                 host="127.0.0.1", dashboard_address=None,
                                                 silence_logs=logging.INFO if verbose else logging.CRITICAL,
                                                 scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                                                preload=[__name__])
+                                                preload=[*(dask.config.get("distributed.worker.preload", None)
+                                                           or []), __name__])  # the user's own too
                 self.client = Client(self.cluster)
                 self.description = f"local cluster, {self.workers} worker processes"
             else:

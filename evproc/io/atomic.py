@@ -15,6 +15,7 @@ import tempfile
 import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 from evproc.errors import OutputError
 
@@ -84,20 +85,31 @@ def check_writable(final: Path, overwrite: bool, inputs: Iterable[str | Path] = 
 def _signals_deferred() -> Iterator[None]:
     """Ctrl-C and SIGTERM held back until the block is done, then acted on as they would have
     been: the commit of an output (old one aside, new one in, temporaries gone) is not cut in two.
-    Only the main thread can change handlers; elsewhere nothing is deferred."""
+    Only the main thread can change handlers; elsewhere nothing is deferred. Handlers set outside
+    Python (`getsignal` None) are left alone: they could not be restored."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    signals = (signal.SIGINT, signal.SIGTERM)
     got: list[int] = []
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        if signal.getsignal(sig) is not None:  # None: set outside Python, could not be restored
-            previous[sig] = signal.signal(sig, lambda signum, _frame: got.append(signum))
+    previous: dict[int, Any] = {}
+
+    def note(signum: int, _frame: object) -> None:
+        got.append(signum)
+
     try:
+        for sig in signals:
+            if signal.getsignal(sig) is not None:
+                previous[sig] = signal.signal(sig, note)
         yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        # blocked while the handlers go back, so that none arrives with half of them restored
+        signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+        try:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, signals)
         for sig in dict.fromkeys(got):
             signal.raise_signal(sig)
 
@@ -117,7 +129,7 @@ def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[s
         _remove_empty(created)
         raise OutputError(f"cannot write in the output folder: {exc.strerror}", final.parent) from None
     tmp = tmpdir / final.name
-    done = False
+    done = keep = False
     try:
         try:
             yield tmp
@@ -138,17 +150,26 @@ def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[s
                     what = "a folder" if tmp.is_dir() else "a file"
                     raise OutputError(f"the output is {what}, unlike what is there: not overwritten", final)
                 aside = tmpdir / f"{final.name}.replaced"  # removed with the temporaries
-                os.replace(final, aside)
+                try:
+                    os.replace(final, aside)
+                except OSError as exc:
+                    raise OutputError(f"cannot move the old output aside: {exc.strerror}", final) from None
             try:
                 os.replace(tmp, final)
-            except OSError:
+            except OSError as exc:
+                why = f"cannot move the new output into place: {exc.strerror}"
                 if aside is not None:  # the old output back where it was
-                    os.replace(aside, final)
-                raise
+                    try:
+                        os.replace(aside, final)
+                    except OSError:
+                        keep = True  # the old output is in the temporary folder: not removed
+                        raise OutputError(f"{why}; nor the old one back: it is in {aside}", final) from None
+                raise OutputError(why, final) from None
             done = True
             shutil.rmtree(tmpdir, ignore_errors=True)
     finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
+        if not keep:
+            shutil.rmtree(tmpdir, ignore_errors=True)
         if not done:
             _remove_empty(created)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -168,7 +169,37 @@ def test_a_failed_move_into_place_puts_the_old_output_back(tmp_path, monkeypatch
         real(a, b)
 
     monkeypatch.setattr(atomic.os, "replace", second_fails)
-    with pytest.raises(OSError):
+    with pytest.raises(OutputError, match="cannot move the new output into place: Input/output error"):
         _folder_output(final, "new")
     assert (final / "data.csv").read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_when_the_old_output_cannot_go_back_either_it_is_kept_and_named(tmp_path, monkeypatch):
+    import evproc.io.atomic as atomic
+
+    final = tmp_path / "out"
+    _folder_output(final, "old")
+    real = os.replace
+    calls = []
+
+    def only_the_first_works(a, b):
+        calls.append(a)
+        if len(calls) > 1:
+            raise OSError(5, "Input/output error")
+        real(a, b)
+
+    monkeypatch.setattr(atomic.os, "replace", only_the_first_works)
+    with pytest.raises(OutputError, match="nor the old one back: it is in ") as err:
+        _folder_output(final, "new")
+    kept = Path(str(err.value).split("it is in ")[1])
+    assert (kept / "data.csv").read_text() == "old"  # not removed with the temporaries
+
+
+def test_signal_handlers_are_restored_after_a_commit(tmp_path):
+    import signal
+
+    before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    _folder_output(tmp_path / "out", "x")
+    _folder_output(tmp_path / "out", "y")  # over an existing output
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
