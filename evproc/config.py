@@ -523,6 +523,7 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "CompensationConfig.depth_max_dt_ms": (">= 0", lambda v: v >= 0),
     "CompensationConfig.imu_max_gap_ms": ("> 0", lambda v: v > 0),
     "DepthLookupConfig.bin_m": ("> 0", lambda v: v > 0),
+    "DepthLookupConfig.centre_offset_factor": ("in [0, 1]", lambda v: 0 <= v <= 1),
     "DetectionConfig.smoothing_sigma_px": ("in [0, 20] px", lambda v: 0 <= v <= 20),
     "KinematicUavConfig.dt_s": ("> 0", lambda v: v > 0),
     "CompensationConfig.imu_mean_samples": (">= 1", lambda v: v >= 1),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -218,9 +219,13 @@ def locate(
     z, image centre c and radius r_px: from the obstacle's silhouette in depth when
     `detection_depth` finds it (median depth, centroid, √(n/π): whole even when only part of the
     obstacle made events), else the nearest mode's median depth, the rectangle's centre and half
-    its long side. Surface point P_s = z·K⁻¹[c, 1];
-    r = z·r_px/f (f = mean focal length); centre P_C = P_s + factor·r·b̂, b̂ the unit bearing;
-    P_W = R_world_cam P_C + p_world_cam. None without a depth mode.
+    its long side. Surface point P_s = z·K⁻¹[c, 1], at range R_s = ‖P_s‖. A sphere of radius r
+    whose centre is D away subtends sin α = r/D, and the median depth of its silhouette lies at
+    D·(1 − sin α/√2)/(1 + tan²α/2) (the depth at the half-area radius of the disc). So, with tan α =
+    r_px/f (f the mean focal length) and k = `centre_offset_factor` (1/√2 for a sphere):
+    D = R_s·(1 + tan²α/2)/(1 − k·sin α), r = D·sin α, centre P_C = D·b̂ (b̂ the unit bearing);
+    P_W = R_world_cam P_C + p_world_cam. None without a depth mode. (r = z·r_px/f, the far-field
+    limit, made a 0.5 m ball at 2 m 18 % small and 6 cm near.)
     """
     K = np.asarray(K, dtype=np.float64)
     f = 0.5 * (K[0, 0] + K[1, 1])
@@ -231,15 +236,21 @@ def locate(
     u, v, r_px = det.cx_px, det.cy_px, 0.5 * det.width_px
     if mode.u_px is not None and mode.v_px is not None:
         u, v, r_px = mode.u_px, mode.v_px, float(np.sqrt(mode.n_pixels / np.pi))
-    return _centre(z, bearing(u, v, K), z * r_px / f, R_world_cam, p_world_cam, cfg)
+    ray = bearing(u, v, K)
+    tan_a = r_px / f
+    sin_a = tan_a / math.sqrt(1.0 + tan_a * tan_a)
+    range_s = z * float(np.linalg.norm(ray))
+    d_centre = range_s * (1.0 + 0.5 * tan_a * tan_a) / (1.0 - cfg.centre_offset_factor * sin_a)  # k ≤ 1
+    return _centre(z, ray, d_centre * sin_a, R_world_cam, p_world_cam, cfg, offset_m=d_centre - range_s)
 
 
 def _centre(z: float, ray: np.ndarray, radius: float, R_world_cam: np.ndarray, p_world_cam: np.ndarray,
-            cfg: DepthLookupConfig) -> Located:
-    """The obstacle seen at depth `z` on `ray` (C, z = 1): surface point z·ray, centre
-    `centre_offset_factor`·radius further along the ray; in C and in W."""
+            cfg: DepthLookupConfig, offset_m: float | None = None) -> Located:
+    """The obstacle seen at depth `z` on `ray` (C, z = 1): surface point z·ray, centre `offset_m`
+    (default `centre_offset_factor`·radius) further along the ray; in C and in W."""
     ray = np.asarray(ray, dtype=np.float64)
-    p_cam = z * ray + cfg.centre_offset_factor * radius * ray / np.linalg.norm(ray)
+    offset = cfg.centre_offset_factor * radius if offset_m is None else offset_m
+    p_cam = z * ray + offset * ray / np.linalg.norm(ray)
     p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam, dtype=np.float64)
     return Located(z, float(radius), p_cam, p_world)
 
@@ -532,7 +543,8 @@ class WindowPerception:
 def tum_line(state: TrackState) -> str:
     """One TUM trajectory line `t x y z 0 0 0 1` (seconds, metres in W) for `evo_ape`."""
     x, y, z = (float(v) for v in state.position_m)
-    return f"{state.t_ns * 1e-9:.9f} {x:.6f} {y:.6f} {z:.6f} 0 0 0 1"
+    sec, ns = divmod(int(state.t_ns), 1_000_000_000)  # exact: a float of epoch seconds keeps ~0.2 µs
+    return f"{sec}.{ns:09d} {x:.6f} {y:.6f} {z:.6f} 0 0 0 1"
 
 
 class Perception:

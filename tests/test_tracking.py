@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -80,6 +82,17 @@ def test_locate_sphere_centre_from_depth():
         assert loc.radius_m == pytest.approx(radius, rel=0.15)
         assert np.linalg.norm(loc.p_cam_m - np.asarray(centre)) < 0.06
         np.testing.assert_allclose(loc.p_world_m, loc.p_cam_m)
+
+
+def test_locate_a_near_sphere_from_its_angular_radius():
+    """Close up, the silhouette is set by the distance to the centre, not to the surface: a
+    0.5 m ball 2 m away came out 18 % small and 6 cm near with r = z·r_px/f."""
+    cfg = DepthLookupConfig()
+    for centre, radius in (((0.0, 0.0, 2.0), 0.5), ((0.2, -0.1, 1.5), 0.3)):
+        depth = _sphere_depth(centre, radius)
+        loc = locate(_disc_detection(centre, radius), depth, K, np.eye(3), np.zeros(3), cfg)
+        assert loc.radius_m == pytest.approx(radius, rel=0.03)
+        assert np.linalg.norm(loc.p_cam_m - np.asarray(centre)) < 0.02
 
 
 def test_locate_from_a_leading_crescent_uses_the_depth_silhouette():
@@ -306,6 +319,8 @@ def test_perception_on_a_crossing_ball():
     assert det_rows[0]["track_id"] == 1 and det_rows[0]["t_ns"] == 120 * MS
     assert trk_rows[0]["collision"] is False and trk_rows[0]["ttc_s"] == c.t_closest_s
     assert tum_line(s).split()[0] == "0.120000000" and tum_line(s).endswith(" 0 0 0 1")
+    epoch = dataclasses.replace(s, t_ns=1_700_000_000_123_456_789)
+    assert tum_line(epoch).split()[0] == "1700000000.123456789"  # to the nanosecond
     # without depth: detections but no 3D, the track coasts
     o = perc.process(window=12, x=w.x, y=w.y, t_ns=w.t_ns + 10 * MS, t_start_ns=120 * MS,
                      t_end_ns=130 * MS, width=W, height=H, omega_norm_rad_s=0.0, v_norm_m_s=0.0,
