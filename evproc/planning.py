@@ -164,6 +164,8 @@ def forces_py(
     collision = False
     active = []
     for oid, cx, cy, cz, vx, vy, vz, r in obstacles:
+        if not math.isfinite(cx + cy + cz + vx + vy + vz + r):  # unknown: not an obstacle (as forces_np)
+            continue
         dpx, dpy, dpz = cx - px, cy - py, cz - pz
         dvx, dvy, dvz = vx - ux, vy - uy, vz - uz
         dv2 = dvx * dvx + dvy * dvy + dvz * dvz
@@ -230,8 +232,9 @@ def forces_py(
                 else:
                     tx, ty, tz = ny * axz - nz * axy, nz * axx - nx * axz, nx * axy - ny * axx
                     s = math.sqrt(tx * tx + ty * ty + tz * tz)
-                    if s < _MEM_EPS:  # n parallel to the axis: use n × x̂
-                        tx, ty, tz, s = 0.0, nz, -ny, math.sqrt(nz * nz + ny * ny)
+                    if s < _MEM_EPS:  # n parallel to the axis: n × x̂, or n × ŷ when n is along x
+                        tx, ty, tz = (0.0, nz, -ny) if abs(nx) < 0.9 else (-nz, 0.0, nx)
+                        s = math.sqrt(tx * tx + ty * ty + tz * tz)
                     tx, ty, tz = side * tx / s, side * ty / s, side * tz / s
             a = k_rot * wr
             ftx += a * tx
@@ -261,7 +264,10 @@ def forces_np(
     z = (0.0, 0.0, 0.0)
     if len(obstacles) == 0:
         return Forces(tuple(f_att.tolist()), z, z, math.inf, False, 0, {})
-    arr = np.array(obstacles, dtype=float)
+    arr = np.array(obstacles, dtype=float).reshape(-1, 8)
+    arr = arr[np.isfinite(arr[:, 1:]).all(axis=1)]  # unknown position, velocity or radius: ignored
+    if arr.shape[0] == 0:
+        return Forces(tuple(f_att.tolist()), z, z, math.inf, False, 0, {})
     c, vo, r = arr[:, 1:4], arr[:, 4:7], arr[:, 7]
     dp = c - p_a
     ts, miss = closest_approach(dp, vo - np.asarray(v_uav, dtype=float), horizon)
@@ -309,8 +315,12 @@ def forces_np(
                         nh[:, 0] * axy - nh[:, 1] * axx], axis=1)
         sa = np.sqrt(_dot(fix, fix))
         par = sa < _MEM_EPS
-        if par.any():  # n parallel to the axis: n × x̂
-            fix[par] = np.stack([np.zeros(int(par.sum())), nh[par, 2], -nh[par, 1]], axis=1)
+        if par.any():  # n parallel to the axis: n × x̂, or n × ŷ when n is along x
+            npar = nh[par]
+            along_x = (np.abs(npar[:, 0]) >= 0.9)[:, None]
+            zero = np.zeros(npar.shape[0])
+            fix[par] = np.where(along_x, np.stack([-npar[:, 2], zero, npar[:, 0]], axis=1),
+                                np.stack([zero, npar[:, 2], -npar[:, 1]], axis=1))
             sa = np.sqrt(_dot(fix, fix))
         th = side * fix / sa[:, None]
         tie = so > _TIE_EPS

@@ -322,3 +322,31 @@ def test_replay_without_velocity_uses_finite_differences():
     assert not cols["collision"].any()
     with pytest.raises(UsageError):
         replay(t[::-1], p, None, None, TrackTable.empty(), (0, 0, 0), "apf", CFG)
+
+
+def test_an_obstacle_with_an_unknown_field_is_ignored_by_both_kernels():
+    nan_ball = (1, math.nan, 3.0, 1.0, 0.0, 0.0, 0.0, 0.3)  # it pushed the UAV at full strength in +x
+    ball = (2, 0.0, 4.0, 1.0, 0.0, -1.0, 0.0, 0.3)
+    for kernel in (forces_py, forces_np):
+        alone = kernel(P0, (0.0, 0.0, 0.0), GOAL, [nan_ball], {}, PARAMS)
+        assert alone.f_rep == (0.0, 0.0, 0.0) and alone.n_active == 0 and alone.clearance_m == math.inf
+        both = kernel(P0, (0.0, 0.0, 0.0), GOAL, [nan_ball, ball], {}, PARAMS)
+        only = kernel(P0, (0.0, 0.0, 0.0), GOAL, [ball], {}, PARAMS)
+        assert np.allclose(both.f_rep, only.f_rep) and both.n_active == 1
+
+
+def test_head_on_along_the_rotation_axis_and_along_x_still_gives_a_unit_tangent():
+    """The fixed axis parallel to the obstacle direction falls back to n × x̂, and to n × ŷ when
+    that is along x too (it divided by zero)."""
+    apf = dataclasses.replace(APF, rot_axis=(1.0, 0.0, 0.0))
+    params = _kernel_params(apf)
+    goal = (20.0, 0.0, 1.0)  # flying along +x, the ball head-on on the same line
+    ball = (1, 4.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.3)
+    tangents = []
+    for kernel in (forces_py, forces_np):
+        f = kernel(P0, (0.0, 0.0, 0.0), goal, [ball], {}, params)
+        t = np.asarray(f.tangents[1])
+        assert np.all(np.isfinite(f.f_rot)) and np.linalg.norm(t) == pytest.approx(1.0)
+        assert abs(t[0]) < 1e-9  # perpendicular to the line of sight
+        tangents.append(t)
+    np.testing.assert_allclose(tangents[0], tangents[1], atol=1e-9)
