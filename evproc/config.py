@@ -443,7 +443,8 @@ class PlanningConfig:
     uav: KinematicUavConfig = field(default_factory=KinematicUavConfig)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     replay_dt_s: float = 0.01
-    """Open loop: a command is computed at recorded poses at least this far apart (s)."""
+    """Open loop: a command every this many seconds (the window length), the recorded pose
+    interpolated there (s)."""
     track_max_age_s: float = 0.05
     """Open loop: a track row older than this at the pose time is not used (s)."""
 # --- end section: planning ---

@@ -481,11 +481,14 @@ def replay(
     t_ns: np.ndarray, p_world_m: np.ndarray, v_world_m_s: np.ndarray | None, yaw_rad: np.ndarray | None,
     tracks: TrackTable, goal_m: Sequence[float], planner: str, cfg: PlanningConfig,
 ) -> dict[str, np.ndarray]:
-    """Open-loop replay (SPEC §6): the command the planner would issue at recorded poses.
+    """Open-loop replay (SPEC §6): the command the planner would issue along the recorded flight,
+    once per window.
 
     Poses `t_ns` (N,) increasing, `p_world_m` (N,3), velocity (N,3) or None (then finite differences),
-    recorded yaw (N,) or None (NaN). Poses are decimated to at least `cfg.replay_dt_s` apart. At each
-    pose the latest row of each track with `t_track ≤ t` and age ≤ `cfg.track_max_age_s` enters.
+    recorded yaw (N,) or None (NaN). Commands are computed every `cfg.replay_dt_s` (the window
+    length) from the first pose to the last, whatever the odometry's rate: position and velocity
+    interpolated linearly, yaw the latest recorded one. At each time the latest row of each track
+    with `t_track ≤ t` and age ≤ `cfg.track_max_age_s` enters.
     Returns the `COMMAND_COLUMNS` as arrays; `clearance_m` is NaN without obstacles.
     """
     t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
@@ -502,14 +505,14 @@ def replay(
     else:
         v = np.asarray(v_world_m_s, dtype=float).reshape(-1, 3)
     yaw = np.full(t_ns.shape[0], np.nan) if yaw_rad is None else np.asarray(yaw_rad, dtype=float).reshape(-1)
-    keep = []
-    last = None
     step_ns = int(round(cfg.replay_dt_s * 1e9))
-    for i, t in enumerate(t_ns.tolist()):
-        if last is None or t - last >= step_ns:
-            keep.append(i)
-            last = t
-    keep_a = np.asarray(keep, dtype=np.int64)
+    if t_ns.shape[0]:
+        grid = int(t_ns[0]) + step_ns * np.arange((int(t_ns[-1]) - int(t_ns[0])) // step_ns + 1, dtype=np.int64)
+        rel, rel_grid = (t_ns - t_ns[0]).astype(float), (grid - t_ns[0]).astype(float)
+        p = np.stack([np.interp(rel_grid, rel, p[:, k]) for k in range(3)], axis=1)
+        v = np.stack([np.interp(rel_grid, rel, v[:, k]) for k in range(3)], axis=1)
+        yaw = yaw[np.searchsorted(t_ns, grid, side="right") - 1]
+        t_ns = grid
     goal = tuple(float(g) for g in goal_m)
     pl = Planner(planner, cfg.apf)
     max_age_ns = int(round(cfg.track_max_age_s * 1e9))
@@ -522,10 +525,9 @@ def replay(
     tr_r = np.asarray(tracks.radius_m, dtype=float)[order].tolist()
     latest: dict[int, int] = {}
     j = 0
-    out = np.zeros((keep_a.shape[0], len(COMMAND_COLUMNS) - 1))
+    out = np.zeros((t_ns.shape[0], len(COMMAND_COLUMNS) - 1))
     t0 = int(t_ns[0]) if t_ns.shape[0] else 0
-    for row, i in enumerate(keep_a.tolist()):
-        t = int(t_ns[i])
+    for i, t in enumerate(t_ns.tolist()):
         while j < len(tr_t) and tr_t[j] <= t:
             latest[int(tr_id[j])] = j
             j += 1
@@ -538,9 +540,9 @@ def replay(
         pi = (float(p[i, 0]), float(p[i, 1]), float(p[i, 2]))
         vi = (float(v[i, 0]), float(v[i, 1]), float(v[i, 2]))
         st = pl.step((t - t0) * 1e-9, pi, vi, goal, obs)
-        out[row] = (*pi, yaw[i], *vi, *st.v_cmd, st.yaw_cmd_rad, *st.f_att, *st.f_rep, *st.f_rot,
+        out[i] = (*pi, yaw[i], *vi, *st.v_cmd, st.yaw_cmd_rad, *st.f_att, *st.f_rep, *st.f_rot,
                     st.clearance_m if obs else np.nan, len(obs), st.collision)
-    cols: dict[str, np.ndarray] = {"t_ns": t_ns[keep_a]}
+    cols: dict[str, np.ndarray] = {"t_ns": t_ns}
     for k, name in enumerate(COMMAND_COLUMNS[1:]):
         cols[name] = out[:, k]
     cols["n_obstacles"] = cols["n_obstacles"].astype(np.int64)

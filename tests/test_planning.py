@@ -297,7 +297,7 @@ def test_replay_matches_planner_and_ages_tracks():
     tracks = TrackTable(tt, np.full(tt.shape, 5), np.tile([0.3, 3.0, 1.0], (tt.size, 1)), np.zeros((tt.size, 3)),
                         np.full(tt.shape, 0.25))
     cols = replay(t, p, v, np.full(t.size, math.pi / 2), tracks, (0.0, 6.0, 1.0), "apf-rot", CFG)
-    assert np.all(np.diff(cols["t_ns"]) >= 10_000_000)  # decimated to replay_dt_s
+    assert np.all(np.diff(cols["t_ns"]) == 10_000_000)  # every replay_dt_s
     assert cols["t_ns"].size == 100
     k = 10  # 0.2 s: the track is fresh
     ref = Planner("apf-rot", APF)
@@ -312,6 +312,16 @@ def test_replay_matches_planner_and_ages_tracks():
     late = cols["t_ns"] - t[0] > 600_000_000  # > max age after the last row: no obstacle
     assert np.all(cols["n_obstacles"][late] == 0) and np.all(np.isnan(cols["clearance_m"][late]))
     assert np.allclose(cols["f_rep_y_m_s"][late], 0.0)
+
+
+def test_replay_gives_a_command_per_window_whatever_the_odometry_rate():
+    t, p, v = _poses(31, dt_ns=33_333_333)  # 30 Hz odometry over 1 s
+    yaw = np.linspace(0.0, 0.3, t.size)
+    cols = replay(t, p, v, yaw, TrackTable.empty(), (0.0, 30.0, 1.0), "apf", CFG)
+    assert cols["t_ns"].size == 100 and np.all(np.diff(cols["t_ns"]) == 10_000_000)  # 10 ms windows
+    np.testing.assert_allclose(cols["y_w_m"], 2.0 * (cols["t_ns"] - t[0]) * 1e-9, atol=1e-9)  # interpolated
+    held = yaw[np.searchsorted(t, cols["t_ns"], side="right") - 1]
+    np.testing.assert_allclose(cols["yaw_rad"], held)  # the latest recorded yaw
 
 
 def test_replay_without_velocity_uses_finite_differences():
