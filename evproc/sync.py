@@ -40,7 +40,6 @@ from evproc.types import (
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True, slots=True)
 class Window:
     """One window of events and the data synchronised to it (times in ns)."""

@@ -63,15 +63,23 @@ def _check_not_input(final: Path, inputs: Iterable[str | Path]) -> None:
                               final)
 
 
+def _check_existing(final: Path, overwrite: bool, inputs: Iterable[str | Path], exists: str) -> bool:
+    """Whether `final` exists; `OutputError` if it is or holds one of `inputs`, or exists and may
+    not be replaced (not `overwrite`: the message `exists`; else `_check_replaceable`)."""
+    _check_not_input(final, inputs)
+    if not (final.exists() or final.is_symlink()):
+        return False
+    if not overwrite:
+        raise OutputError(exists, final)
+    _check_replaceable(final)
+    return True
+
+
 def check_writable(final: Path, overwrite: bool, inputs: Iterable[str | Path] = ()) -> None:
     """Raise `OutputError` if `final` exists (and not `overwrite`, or it may not be replaced:
     `_check_replaceable`), is or holds one of `inputs` (the run's logs), or its folder could not be
     made or written. Creates nothing (a run that fails later leaves no empty folders behind)."""
-    _check_not_input(final, inputs)
-    if final.exists() or final.is_symlink():
-        if not overwrite:
-            raise OutputError("exists already (use --force to overwrite)", final)
-        _check_replaceable(final)
+    _check_existing(final, overwrite, inputs, "exists already (use --force to overwrite)")
     parent = final.parent
     missing = _missing_folders(parent)
     existing = missing[0].parent if missing else parent
@@ -140,12 +148,8 @@ def atomic_output(final: str | Path, overwrite: bool = False, inputs: Iterable[s
         if not tmp.exists():
             raise OutputError("nothing was written", final)
         with _signals_deferred():
-            aside = None
-            if final.exists() or final.is_symlink():
-                if not overwrite:
-                    raise OutputError("appeared while writing (use --force to overwrite)", final)
-                _check_not_input(final, inputs)
-                _check_replaceable(final)
+            aside = None  # checked again: the output may have appeared or changed meanwhile
+            if _check_existing(final, overwrite, inputs, "appeared while writing (use --force to overwrite)"):
                 if tmp.is_dir() != (final.is_dir() and not final.is_symlink()):
                     what = "a folder" if tmp.is_dir() else "a file"
                     raise OutputError(f"the output is {what}, unlike what is there: not overwritten", final)
