@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import logging
 import math
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -310,15 +311,25 @@ class CompensationPipeline:
         self.stats = PipelineStats()
         self.reader_process = False
         """Whether the last pass read the log in a second process (`reader_process.read_ahead`)."""
+        self.source: Iterator[Window] | None = None
+        """Windows read by someone else (`SharedPass`) instead of by this pipeline."""
 
-    def windows(self) -> Iterator[tuple[Window, str]]:
-        """Synchronised windows (static events only with `static_only`) and their segment."""
+    @property
+    def read_key(self) -> tuple[int, frozenset[str], SyncParams]:
+        """What the windows read depend on: pipelines with equal keys can share one read (`SharedPass`)."""
+        return id(self.log), frozenset(self.setup.kinds), self.sync.p
+
+    def synchronised(self) -> Iterator[Window]:
+        """The log's synchronised windows, read in a second process where that is possible."""
         L = self.log
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
-            yield from self._prepared(read_ahead(L, self.setup.kinds, self.sync))
-        else:
-            yield from self._prepared(self.sync.windows(L.iter_streams(self.setup.kinds)))
+            return read_ahead(L, self.setup.kinds, self.sync)
+        return self.sync.windows(L.iter_streams(self.setup.kinds))
+
+    def windows(self) -> Iterator[tuple[Window, str]]:
+        """Synchronised windows (static events only with `static_only`) and their segment."""
+        yield from self._prepared(self.source if self.source is not None else self.synchronised())
 
     def _prepared(self, source: Iterator[Window]) -> Iterator[tuple[Window, str]]:
         """The windows of `source` through the pipeline's own filters (static-only events, depth
@@ -664,3 +675,90 @@ class DetectionPipeline:
         out["tracks_alive_at_end"] = len(self._alive)
         out["ground_truth"] = self.ground_truth
         return out
+
+
+# ---------------------------------------------------------------- one read, several pipelines
+
+
+def _read_only(w: Window) -> Window:
+    """`w` with its arrays made read-only: a pipeline sharing it must not change it for the others."""
+    parts: list[object] = [w.events.t_ns, w.events.x, w.events.y, w.events.p, w.labels, w.imu_t_ns, w.omega_imu]
+    if w.depth is not None:
+        parts.append(w.depth.depth_m)
+    for o in (w.odometry, w.depth_odometry):
+        if o is not None:
+            parts += [o.p_world_m, o.R_world_body, o.v_world_m_s, o.omega_body]
+    for a in parts:
+        if isinstance(a, np.ndarray):
+            a.flags.writeable = False
+    return w
+
+
+class SharedPass:
+    """Several detection pipelines on one opened log, fed from one read of it: each window is
+    read and synchronised once and given to every pipeline in turn (a grid of methods and
+    thresholds on a log costs one read instead of one per task; `evproc sweep`).
+
+    The pipelines must have equal `read_key`s (same log object, streams and window parameters;
+    else `UsageError`). Iterating yields `(index, result)`, one result per pipeline and window in
+    pipeline order, exactly the results each would give on its own. A pipeline that raises is
+    dropped, its exception kept in `errors[index]`; a read error ends the pass (raised). At the
+    end every pipeline's `compensation.sync.stats` and `reader_process` are the shared read's.
+    """
+
+    def __init__(self, pipelines: list[DetectionPipeline]) -> None:
+        if not pipelines:
+            raise UsageError("a shared pass needs at least one pipeline")
+        keys = {p.compensation.read_key for p in pipelines}
+        if len(keys) > 1:
+            raise UsageError("pipelines of a shared pass must read the same log with the same streams and windows")
+        self.pipelines = pipelines
+        self.errors: dict[int, Exception] = {}
+
+    def __iter__(self) -> Iterator[tuple[int, DetectionWindowResult]]:
+        feeds: list[deque[Window]] = [deque() for _ in self.pipelines]
+        ended = False
+
+        def feed(queue: deque[Window]) -> Iterator[Window]:
+            while True:
+                if queue:
+                    yield queue.popleft()
+                elif ended:
+                    return
+                else:  # every pipeline gives one result per window: a second pull is a bug
+                    raise RuntimeError("shared pass: a pipeline took a window without giving a result")
+
+        running: dict[int, Iterator[DetectionWindowResult]] = {}
+        for i, p in enumerate(self.pipelines):
+            p.compensation.source = feed(feeds[i])
+            running[i] = iter(p)
+        leader = self.pipelines[0].compensation
+        try:
+            for w in leader.synchronised():
+                _read_only(w)
+                for i in list(running):
+                    feeds[i].append(w)
+                    try:
+                        res = next(running[i])
+                    except Exception as exc:  # noqa: BLE001 - this pipeline's failure, not the others'
+                        self.errors[i] = exc if not isinstance(exc, StopIteration) else RuntimeError(
+                            "shared pass: a pipeline ended before the log")
+                        del running[i]
+                        continue
+                    yield i, res
+            ended = True
+            for i, it in running.items():
+                try:
+                    next(it)
+                except StopIteration:
+                    continue
+                except Exception as exc:  # noqa: BLE001
+                    self.errors[i] = exc
+                    continue
+                self.errors[i] = RuntimeError("shared pass: a pipeline gave a result after the log's end")
+        finally:
+            for p in self.pipelines:
+                p.compensation.source = None
+                p.compensation.sync.stats = leader.sync.stats
+                p.compensation.reader_process = leader.reader_process
+

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from evproc.bench.detection import sphere_depth_image
-from evproc.config import CompensationConfig, DetectionConfig
+from evproc.config import CompensationConfig, DetectionConfig, ThresholdConfig
 from evproc.errors import UsageError
 from evproc.io.reader import open_log
 from evproc.io.writer import LogWriter
-from evproc.pipeline import R_CAM_FLU, DetectionPipeline, build_setup
+from evproc.pipeline import R_CAM_FLU, DetectionPipeline, SharedPass, build_setup
 from evproc.types import (
     CameraModel,
     DepthFrame,
@@ -249,3 +249,84 @@ def test_batch_windows_with_a_last_batch_of_one_event(ball_log):
     assert len(results) == 2 and len(last.events) == 1 and last.t_start_ns == last.t_end_ns
     assert results[-1].perception is not None and results[-1].perception.result.detections == []
     assert pipe.metrics()["windows"] == 2
+
+
+# ---------------------------------------------------------------- one read, several pipelines
+
+
+def _outcome(results: list) -> list:
+    """What a pass gives per window: the detections' rectangles, 3D and tracks."""
+    out = []
+    for r in results:
+        wp = r.perception
+        out.append(None if wp is None else (
+            [(d.cx_px, d.cy_px, d.width_px, d.height_px, d.area_px) for d in wp.result.detections],
+            [None if loc is None else tuple(loc.p_world_m) for loc in wp.located],
+            [(s.track_id, tuple(s.position_m), tuple(s.velocity_m_s)) for s in wp.tracks]))
+    return out
+
+
+@pytest.mark.parametrize("reader_process", [True, False])
+def test_shared_pass_gives_each_pipeline_its_own_results(ball_log, reader_process):
+    settings = [("nonlinear", "adaptive"), ("none", "fixed"), ("rigid", "falanga"), ("linear", "adaptive")]
+    comp = CompensationConfig(read_ahead_process=reader_process)
+    alone = []
+    for method, th in settings:
+        results, pipe = run(ball_log, method, threshold=ThresholdConfig(method=th))
+        alone.append((_outcome(results), pipe.metrics(), pipe.summary()))
+    with open_log(ball_log) as L:
+        pipes = [DetectionPipeline(L, comp, DetectionConfig(threshold=ThresholdConfig(method=th)), method)
+                 for method, th in settings]
+        shared = SharedPass(pipes)
+        got: list[list] = [[] for _ in pipes]
+        order = []
+        for i, res in shared:
+            got[i].append(res)
+            order.append(i)
+        assert shared.errors == {}
+    assert order == [0, 1, 2, 3] * N_WIN  # window by window, pipeline by pipeline
+    for k, pipe in enumerate(pipes):
+        outcome, metrics, summary = alone[k]
+        assert _outcome(got[k]) == outcome and pipe.metrics() == metrics
+        mine = pipe.summary()
+        assert mine["sync"] == summary["sync"] and mine["pipeline"] == summary["pipeline"]  # the shared read's counters
+        assert mine["reader"] == summary["reader"] and mine["detection"] == summary["detection"]
+    assert outcome != alone[1][0]  # the settings differ in what they find
+
+
+def test_shared_pass_drops_a_failing_pipeline_and_keeps_the_others(ball_log, monkeypatch):
+    from evproc import tracking
+
+    with open_log(ball_log) as L:
+        pipes = [DetectionPipeline(L, CompensationConfig(), DetectionConfig(), m) for m in ("nonlinear", "linear")]
+        real = tracking.Perception.process
+        calls = {"n": 0}
+
+        def failing(self, **kw):  # the first pipeline's perception fails at its third window
+            if self is pipes[0].perception:
+                calls["n"] += 1
+                if calls["n"] == 3:
+                    raise ValueError("boom")
+            return real(self, **kw)
+
+        monkeypatch.setattr(tracking.Perception, "process", failing)
+        shared = SharedPass(pipes)
+        got = [i for i, _ in shared]
+    assert got.count(0) == 2 and got.count(1) == N_WIN
+    assert isinstance(shared.errors[0], ValueError) and 1 not in shared.errors
+    _, alone = run(ball_log, "linear")
+    assert pipes[1].stats.windows_detected == N_WIN and pipes[1].metrics() == alone.metrics()
+
+
+def test_shared_pass_refuses_pipelines_that_read_other_windows_and_windows_are_read_only(ball_log):
+    with open_log(ball_log) as L:
+        a = DetectionPipeline(L, CompensationConfig(), DetectionConfig(), "nonlinear")
+        b = DetectionPipeline(L, CompensationConfig(window_ms=5.0), DetectionConfig(), "nonlinear")
+        with pytest.raises(UsageError, match="same log"):
+            SharedPass([a, b])
+        with pytest.raises(UsageError):
+            SharedPass([])
+        _, res = next(iter(SharedPass([a])))
+        w = res.compensation.window
+        with pytest.raises(ValueError, match="read-only"):
+            w.events.t_ns[0] = 0  # a pipeline must not change a window the others get too

@@ -63,14 +63,23 @@ def _fmt(v: object) -> object:
                    "(beyond the paper; default from the config: off).")
 @click.option("--force", is_flag=True, help="Overwrite an existing output folder.")
 @io_options
-def detect(log: Path, method: str, threshold: str | None, window_ms: float | None, batch_events: int | None,
-           imu_to_camera: str | None, out: Path | None, config_path: Path | None, depth_cue: bool | None,
-           force: bool, **io_kwargs: Any) -> None:
+def detect(log: Path, force: bool, **options: Any) -> None:
     """Detect and track LOG's dynamic obstacles; score them when the log has ground truth."""
+    from evproc.io.atomic import check_writable
+
+    cfg, method, out = detect_settings(log, **options)
+    check_writable(out, force, [log])
+    run_detect(log, cfg, method, out, force)
+
+
+def detect_settings(log: Path, method: str, threshold: str | None, window_ms: float | None,
+                    batch_events: int | None, imu_to_camera: str | None, out: Path | None, config_path: Path | None,
+                    depth_cue: bool | None, **io_kwargs: Any) -> tuple[Any, str, Path]:
+    """The command's options (but `--force`) → (resolved `Config`, method, output folder); bad ones
+    raise `UsageError` or `InputError` before anything is read."""
     import dataclasses
 
     from evproc.config import Config, load_yaml
-    from evproc.io.atomic import check_writable
 
     io_config = io_config_from(io_kwargs)
     method = method.strip().lower()
@@ -106,78 +115,104 @@ def detect(log: Path, method: str, threshold: str | None, window_ms: float | Non
     if depth_cue is not None:
         cfg.detection = dataclasses.replace(
             cfg.detection, depth_cue=dataclasses.replace(cfg.detection.depth_cue, enabled=depth_cue))
-    out = out if out is not None else default_out(log)
-    check_writable(out, force, [log])
-    run_detect(log, cfg, method, out, force)
+    return cfg, method, out if out is not None else default_out(log)
 
 
-def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, stdout: bool = True) -> dict[str, Any]:
-    """Run the detection pipeline on `log_path` and write every output into `out` (atomically).
+class _DetectOutput:
+    """One detection run's output folder, filled window by window inside `atomic_output` (moved
+    into place by `finish`, discarded by `abort`)."""
 
-    Returns the summary (with `metrics` when the log has ground truth). `stdout=False`: the metrics
-    and "wrote" lines are left to the caller (`report`); the notes on stderr stay."""
-    import csv
-    import dataclasses
-    import json
-    import time
+    def __init__(self, log_path: Path, out: Path, force: bool) -> None:
+        import contextlib
+        import csv
 
-    from evproc.cli.common import ProgressBar, log_fraction, read_report
-    from evproc.config import dump_yaml
-    from evproc.io.atomic import atomic_output
-    from evproc.io.reader import open_log
-    from evproc.pipeline import DetectionPipeline, summary_lines
-    from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS, tum_line
+        from evproc.io.atomic import atomic_output
+        from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS
 
-    start = time.perf_counter()
-    with open_log(log_path, cfg.io) as L:
-        pipe = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
-        used = dataclasses.replace(cfg, compensation=pipe.cfg)
-        with atomic_output(out, overwrite=force, inputs=[log_path]) as tmp:
-            tmp.mkdir()
-            (tmp / "tracks").mkdir()
-            tum = _TumWriter(tmp / "tracks")
-            n_track_rows = 0
-            with open(tmp / "detections.csv", "w", newline="") as fd, \
-                    open(tmp / "tracks.csv", "w", newline="") as ft:
-                dets = csv.writer(fd)
-                dets.writerow(DETECTION_COLUMNS)
-                trks = csv.writer(ft)
-                trks.writerow(TRACK_COLUMNS)
-                with ProgressBar(f"detect {log_path.name}") as bar:
-                    for res in pipe:
-                        bar.update(log_fraction(L, res.compensation.window.t_end_ns))
-                        wp = res.perception
-                        if wp is None:
-                            continue
-                        for row in wp.detection_rows():
-                            dets.writerow([_fmt(row[c]) for c in DETECTION_COLUMNS])
-                        for row in wp.track_rows():
-                            trks.writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
-                            n_track_rows += 1
-                        tum.add(wp.tracks, tum_line)
-            tum.close()
-            (tmp / "config.yaml").write_text(dump_yaml(used))
+        self.out = out
+        self._stack = contextlib.ExitStack()
+        try:
+            self.tmp = self._stack.enter_context(atomic_output(out, overwrite=force, inputs=[log_path]))
+            self.tmp.mkdir()
+            (self.tmp / "tracks").mkdir()
+            self.tum = _TumWriter(self.tmp / "tracks")
+            fd = self._stack.enter_context(open(self.tmp / "detections.csv", "w", newline=""))
+            ft = self._stack.enter_context(open(self.tmp / "tracks.csv", "w", newline=""))
+        except BaseException:
+            self._stack.close()
+            raise
+        self._dets, self._trks = csv.writer(fd), csv.writer(ft)
+        self._dets.writerow(DETECTION_COLUMNS)
+        self._trks.writerow(TRACK_COLUMNS)
+        self._files = (fd, ft)
+        self.track_rows = 0
+
+    def add(self, res: Any) -> None:
+        """The rows of one `DetectionWindowResult`."""
+        from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS, tum_line
+
+        wp = res.perception
+        if wp is None:
+            return
+        for row in wp.detection_rows():
+            self._dets.writerow([_fmt(row[c]) for c in DETECTION_COLUMNS])
+        for row in wp.track_rows():
+            self._trks.writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
+            self.track_rows += 1
+        self.tum.add(wp.tracks, tum_line)
+
+    def finish(self, L: Any, pipe: Any, cfg: Any, elapsed_s: float, shared_by: int = 1) -> dict[str, Any]:
+        """Write config, metrics and summary, move the folder into place; → the summary (with
+        `metrics`). `shared_by`: runs that shared this one's read of the log (`SharedPass`)."""
+        import dataclasses
+        import json
+
+        from evproc.config import dump_yaml
+
+        try:
+            for f in self._files:
+                f.close()
+            self.tum.close()
+            used = dataclasses.replace(cfg, compensation=pipe.cfg)
+            (self.tmp / "config.yaml").write_text(dump_yaml(used))
             metrics = pipe.metrics()
             if metrics is not None:
-                (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-            elapsed = time.perf_counter() - start
+                (self.tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
             summary = pipe.summary()
-            summary["elapsed_s"] = round(elapsed, 3)
+            summary["elapsed_s"] = round(elapsed_s, 3)
             duration_s = (L.end_ns - L.start_ns) * 1e-9
             summary["log_duration_s"] = round(duration_s, 3)
-            summary["real_time_factor"] = round(duration_s / elapsed, 2) if elapsed > 0 else None
-            summary["track_rows"] = n_track_rows
-            summary["track_files"] = tum.files
-            (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-            reader_lines = read_report(L)
+            summary["real_time_factor"] = round(duration_s / elapsed_s, 2) if elapsed_s > 0 else None
+            if shared_by > 1:
+                summary["read_shared_by"] = shared_by
+            summary["track_rows"] = self.track_rows
+            summary["track_files"] = self.tum.files
+            (self.tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        except BaseException as exc:
+            self.abort(exc)
+            raise
+        self._stack.close()  # atomic_output commits
+        summary["metrics"] = metrics
+        return summary
+
+    def abort(self, exc: BaseException) -> None:
+        """Discard the unfinished folder (after `exc`)."""
+        self._stack.__exit__(type(exc), exc, exc.__traceback__)
+
+
+def _report_lines(log_path: Path, cfg: Any, pipe: Any, summary: dict[str, Any], reader_lines: list[str]) -> list[str]:
+    """The run's lines for stderr: the head line, what was skipped or degraded, the reader's drops."""
+    from evproc.pipeline import summary_lines
+
     st, ps = pipe.stats, pipe.compensation.stats
     c = pipe.cfg
     win = f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
+    shared = f", one read shared by {summary['read_shared_by']} runs" if summary.get("read_shared_by") else ""
     head = (f"{log_path}: {ps.windows} windows ({win}), {ps.events} events, {pipe.method} + "
             f"{cfg.detection.threshold.method}: {st.detections} detections ({st.detections_3d} in 3D), "
-            f"{st.tracks_born} tracks born, {st.tracks_died} died, {pipe.summary()['tracks_alive_at_end']} alive at "
+            f"{st.tracks_born} tracks born, {st.tracks_died} died, {summary['tracks_alive_at_end']} alive at "
             f"the end; {st.collision_windows} windows with a collision warning; "
-            f"{elapsed:.1f} s ({summary['real_time_factor']}x real time)")
+            f"{summary['elapsed_s']:.1f} s ({summary['real_time_factor']}x real time{shared})")
     lines = [head, *(ln for ln in summary_lines(summary, pipe.cfg)
                      if not ln.startswith("no /ground_truth/segment"))]  # segments: compensate's tables
     if st.windows_without_depth:
@@ -188,16 +223,115 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
     if st.events_unlabelled:
         lines.append(f"{st.events_unlabelled} events had no label message (not scored)")
     lines += reader_lines
-    for line in dict.fromkeys(lines):  # the pipeline's notes may repeat the compensation ones
-        click.echo(f"evproc: detect: {line}", err=True)
-    summary["metrics"] = metrics
-    if not stdout:
-        return summary
-    if metrics is not None:
-        click.echo(metrics_line(metrics))
+    return [f"evproc: detect: {line}" for line in dict.fromkeys(lines)]  # the notes may repeat
+
+
+def _result_lines(summary: dict[str, Any], out: Path) -> list[str]:
+    """The run's lines for stdout: the headline metrics and what was written."""
+    metrics = summary["metrics"]
     files = "detections.csv, tracks.csv, tracks/*.tum, summary.json, config.yaml"
-    click.echo(f"wrote {out}/ ({files}{', metrics.json' if metrics is not None else ''})")
+    return ([metrics_line(metrics)] if metrics is not None else []) + [
+        f"wrote {out}/ ({files}{', metrics.json' if metrics is not None else ''})"]
+
+
+def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, stdout: bool = True) -> dict[str, Any]:
+    """Run the detection pipeline on `log_path` and write every output into `out` (atomically).
+
+    Returns the summary (with `metrics` when the log has ground truth). `stdout=False`: the metrics
+    and "wrote" lines are left to the caller (`report`); the notes on stderr stay."""
+    import time
+
+    from evproc.cli.common import ProgressBar, log_fraction, read_report
+    from evproc.io.reader import open_log
+    from evproc.pipeline import DetectionPipeline
+
+    start = time.perf_counter()
+    with open_log(log_path, cfg.io) as L:
+        pipe = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
+        output = _DetectOutput(log_path, out, force)
+        try:
+            with ProgressBar(f"detect {log_path.name}") as bar:
+                for res in pipe:
+                    bar.update(log_fraction(L, res.compensation.window.t_end_ns))
+                    output.add(res)
+        except BaseException as exc:
+            output.abort(exc)
+            raise
+        summary = output.finish(L, pipe, cfg, time.perf_counter() - start)
+        reader_lines = read_report(L)
+    for line in _report_lines(log_path, cfg, pipe, summary, reader_lines):
+        click.echo(line, err=True)
+    if stdout:
+        for line in _result_lines(summary, out):
+            click.echo(line)
     return summary
+
+
+def run_detect_shared(log_path: Path, runs: list[tuple[Any, str, Path]], force: bool
+                      ) -> list[tuple[dict[str, Any] | Exception, list[str], list[str]]]:
+    """Several detection runs (config, method, output folder) on one log, from one read of it
+    where their windows are the same (`pipeline.SharedPass`; runs that need other windows or
+    streams get a read each). The runs must have the same `io` configuration (the log is opened
+    once). → per run (summary or its exception, stderr lines, stdout lines); a run that fails does
+    not stop the others; an error opening or reading the log is every unfinished run's."""
+    import time
+
+    from evproc.cli.common import read_report
+    from evproc.errors import EvprocError
+    from evproc.io.reader import open_log
+    from evproc.pipeline import DetectionPipeline, SharedPass
+
+    results: list[tuple[dict[str, Any] | Exception, list[str], list[str]] | None] = [None] * len(runs)
+    start = time.perf_counter()  # the first pass's time includes opening the log, as in `run_detect`
+    with open_log(log_path, runs[0][0].io) as L:
+        pipes: dict[int, Any] = {}
+        for k, (cfg, method, _out) in enumerate(runs):
+            if cfg.io != runs[0][0].io:
+                raise ValueError("run_detect_shared: the runs must have the same io configuration")
+            try:
+                pipes[k] = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
+            except EvprocError as exc:
+                results[k] = (exc, [], [])
+        passes: dict[Any, list[int]] = {}
+        for k, pipe in pipes.items():
+            passes.setdefault(pipe.compensation.read_key, []).append(k)
+        for members in passes.values():
+            outputs: dict[int, _DetectOutput] = {}
+            try:
+                for k in members:
+                    try:
+                        outputs[k] = _DetectOutput(log_path, runs[k][2], force)
+                    except EvprocError as exc:
+                        results[k] = (exc, [], [])
+                shared = SharedPass([pipes[k] for k in outputs])
+                order = list(outputs)
+                for i, res in shared:
+                    outputs[order[i]].add(res)
+            except BaseException as exc:  # the read failed (or Ctrl-C): every run of this pass
+                for k, output in outputs.items():
+                    output.abort(exc)
+                    results[k] = (exc, [], [])
+                if not isinstance(exc, Exception):
+                    raise
+                start = time.perf_counter()
+                continue
+            elapsed = time.perf_counter() - start
+            start += elapsed
+            reader_lines = read_report(L)
+            for i, k in enumerate(order):
+                cfg, _method, out = runs[k]
+                if i in shared.errors:
+                    outputs[k].abort(shared.errors[i])
+                    results[k] = (shared.errors[i], [], [])
+                    continue
+                try:
+                    summary = outputs[k].finish(L, pipes[k], cfg, elapsed, shared_by=len(order))
+                except Exception as exc:  # noqa: BLE001 - writing this run's outputs failed
+                    results[k] = (exc, [], [])
+                    continue
+                results[k] = (summary, _report_lines(log_path, cfg, pipes[k], summary, reader_lines),
+                              _result_lines(summary, out))
+    return [r if r is not None else (RuntimeError("not run"), [], []) for r in results]
 
 
 class _TumWriter:

@@ -22,6 +22,7 @@ import contextlib
 import io
 import json
 import logging
+import math
 import os
 import shutil
 import threading
@@ -130,28 +131,30 @@ def generate_log(spec: dict[str, Any]) -> dict[str, Any]:
     return {"path": str(path), "generated": True}
 
 
-def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Worker task: run one stage into `spec["run_dir"]` and return its row.
-
-    `spec`: stage, argv (options), log (path or None), config_yaml, config_overrides (bool), row (the
-    parameter part), run_dir. `log_ready`: the result of the log's generation task, if any."""
-    from evproc.io.atomic import atomic_output
-    from evproc.sweep import STATUS_FAILED, STATUS_OK, read_metrics
-
-    row = dict(spec["row"])
+def _prepare_run(spec: dict[str, Any]) -> tuple[list[str], Path]:
+    """A task's run folder emptied (a stale, incomplete run: start afresh) and its command line
+    (the configuration written beside the runs when the grid overrides it)."""
     run_dir = Path(spec["run_dir"])
-    t0 = time.perf_counter()
-    if log_ready is not None and "error" in log_ready:
-        return {**row, "runtime_s": 0.0, "status": STATUS_FAILED, "error": log_ready["error"]}
     if run_dir.exists():
-        shutil.rmtree(run_dir)  # a stale, incomplete run (no done.json): start afresh
+        shutil.rmtree(run_dir)
     argv = [spec["stage"]] + ([spec["log"]] if spec["log"] else []) + list(spec["argv"]) + ["--out", str(run_dir)]
     if spec["config_overrides"]:
         cfg_path = run_dir.parent.parent / "configs" / f"{run_dir.name}.yaml"
         cfg_path.parent.mkdir(parents=True, exist_ok=True)
         cfg_path.write_text(spec["config_yaml"])
         argv += ["--config", str(cfg_path)]
-    error, stdout, stderr = run_cli(argv)
+    return argv, run_dir
+
+
+def _finish_run(spec: dict[str, Any], argv: list[str], error: str | None, stdout: str, stderr: str,
+                runtime_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A finished stage run → its row: the metrics read from its outputs, its captured output and
+    `task.json` written beside them, `done.json` last when it succeeded. `extra` goes into `task.json`."""
+    from evproc.io.atomic import atomic_output
+    from evproc.sweep import STATUS_FAILED, STATUS_OK, read_metrics
+
+    run_dir = Path(spec["run_dir"])
+    row = dict(spec["row"])
     metrics: dict[str, Any] = {}
     if error is None:
         try:
@@ -160,17 +163,16 @@ def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> d
             error = f"reading the metrics: {exc}"
         except Exception as exc:  # noqa: BLE001
             error = f"reading the metrics: {type(exc).__name__}: {exc}"
-    runtime = round(time.perf_counter() - t0, 3)
     status = STATUS_OK if error is None else STATUS_FAILED
-    row = {**row, **{k: v for k, v in metrics.items() if k not in row}, "runtime_s": runtime, "status": status,
-           "error": error or ""}
+    row = {**row, **{k: v for k, v in metrics.items() if k not in row}, "runtime_s": round(runtime_s, 3),
+           "status": status, "error": error or ""}
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "stdout.txt").write_text(stdout)
         (run_dir / "stderr.txt").write_text(stderr)
         (run_dir / "task.json").write_text(json.dumps(
             {"stage": spec["stage"], "log": spec["log"], "log_hash": spec["log_hash"], "argv": argv,
-             "params": spec["params"]}, indent=2, default=str) + "\n")
+             "params": spec["params"], **(extra or {})}, indent=2, default=str) + "\n")
         if not (run_dir / "config.yaml").exists():
             (run_dir / "config.yaml").write_text(spec["config_yaml"])
         if status == STATUS_OK:
@@ -179,6 +181,100 @@ def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> d
     except (OSError, EvprocError) as exc:
         row.update(status=STATUS_FAILED, error=f"writing {run_dir}: {exc}")
     return row
+
+
+def _failed_row(spec: dict[str, Any], error: str) -> dict[str, Any]:
+    from evproc.sweep import STATUS_FAILED
+
+    return {**spec["row"], "runtime_s": 0.0, "status": STATUS_FAILED, "error": error}
+
+
+def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Worker task: run one stage into `spec["run_dir"]` and return its row.
+
+    `spec`: stage, argv (options), log (path or None), config_yaml, config_overrides (bool), row (the
+    parameter part), run_dir. `log_ready`: the result of the log's generation task, if any."""
+    if log_ready is not None and "error" in log_ready:
+        return _failed_row(spec, log_ready["error"])
+    t0 = time.perf_counter()
+    argv, _run_dir = _prepare_run(spec)
+    error, stdout, stderr = run_cli(argv)
+    return _finish_run(spec, argv, error, stdout, stderr, time.perf_counter() - t0)
+
+
+def _error_text(exc: BaseException) -> str:
+    """A failed run's one-line error, as `run_cli` words it."""
+    if isinstance(exc, EvprocError):
+        text = str(exc)
+    elif isinstance(exc, click.ClickException):
+        text = exc.format_message()
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return " ".join(text.split())
+
+
+def run_detect_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Worker task: several `detect` tasks on one log, from one read of it where their windows are
+    the same (`detect.run_detect_shared`); → their rows, in order. Each task's options are parsed by
+    the `detect` command itself; a task whose options or run fail is reported and the rest go on.
+    The reader's messages (a damaged log) are in every task's `stderr.txt`; each task's
+    `runtime_s` is its share of the group's time."""
+    if log_ready is not None and "error" in log_ready:
+        return [_failed_row(spec, log_ready["error"]) for spec in specs]
+    from evproc.cli.detect import detect, detect_settings, run_detect_shared
+    from evproc.io.atomic import check_writable
+
+    t0 = time.perf_counter()
+    argvs: list[list[str]] = []
+    outcome: dict[int, tuple[str | None, str, str]] = {}
+    runs: list[tuple[int, Path, tuple[Any, str, Path]]] = []
+    root = logging.getLogger()
+    with _CLI_LOCK:
+        saved = root.handlers[:]
+        shared_err = io.StringIO()
+        handler = logging.StreamHandler(shared_err)
+        handler.setFormatter(logging.Formatter("evproc: %(levelname)s: %(message)s"))
+        root.handlers = [handler]
+        try:
+            with contextlib.redirect_stdout(shared_err), contextlib.redirect_stderr(shared_err):
+                for k, spec in enumerate(specs):
+                    argv, _run_dir = _prepare_run(spec)
+                    argvs.append(argv)
+                    try:
+                        params = dict(detect.make_context("detect", argv[1:]).params)
+                        force = params.pop("force")
+                        settings = detect_settings(**params)
+                        check_writable(settings[2], force, [params["log"]])
+                    except (EvprocError, click.ClickException) as exc:
+                        outcome[k] = (_error_text(exc), "", "")
+                        continue
+                    runs.append((k, params["log"], settings))
+                # runs on the same log with the same io configuration share the opened log
+                groups: list[list[tuple[int, Path, tuple[Any, str, Path]]]] = []
+                for run in runs:
+                    for g in groups:
+                        if g[0][1] == run[1] and g[0][2][0].io == run[2][0].io:
+                            g.append(run)
+                            break
+                    else:
+                        groups.append([run])
+                for g in groups:
+                    try:
+                        results = run_detect_shared(g[0][1], [r[2] for r in g], force=False)
+                    except Exception as exc:  # noqa: BLE001 - opening the log failed: all of them
+                        results = [(exc, [], []) for _ in g]
+                    for (k, _log, _settings), (result, err_lines, out_lines) in zip(g, results, strict=True):
+                        error = _error_text(result) if isinstance(result, BaseException) else None
+                        outcome[k] = (error, "\n".join(out_lines) + ("\n" if out_lines else ""),
+                                      "\n".join(err_lines) + ("\n" if err_lines else ""))
+        finally:
+            root.handlers = saved
+    share = (time.perf_counter() - t0) / max(len(specs), 1)
+    common = shared_err.getvalue()
+    names = [Path(spec["run_dir"]).name for spec in specs]
+    return [_finish_run(spec, argvs[k], outcome[k][0], outcome[k][1], common + outcome[k][2], share,
+                        {"group": [n for n in names if n != names[k]]})
+            for k, spec in enumerate(specs)]
 
 
 # --- executors -------------------------------------------------------------------------------------
@@ -206,6 +302,8 @@ class SerialRunner:
 
     description = "serial (this process)"
     sim_band_workers = None  # the simulator's default band processes
+    slots = 1
+    """Tasks that run at once."""
 
     def __enter__(self) -> Self:
         return self
@@ -272,6 +370,8 @@ class DaskRunner:
     def __init__(self, workers: int, scheduler: str | None) -> None:
         self.workers, self.scheduler = workers, scheduler
         self.sim_band_workers = 0  # one core per simulation: the cluster runs several at once
+        self.slots = workers
+        """Tasks that run at once: the local workers, or the threads of the scheduler's workers."""
         self.cluster = self.client = None
         self.description = ""
 
@@ -312,6 +412,7 @@ class DaskRunner:
                     log.warning("the cluster's workers run with MALLOC_TRIM_THRESHOLD_ set (Dask's default), "
                                 "which makes evproc's numpy work up to 1.5x slower; unset it in the workers' "
                                 "Dask configuration (see the README, sweeps)")
+                self.slots = max(1, sum(int(w.get("nthreads", 1)) for w in workers.values()))
                 self.description = f"scheduler {self.client.scheduler.address}, {len(workers)} workers"
         except (OSError, TimeoutError, ValueError, KeyError, TypeError) as exc:  # a bad address or scheduler file
             self.__exit__()
@@ -431,10 +532,29 @@ def _read_done(run_dir: Path) -> dict[str, Any] | None:
         return None
 
 
+def read_groups(stage: str, pending: list[tuple[int, dict[str, Any]]], slots: int
+                ) -> list[list[tuple[int, dict[str, Any]]]]:
+    """The pending tasks in units of work: `detect` tasks on the same log in groups that read it
+    once (`run_detect_group`), at most ceil(tasks / `slots`) per group so that every worker slot
+    gets work; every other task alone. `slots` 0: every task alone."""
+    if stage != "detect" or slots <= 0:
+        return [[t] for t in pending]
+    size = max(1, math.ceil(len(pending) / slots))
+    by_log: dict[str | None, list[tuple[int, dict[str, Any]]]] = {}
+    for t in pending:
+        by_log.setdefault(t[1]["log"], []).append(t)
+    units = []
+    for tasks in by_log.values():
+        n = math.ceil(len(tasks) / size)  # groups of this log, sizes differing by at most one
+        units += [tasks[k::n] for k in range(n)]
+    return sorted(units, key=lambda u: u[0][0])
+
+
 def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
-              progress_stream: Any = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+              progress_stream: Any = None, share_reads: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run every task of `grid` on `runner`, write `results.csv`, `summary.md` and `sweep.json` into
-    `out`; → (rows in grid order, sweep info)."""
+    `out`; → (rows in grid order, sweep info). `share_reads`: `detect` tasks on one log share a read
+    of it (`read_groups`); else every task reads its log itself."""
     from evproc.config import dump_yaml
     from evproc.io.atomic import remove_stale_temporaries
     from evproc.sweep import (
@@ -494,18 +614,26 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
                     "band_workers": runner.sim_band_workers}
             gen[log.path] = runner.submit(generate_log, spec, key=f"simulate-{log.sim_hash[:16]}-{token}")
     futures = {}
-    for i, spec in pending:
+    units = read_groups(grid.stage, pending, runner.slots if share_reads else 0)
+    for unit in units:
+        i, spec = unit[0]
         log = tasks[i].log
         dep = gen.get(log.path) if log is not None else None
-        fut = runner.submit(run_task, spec, dep, key=f"{tasks[i].stage}-{Path(spec['run_dir']).name}-{token}")
-        futures[fut] = (i, spec)
+        if len(unit) == 1:
+            fut = runner.submit(run_task, spec, dep, key=f"{tasks[i].stage}-{Path(spec['run_dir']).name}-{token}")
+        else:
+            fut = runner.submit(run_detect_group, [s for _, s in unit], dep,
+                                key=f"{tasks[i].stage}-group-{Path(spec['run_dir']).name}-{token}")
+        futures[fut] = unit
     for fut, result, exc in runner.as_completed(list(futures)):
-        i, spec = futures[fut]
-        if exc is not None:
-            result = {**spec["row"], "runtime_s": 0.0, "status": STATUS_FAILED,
-                      "error": " ".join(f"{type(exc).__name__}: {exc}".split())}
-        rows[i] = result
-        bar.update(result["status"])
+        unit = futures[fut]
+        results = result if len(unit) > 1 and exc is None else [result]
+        for (i, spec), res in zip(unit, results if exc is None else [None] * len(unit), strict=True):
+            if exc is not None:
+                res = {**spec["row"], "runtime_s": 0.0, "status": STATUS_FAILED,
+                       "error": " ".join(f"{type(exc).__name__}: {exc}".split())}
+            rows[i] = res
+            bar.update(res["status"])
     for i, j in copies:
         rows[i] = {**rows[j], "log": tasks[i].log.path if tasks[i].log else ""}
         bar.update(rows[i]["status"])
@@ -514,7 +642,8 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
             "run": len(pending), "cached": sum(r["status"] == STATUS_CACHED for r in final),
             "failed": sum(r["status"] == STATUS_FAILED for r in final),
             "logs_generated": sum(1 for f in gen.values() if (_safe_result(f) or {}).get("generated")),
-            "elapsed_s": round(time.perf_counter() - t0, 3), "executor": runner.description}
+            "elapsed_s": round(time.perf_counter() - t0, 3), "executor": runner.description,
+            "shared_reads": {"groups": sum(len(u) > 1 for u in units), "tasks": sum(len(u) for u in units if len(u) > 1)}}
     write_results(out, final, grid, title, info)
     return final, info
 
@@ -567,8 +696,11 @@ def write_results(out: Path, rows: list[dict[str, Any]], grid: Any, title: str, 
               help="Folder of the simulated logs (default DIR/logs); share it between sweeps to generate each once.")
 @click.option("--resume", is_flag=True, help="Skip the tasks whose outputs are complete (runs/<hash>/done.json).")
 @click.option("--force", is_flag=True, help="Rerun every task of an existing output folder.")
+@click.option("--share-reads/--no-share-reads", default=True, show_default=True,
+              help="detect tasks on the same log read it once per group of tasks on a worker; with "
+                   "--no-share-reads every task reads its log (runtime_s per task as a plain run).")
 def sweep(grid_path: Path, out: Path | None, workers: int | None, scheduler: str | None, log_cache: Path | None,
-          resume: bool, force: bool) -> None:
+          resume: bool, force: bool, share_reads: bool) -> None:
     """Run every combination of GRID (logs × parameters) as one task, on a Dask cluster."""
     if resume and force:
         raise UsageError("give --resume or --force, not both")
@@ -585,7 +717,7 @@ def sweep(grid_path: Path, out: Path | None, workers: int | None, scheduler: str
     n = workers if workers is not None else (os.cpu_count() or 1)
     runner = SerialRunner() if scheduler is None and n == 0 else DaskRunner(n, scheduler)
     with runner:
-        rows, info = run_sweep(grid, out, runner, resume, grid_path.name)
+        rows, info = run_sweep(grid, out, runner, resume, grid_path.name, share_reads=share_reads)
     click.echo(f"{out}: {info['tasks']} tasks ({info['run']} run, {info['cached']} cached, {info['failed']} failed) "
                f"in {info['elapsed_s']:.1f} s on {info['executor']}; wrote results.csv, summary.md, runs/")
     if info["failed"]:

@@ -207,3 +207,83 @@ def test_separately_started_scheduler_and_workers(grid, serial, tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
         shutil.rmtree(tmp_path / "ext", ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def detect_grid(tmp_path_factory) -> Path:
+    """detect on one small ball log: 2 methods × 2 thresholds × a good and a bad --imu-to-camera."""
+    from tests.test_detect_pipeline import write_ball_log
+
+    root = tmp_path_factory.mktemp("sweep_detect")
+    write_ball_log(root / "ball.mcap")
+    path = root / "grid.yaml"
+    path.write_text("stage: detect\nlogs: [ball.mcap]\n"
+                    "options:\n  method: [none, nonlinear]\n  threshold: [adaptive, fixed]\n  imu-to-camera: [null, bad]\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def detect_alone(detect_grid, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("alone") / "out"
+    code, _, err = run("sweep", detect_grid, "--workers", "0", "--no-share-reads", "--out", out)
+    assert code == 1 and "4 of 8 tasks failed" in err, err
+    return out
+
+
+def _same_outputs(a: Path, b: Path, rows: list[dict[str, str]]) -> None:
+    for r in rows:
+        if r["status"] == "ok":
+            for name in ("detections.csv", "tracks.csv", "metrics.json"):
+                assert (a / r["out"] / name).read_bytes() == (b / r["out"] / name).read_bytes(), (r["out"], name)
+
+
+def test_detect_tasks_on_one_log_share_its_read_with_the_results_of_separate_runs(detect_grid, detect_alone, tmp_path):
+    out = tmp_path / "shared"
+    code, _, err = run("sweep", detect_grid, "--workers", "0", "--out", out)
+    assert code == 1 and "4 of 8 tasks failed" in err
+    rows, alone = read_rows(out), read_rows(detect_alone)
+    assert same_results(rows, alone)
+    _same_outputs(out, detect_alone, rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) == 4 and all(r["imu-to-camera"] == "" for r in ok)
+    assert all("imu-to-camera must be" in r["error"] for r in rows if r["status"] == "failed")
+    info = json.loads((out / "sweep.json").read_text())
+    assert info["shared_reads"] == {"groups": 1, "tasks": 8}  # one worker slot: one group
+    assert json.loads((detect_alone / "sweep.json").read_text())["shared_reads"] == {"groups": 0, "tasks": 0}
+    for r in ok:
+        summary = json.loads((out / r["out"] / "summary.json").read_text())
+        assert summary["read_shared_by"] == 4  # the 4 that parsed
+        assert len(json.loads((out / r["out"] / "task.json").read_text())["group"]) == 7
+        assert "one read shared by 4 runs" in (out / r["out"] / "stderr.txt").read_text()
+        assert "read_shared_by" not in json.loads((detect_alone / r["out"] / "summary.json").read_text())
+
+
+def test_detect_groups_on_a_cluster_give_the_same_results(detect_grid, detect_alone, cluster, tmp_path):
+    out = tmp_path / "dask"
+    code, _, err = run("sweep", detect_grid, "--scheduler", cluster.scheduler_address, "--out", out)
+    assert code == 1 and "4 of 8 tasks failed" in err
+    rows = read_rows(out)
+    assert same_results(rows, read_rows(detect_alone))
+    _same_outputs(out, detect_alone, rows)
+    assert json.loads((out / "sweep.json").read_text())["shared_reads"] == {"groups": 2, "tasks": 8}  # 2 slots
+
+
+def test_read_groups_fill_every_slot_and_keep_logs_apart():
+    from evproc.cli.sweep import read_groups
+
+    def tasks(logs: list[str]) -> list:
+        return [(i, {"log": log}) for i, log in enumerate(logs)]
+
+    def shape(units: list) -> list:
+        return [[i for i, _ in u] for u in units]
+
+    eight = tasks(["a"] * 8)
+    assert shape(read_groups("detect", eight, 2)) == [[0, 2, 4, 6], [1, 3, 5, 7]]
+    assert shape(read_groups("detect", eight, 1)) == [list(range(8))]
+    assert shape(read_groups("detect", eight, 0)) == [[i] for i in range(8)]  # --no-share-reads
+    assert shape(read_groups("compensate", eight, 2)) == [[i] for i in range(8)]  # detect only
+    mixed = tasks(["a", "b", "a", "b", "c", "a"])
+    units = shape(read_groups("detect", mixed, 2))  # at most 3 per group, one log per group
+    assert sorted(i for u in units for i in u) == list(range(6)) and max(map(len, units)) <= 3
+    assert all(len({mixed[i][1]["log"] for i in u}) == 1 for u in units)
+    assert shape(read_groups("detect", tasks(["a"] * 3), 8)) == [[0], [1], [2]]  # more slots than tasks
