@@ -532,14 +532,19 @@ def _read_done(run_dir: Path) -> dict[str, Any] | None:
         return None
 
 
+GROUP_MAX_TASKS = 16
+"""At most this many tasks share one read: each adds its own pipeline's memory (about 3 MB at
+240×180) to the worker's."""
+
+
 def read_groups(stage: str, pending: list[tuple[int, dict[str, Any]]], slots: int
                 ) -> list[list[tuple[int, dict[str, Any]]]]:
     """The pending tasks in units of work: `detect` tasks on the same log in groups that read it
-    once (`run_detect_group`), at most ceil(tasks / `slots`) per group so that every worker slot
-    gets work; every other task alone. `slots` 0: every task alone."""
+    once (`run_detect_group`), at most ceil(tasks / `slots`) (and `GROUP_MAX_TASKS`) per group so
+    that every worker slot gets work; every other task alone. `slots` 0: every task alone."""
     if stage != "detect" or slots <= 0:
         return [[t] for t in pending]
-    size = max(1, math.ceil(len(pending) / slots))
+    size = max(1, min(math.ceil(len(pending) / slots), GROUP_MAX_TASKS))
     by_log: dict[str | None, list[tuple[int, dict[str, Any]]]] = {}
     for t in pending:
         by_log.setdefault(t[1]["log"], []).append(t)

@@ -287,3 +287,7 @@ def test_read_groups_fill_every_slot_and_keep_logs_apart():
     assert sorted(i for u in units for i in u) == list(range(6)) and max(map(len, units)) <= 3
     assert all(len({mixed[i][1]["log"] for i in u}) == 1 for u in units)
     assert shape(read_groups("detect", tasks(["a"] * 3), 8)) == [[0], [1], [2]]  # more slots than tasks
+    from evproc.cli.sweep import GROUP_MAX_TASKS
+
+    big = shape(read_groups("detect", tasks(["a"] * (2 * GROUP_MAX_TASKS + 1)), 1))  # memory: capped
+    assert len(big) == 3 and max(map(len, big)) <= GROUP_MAX_TASKS
