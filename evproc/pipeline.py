@@ -694,28 +694,40 @@ def _read_only(w: Window) -> Window:
     return w
 
 
+def _reading(p: CompensationPipeline | DetectionPipeline) -> CompensationPipeline:
+    return p if isinstance(p, CompensationPipeline) else p.compensation
+
+
 class SharedPass:
-    """Several detection pipelines on one opened log, fed from one read of it: each window is
-    read and synchronised once and given to every pipeline in turn (a grid of methods and
-    thresholds on a log costs one read instead of one per task; `evproc sweep`).
+    """Several pipelines (`CompensationPipeline`s or `DetectionPipeline`s) on one opened log, fed
+    from one read of it: each window is read and synchronised once and given to every pipeline in
+    turn (a grid of methods, thresholds or η on a log costs one read instead of one per task;
+    `evproc sweep`).
 
     The pipelines must have equal `read_key`s (same log object, streams and window parameters;
     else `UsageError`). Iterating yields `(index, result)`, one result per pipeline and window in
     pipeline order, exactly the results each would give on its own. A pipeline that raises is
-    dropped, its exception kept in `errors[index]`; a read error ends the pass (raised). At the
-    end every pipeline's `compensation.sync.stats` and `reader_process` are the shared read's.
+    dropped, its exception kept in `errors[index]` (as one whose consumer fails, `drop`); a read
+    error ends the pass (raised), and so does the failure of every pipeline. At the end every
+    pipeline's `sync.stats` and `reader_process` are the shared read's (the first pipeline's
+    `read_ahead_process` decides).
     """
 
-    def __init__(self, pipelines: list[DetectionPipeline]) -> None:
+    def __init__(self, pipelines: list[CompensationPipeline] | list[DetectionPipeline]) -> None:
         if not pipelines:
             raise UsageError("a shared pass needs at least one pipeline")
-        keys = {p.compensation.read_key for p in pipelines}
-        if len(keys) > 1:
+        if len({_reading(p).read_key for p in pipelines}) > 1:
             raise UsageError("pipelines of a shared pass must read the same log with the same streams and windows")
         self.pipelines = pipelines
         self.errors: dict[int, Exception] = {}
+        self._running: dict[int, Iterator[WindowResult | DetectionWindowResult]] = {}
 
-    def __iter__(self) -> Iterator[tuple[int, DetectionWindowResult]]:
+    def drop(self, index: int, exc: Exception) -> None:
+        """Stop feeding pipeline `index` (its consumer failed with `exc`, kept in `errors`)."""
+        if self._running.pop(index, None) is not None:
+            self.errors[index] = exc
+
+    def __iter__(self) -> Iterator[tuple[int, WindowResult | DetectionWindowResult]]:
         feeds: list[deque[Window]] = [deque() for _ in self.pipelines]
         ended = False
 
@@ -728,15 +740,19 @@ class SharedPass:
                 else:  # every pipeline gives one result per window: a second pull is a bug
                     raise RuntimeError("shared pass: a pipeline took a window without giving a result")
 
-        running: dict[int, Iterator[DetectionWindowResult]] = {}
-        for i, p in enumerate(self.pipelines):
-            p.compensation.source = feed(feeds[i])
+        readers = [_reading(p) for p in self.pipelines]
+        running = self._running
+        for i, (p, r) in enumerate(zip(self.pipelines, readers, strict=True)):
+            r.source = feed(feeds[i])
             running[i] = iter(p)
-        leader = self.pipelines[0].compensation
+        leader = readers[0]
+        source = leader.synchronised()
         try:
-            for w in leader.synchronised():
+            for w in source:
                 _read_only(w)
                 for i in list(running):
+                    if i not in running:  # dropped by the consumer meanwhile
+                        continue
                     feeds[i].append(w)
                     try:
                         res = next(running[i])
@@ -746,6 +762,8 @@ class SharedPass:
                         del running[i]
                         continue
                     yield i, res
+                if not running:  # every pipeline failed: stop reading
+                    break
             ended = True
             for i, it in running.items():
                 try:
@@ -757,8 +775,10 @@ class SharedPass:
                     continue
                 self.errors[i] = RuntimeError("shared pass: a pipeline gave a result after the log's end")
         finally:
-            for p in self.pipelines:
-                p.compensation.source = None
-                p.compensation.sync.stats = leader.sync.stats
-                p.compensation.reader_process = leader.reader_process
-
+            close = getattr(source, "close", None)
+            if close is not None:  # a reader process ends here, not when collected
+                close()
+            for r in readers:
+                r.source = None
+                r.sync.stats = leader.sync.stats
+                r.reader_process = leader.reader_process

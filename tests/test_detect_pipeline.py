@@ -330,3 +330,26 @@ def test_shared_pass_refuses_pipelines_that_read_other_windows_and_windows_are_r
         w = res.compensation.window
         with pytest.raises(ValueError, match="read-only"):
             w.events.t_ns[0] = 0  # a pipeline must not change a window the others get too
+
+
+def test_shared_pass_stops_reading_when_every_pipeline_failed(ball_log, monkeypatch):
+    from evproc import tracking
+    from evproc.pipeline import CompensationPipeline
+
+    read = []
+    real_read = CompensationPipeline.synchronised
+
+    def counted(self):
+        for w in real_read(self):
+            read.append(w.index)
+            yield w
+
+    def failing(self, **kw):
+        raise ValueError("boom")
+
+    monkeypatch.setattr(CompensationPipeline, "synchronised", counted)
+    monkeypatch.setattr(tracking.Perception, "process", failing)
+    with open_log(ball_log) as L:
+        shared = SharedPass([DetectionPipeline(L, CompensationConfig(), DetectionConfig(), m) for m in ("none", "linear")])
+        assert list(shared) == []
+    assert set(shared.errors) == {0, 1} and read == [0]  # nothing read after the failures

@@ -14,7 +14,7 @@ from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import so3_exp, so3_log
 from evproc.io.reader import open_log
 from evproc.io.writer import LogWriter
-from evproc.pipeline import R_CAM_FLU, CompensationPipeline, classify_motion, parse_imu_to_camera
+from evproc.pipeline import R_CAM_FLU, CompensationPipeline, SharedPass, classify_motion, parse_imu_to_camera
 from evproc.reader_process import can_fork
 from evproc.types import DepthFrame, Events, ImuSample, Odometry, Segment, Transform
 from tests.synthetic import paper_camera, rotating_events
@@ -404,3 +404,22 @@ def test_read_ahead_process_does_not_repeat_the_warnings_of_opening(tmp_path, ca
         assert pipe.reader_process is ahead and 0 < len(results) < STILL + SPIN
         counts.append(sum("damaged MCAP file" in r.getMessage() for r in caplog.records))
     assert counts == [1, 1]
+
+
+def test_shared_pass_of_compensation_pipelines_gives_each_its_own_results(spin_log):
+    settings = [{"eta": 1.0}, {"eta": 1.3}, {"imu_mode": "integrate"}]  # the same streams and windows
+    alone = [run(spin_log, **s) for s in settings]
+    with open_log(spin_log) as L:
+        pipes = [CompensationPipeline(L, CompensationConfig(**s)) for s in settings]
+        got: list[list] = [[] for _ in pipes]
+        shared = SharedPass(pipes)
+        for i, res in shared:
+            got[i].append(res)
+    assert shared.errors == {}
+    for k, (results, pipe) in enumerate(alone):
+        _same_windows(got[k], results)
+        assert [r.rows() for r in got[k]] == [r.rows() for r in results]
+        assert pipes[k].summary()["sync"] == pipe.summary()["sync"] and pipes[k].stats == pipe.stats
+    # the settings differ where they should: η moves the nonlinear density only
+    d = [[row["density"] for r in res for row in r.rows() if row["method"] == "nonlinear"] for res in got[:2]]
+    assert d[0] != d[1]

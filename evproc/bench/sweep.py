@@ -96,7 +96,7 @@ def run(quick: bool = False) -> list[BenchRow]:
                 raise RuntimeError(f"the serial sweep and the {name} sweep gave different rows")
         if not _same_metrics(serial_rows, best["single"][0]):
             raise RuntimeError("the serial sweeps with and without the reader process gave different metrics")
-    par_rows, par_s, par_tasks_s = best["dask"]
+    _, par_s, par_tasks_s = best["dask"]
     sep_rows, sep_s, _ = best["dask_separate"]
     single_s = best["single"][1]
     ref = f"8 detect tasks one after another (plain `evproc detect` runs): {serial_s:.1f} s"

@@ -146,3 +146,90 @@ def log_fraction(log: Any, t_ns: int) -> float:
     """How far `t_ns` is into `log` (its first to last message time), 0..1."""
     span = max(int(log.end_ns) - int(log.start_ns), 1)
     return (int(t_ns) - int(log.start_ns)) / span
+
+
+class SharedRun:
+    """One run of `run_shared`: `pipeline(L)` builds its pipeline on the opened log, `output(L, pipe)`
+    opens its output folder: an object with `add(result)`, `finish(L, pipe, elapsed_s, shared_by)` →
+    the summary, `abort(exc)`, and `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines)."""
+
+    def __init__(self, pipeline: Callable[[Any], Any], output: Callable[[Any, Any], Any]) -> None:
+        self.pipeline, self.output = pipeline, output
+
+
+Outcome = tuple["dict[str, Any] | Exception", list[str], list[str], float]
+"""A run of `run_shared`: its summary or its exception, stderr lines, stdout lines, and its share of
+the time of the read it was in (s)."""
+
+
+def _abort(output: Any, exc: Exception) -> Exception:
+    """Discard `output` after `exc`; → the error to report (the discarding's own, if it failed)."""
+    try:
+        output.abort(exc)
+    except Exception as failed:  # noqa: BLE001 - the others must still be discarded
+        return failed
+    return exc
+
+
+def run_shared(log_path: Any, io_config: IoConfig, runs: list[SharedRun]) -> list[Outcome]:
+    """Several runs of a stage on one log opened once, each group of them whose windows are the
+    same fed from one read (`pipeline.SharedPass`; a run that needs other windows or streams gets
+    a read of its own). → per run its `Outcome`: a run that fails (its pipeline or its output) does
+    not stop the others; an error opening or reading the log is every unfinished run's. A read's
+    time (the first one's with the opening) is its runs' `elapsed_s`."""
+    from evproc.errors import EvprocError
+    from evproc.io.reader import open_log
+    from evproc.pipeline import SharedPass, _reading
+
+    results: list[Outcome | None] = [None] * len(runs)
+    start = time.perf_counter()
+    with open_log(log_path, io_config) as L:
+        pipes: dict[int, Any] = {}
+        for k, run in enumerate(runs):
+            try:
+                pipes[k] = run.pipeline(L)
+            except EvprocError as exc:
+                results[k] = (exc, [], [], 0.0)
+        passes: dict[Any, list[int]] = {}
+        for k, pipe in pipes.items():
+            passes.setdefault(_reading(pipe).read_key, []).append(k)
+        for members in passes.values():
+            outputs: dict[int, Any] = {}
+            for k in members:
+                try:
+                    outputs[k] = runs[k].output(L, pipes[k])
+                except EvprocError as exc:
+                    results[k] = (exc, [], [], 0.0)
+            order = list(outputs)
+            if not order:
+                continue
+            shared = SharedPass([pipes[k] for k in order])
+            try:
+                for i, res in shared:
+                    try:
+                        outputs[order[i]].add(res)
+                    except Exception as exc:  # noqa: BLE001 - writing this run's rows failed: this run only
+                        shared.drop(i, exc)
+            except BaseException as exc:  # the read failed (or Ctrl-C): every run of this read
+                seconds = (time.perf_counter() - start) / len(order)
+                for k, output in outputs.items():
+                    results[k] = (_abort(output, exc if isinstance(exc, Exception) else RuntimeError("interrupted")),
+                                  [], [], seconds)
+                if not isinstance(exc, Exception):
+                    raise
+                start = time.perf_counter()
+                continue
+            elapsed = time.perf_counter() - start
+            start += elapsed
+            reader_lines = read_report(L)
+            for i, k in enumerate(order):
+                if i in shared.errors:
+                    results[k] = (_abort(outputs[k], shared.errors[i]), [], [], elapsed / len(order))
+                    continue
+                try:
+                    summary = outputs[k].finish(L, pipes[k], elapsed, len(order))
+                except Exception as exc:  # noqa: BLE001 - writing this run's outputs failed
+                    results[k] = (exc, [], [], elapsed / len(order))
+                    continue
+                results[k] = (summary, *outputs[k].lines(pipes[k], summary, reader_lines), elapsed / len(order))
+    return [r if r is not None else (RuntimeError("not run"), [], [], 0.0) for r in results]

@@ -16,7 +16,7 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import io_config_from, io_options
+from evproc.cli.common import Outcome, io_config_from, io_options
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -70,15 +70,24 @@ def _fmt(v: object) -> object:
               help="YAML configuration (its `compensation` and `io` sections); options override it.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output folder.")
 @io_options
-def compensate(log: Path, methods: str | None, window_ms: float | None, batch_events: int | None,
-               imu_mode: str | None, eta: float | None, gamma: float | None, imu_to_camera: str | None,
-               static_only: bool, out: Path | None, images: int, config_path: Path | None, force: bool,
-               **io_kwargs: Any) -> None:
+def compensate(log: Path, force: bool, **options: Any) -> None:
     """Compensate LOG's ego-motion with each method and write the density tables."""
+    from evproc.io.atomic import check_writable
+
+    cfg, out, images = compensate_settings(log, **options)
+    check_writable(out, force, [log])
+    run_compensate(log, cfg, out, images, force)
+
+
+def compensate_settings(log: Path, methods: str | None, window_ms: float | None, batch_events: int | None,
+                        imu_mode: str | None, eta: float | None, gamma: float | None, imu_to_camera: str | None,
+                        static_only: bool, out: Path | None, images: int, config_path: Path | None,
+                        **io_kwargs: Any) -> tuple[Any, Path, int]:
+    """The command's options (but `--force`) → (resolved `Config`, output folder, images); bad ones
+    raise `UsageError` or `InputError` before anything is read."""
     import dataclasses
 
     from evproc.config import Config, load_yaml
-    from evproc.io.atomic import check_writable
 
     io_config = io_config_from(io_kwargs)
     cfg = load_yaml(config_path) if config_path is not None else Config()
@@ -115,56 +124,69 @@ def compensate(log: Path, methods: str | None, window_ms: float | None, batch_ev
     if static_only:
         over["static_only"] = True
     cfg.compensation = dataclasses.replace(cfg.compensation, **over)
-    out = out if out is not None else default_out(log)
-    check_writable(out, force, [log])
-    run_compensate(log, cfg, out, images, force)
+    return cfg, out if out is not None else default_out(log), images
 
 
-def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool,
-                   stdout: bool = True) -> dict[str, Any]:
-    """Run the pipeline on `log_path` and write every output into `out` (atomically). Returns the
-    summary. `stdout=False`: the table and the "wrote" line are left to the caller (`report`, whose
-    `out` is still a temporary folder); the notes on stderr stay."""
-    import csv
-    import dataclasses
-    import json
-    import time
+class _CompensateOutput:
+    """One compensation run's output folder, filled window by window inside `atomic_output` (moved
+    into place by `finish`, discarded by `abort`)."""
 
-    from evproc.cli.common import ProgressBar, log_fraction, read_report
-    from evproc.compensation import density_table, density_table_markdown
-    from evproc.config import dump_yaml
-    from evproc.io.atomic import atomic_output
-    from evproc.io.reader import open_log
-    from evproc.pipeline import DENSITY_COLUMNS, CompensationPipeline, summary_lines
+    def __init__(self, log_path: Path, out: Path, force: bool, cfg: Any, n_images: int, L: Any, pipe: Any) -> None:
+        import contextlib
+        import csv
 
-    start = time.perf_counter()
-    with open_log(log_path, cfg.io) as L:
-        pipe = CompensationPipeline(L, cfg.compensation)
-        used = dataclasses.replace(cfg, compensation=pipe.cfg)
-        methods = list(pipe.cfg.methods)
-        with atomic_output(out, overwrite=force, inputs=[log_path]) as tmp:
-            tmp.mkdir()
-            table_rows: list[dict[str, object]] = []
-            picker = _ImagePicker(n_images, L.start_ns, L.end_ns, tmp / "images", pipe)
-            with open(tmp / "density.csv", "w", newline="") as fd, open(tmp / "windows.csv", "w", newline="") as fw:
-                dens = csv.writer(fd)
-                dens.writerow(DENSITY_COLUMNS)
-                wins = csv.writer(fw)
-                wins.writerow(WINDOW_COLUMNS)
-                with ProgressBar(f"compensate {log_path.name}") as bar:
-                    for res in pipe:
-                        bar.update(log_fraction(L, res.window.t_end_ns))
-                        for row in res.rows():
-                            dens.writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
-                            table_rows.append({k: row[k] for k in ("window", "segment", "method", "density")})
-                        w, comp = res.window, res.compensation
-                        degraded = comp is not None and "rigid" in comp.results and comp.results["rigid"][0].degraded
-                        wins.writerow([_fmt(v) for v in (
-                            w.index, w.t_start_ns, w.t_end_ns, res.segment, w.segment or "", len(w.events),
-                            res.omega_norm_rad_s, res.speed_m_s, int(comp is not None and comp.depth_used),
-                            int(w.imu_gap), res.skipped or "", int(degraded))])
-                        picker.offer(res)
-            table = density_table(table_rows, methods)
+        from evproc.io.atomic import atomic_output
+        from evproc.pipeline import DENSITY_COLUMNS
+
+        self.log_path, self.out, self.cfg = log_path, out, cfg
+        self.methods = list(pipe.cfg.methods)
+        self._stack = contextlib.ExitStack()
+        try:
+            self.tmp = self._stack.enter_context(atomic_output(out, overwrite=force, inputs=[log_path]))
+            self.tmp.mkdir()
+            self.picker = _ImagePicker(n_images, L.start_ns, L.end_ns, self.tmp / "images", pipe)
+            fd = self._stack.enter_context(open(self.tmp / "density.csv", "w", newline=""))
+            fw = self._stack.enter_context(open(self.tmp / "windows.csv", "w", newline=""))
+        except BaseException:
+            self._stack.close()
+            raise
+        self._files = (fd, fw)
+        self._dens, self._wins = csv.writer(fd), csv.writer(fw)
+        self._dens.writerow(DENSITY_COLUMNS)
+        self._wins.writerow(WINDOW_COLUMNS)
+        self.table_rows: list[dict[str, object]] = []
+        self.md = ""
+
+    def add(self, res: Any) -> None:
+        """The rows (and image, if picked) of one `WindowResult`."""
+        from evproc.pipeline import DENSITY_COLUMNS
+
+        for row in res.rows():
+            self._dens.writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
+            self.table_rows.append({k: row[k] for k in ("window", "segment", "method", "density")})
+        w, comp = res.window, res.compensation
+        degraded = comp is not None and "rigid" in comp.results and comp.results["rigid"][0].degraded
+        self._wins.writerow([_fmt(v) for v in (
+            w.index, w.t_start_ns, w.t_end_ns, res.segment, w.segment or "", len(w.events),
+            res.omega_norm_rad_s, res.speed_m_s, int(comp is not None and comp.depth_used),
+            int(w.imu_gap), res.skipped or "", int(degraded))])
+        self.picker.offer(res)
+
+    def finish(self, L: Any, pipe: Any, elapsed_s: float, shared_by: int = 1) -> dict[str, Any]:
+        """Write the tables, config and summary, move the folder into place; → the summary.
+        `shared_by`: runs that shared this one's read of the log (`SharedPass`)."""
+        import csv
+        import dataclasses
+        import json
+
+        from evproc.compensation import density_table, density_table_markdown
+        from evproc.config import dump_yaml
+
+        try:
+            for f in self._files:
+                f.close()
+            methods, tmp = self.methods, self.tmp
+            table = density_table(self.table_rows, methods)
             with open(tmp / "density_table.csv", "w", newline="") as ft:
                 cols = list(table[0].keys()) if table else ["segment", "windows", *methods]
                 tw = csv.writer(ft)
@@ -172,32 +194,97 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
                 for r in table:
                     tw.writerow([_fmt(r.get(c, math.nan)) for c in cols])
             c = pipe.cfg
-            win = f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
-            caption = (f"Mean pixel event density (events per pixel hit) per motion segment, {log_path.name}: "
-                       f"{win} windows, {c.imu_mode}, η = {c.eta:g}, γ = {c.gamma:g} m"
+            caption = (f"Mean pixel event density (events per pixel hit) per motion segment, {self.log_path.name}: "
+                       f"{_window_text(c)} windows, {c.imu_mode}, η = {c.eta:g}, γ = {c.gamma:g} m"
                        f"{', static-scene events only' if c.static_only else ''}; gains relative to linear.\n\n")
-            md = density_table_markdown(table, methods) if table else "(no windows)\n"
-            (tmp / "density_table.md").write_text(caption + md)
-            (tmp / "config.yaml").write_text(dump_yaml(used))
-            elapsed = time.perf_counter() - start
+            self.md = density_table_markdown(table, methods) if table else "(no windows)\n"
+            (tmp / "density_table.md").write_text(caption + self.md)
+            (tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=pipe.cfg)))
             summary = pipe.summary()
-            summary["elapsed_s"] = round(elapsed, 3)
-            summary["events_per_s"] = round(pipe.stats.events / elapsed) if elapsed > 0 else None
-            summary["images"] = picker.written
+            summary["elapsed_s"] = round(elapsed_s, 3)
+            summary["events_per_s"] = round(pipe.stats.events / elapsed_s) if elapsed_s > 0 else None
+            if shared_by > 1:
+                summary["read_shared_by"] = shared_by
+            summary["images"] = self.picker.written
             (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-            reader_lines = read_report(L)
-    # after the move into place: report
-    st = pipe.stats
-    head = (f"{log_path}: {st.windows} windows ({win}), {st.events} events compensated with "
-            f"{', '.join(methods)} in {elapsed:.1f} s ({st.events / max(elapsed, 1e-9) / 1e6:.2f} Mev/s)")
-    for line in [head, *summary_lines(summary, pipe.cfg), *reader_lines]:
-        click.echo(f"evproc: compensate: {line}", err=True)
-    if not stdout:
+        except BaseException as exc:
+            self.abort(exc)
+            raise
+        self._stack.close()  # atomic_output commits
         return summary
-    click.echo(md, nl=False)
-    click.echo(f"wrote {out}/ (density.csv, density_table.csv, density_table.md, windows.csv, summary.json, "
-               f"config.yaml{f', {len(picker.written)} images' if picker.written else ''})")
+
+    def abort(self, exc: BaseException) -> None:
+        """Discard the unfinished folder (after `exc`)."""
+        self._stack.__exit__(type(exc), exc, exc.__traceback__)
+
+    def lines(self, pipe: Any, summary: dict[str, Any], reader_lines: list[str]) -> tuple[list[str], list[str]]:
+        """The finished run's lines: (stderr, stdout)."""
+        from evproc.pipeline import summary_lines
+
+        st, elapsed = pipe.stats, summary["elapsed_s"]
+        shared = f", one read shared by {summary['read_shared_by']} runs" if summary.get("read_shared_by") else ""
+        head = (f"{self.log_path}: {st.windows} windows ({_window_text(pipe.cfg)}), {st.events} events compensated "
+                f"with {', '.join(self.methods)} in {elapsed:.1f} s ({st.events / max(elapsed, 1e-9) / 1e6:.2f} "
+                f"Mev/s{shared})")
+        err = [f"evproc: compensate: {line}" for line in [head, *summary_lines(summary, pipe.cfg), *reader_lines]]
+        images = summary["images"]
+        wrote = (f"wrote {self.out}/ (density.csv, density_table.csv, density_table.md, windows.csv, summary.json, "
+                 f"config.yaml{f', {len(images)} images' if images else ''})")
+        return err, [self.md.rstrip("\n"), wrote]
+
+
+def _window_text(c: Any) -> str:
+    return f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
+
+
+def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool,
+                   stdout: bool = True) -> dict[str, Any]:
+    """Run the pipeline on `log_path` and write every output into `out` (atomically). Returns the
+    summary. `stdout=False`: the table and the "wrote" line are left to the caller (`report`, whose
+    `out` is still a temporary folder); the notes on stderr stay."""
+    import time
+
+    from evproc.cli.common import ProgressBar, log_fraction, read_report
+    from evproc.io.reader import open_log
+    from evproc.pipeline import CompensationPipeline
+
+    start = time.perf_counter()
+    with open_log(log_path, cfg.io) as L:
+        pipe = CompensationPipeline(L, cfg.compensation)
+        output = _CompensateOutput(log_path, out, force, cfg, n_images, L, pipe)
+        try:
+            with ProgressBar(f"compensate {log_path.name}") as bar:
+                for res in pipe:
+                    bar.update(log_fraction(L, res.window.t_end_ns))
+                    output.add(res)
+        except BaseException as exc:
+            output.abort(exc)
+            raise
+        summary = output.finish(L, pipe, time.perf_counter() - start)
+        err_lines, out_lines = output.lines(pipe, summary, read_report(L))
+    for line in err_lines:  # after the move into place
+        click.echo(line, err=True)
+    if stdout:
+        for line in out_lines:
+            click.echo(line)
     return summary
+
+
+def run_compensate_shared(log_path: Path, runs: list[tuple[Any, Path, int]]) -> list[Outcome]:
+    """Several compensation runs (config, new output folder, images) on one log, from one read of
+    it where their windows are the same (`common.run_shared`); the runs must have the same `io`
+    configuration. → per run its `Outcome`."""
+    from evproc.cli.common import SharedRun, run_shared
+    from evproc.pipeline import CompensationPipeline
+
+    if any(cfg.io != runs[0][0].io for cfg, _, _ in runs):
+        raise ValueError("run_compensate_shared: the runs must have the same io configuration")
+
+    def shared_run(cfg: Any, out: Path, n_images: int) -> SharedRun:
+        return SharedRun(pipeline=lambda L: CompensationPipeline(L, cfg.compensation),
+                         output=lambda L, pipe: _CompensateOutput(log_path, out, False, cfg, n_images, L, pipe))
+
+    return run_shared(log_path, runs[0][0].io, [shared_run(*r) for r in runs])
 
 
 class _ImagePicker:

@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import io_config_from, io_options
+from evproc.cli.common import Outcome, io_config_from, io_options
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -122,14 +122,14 @@ class _DetectOutput:
     """One detection run's output folder, filled window by window inside `atomic_output` (moved
     into place by `finish`, discarded by `abort`)."""
 
-    def __init__(self, log_path: Path, out: Path, force: bool) -> None:
+    def __init__(self, log_path: Path, out: Path, force: bool, cfg: Any) -> None:
         import contextlib
         import csv
 
         from evproc.io.atomic import atomic_output
         from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS
 
-        self.out = out
+        self.log_path, self.out, self.cfg = log_path, out, cfg
         self._stack = contextlib.ExitStack()
         try:
             self.tmp = self._stack.enter_context(atomic_output(out, overwrite=force, inputs=[log_path]))
@@ -161,7 +161,7 @@ class _DetectOutput:
             self.track_rows += 1
         self.tum.add(wp.tracks, tum_line)
 
-    def finish(self, L: Any, pipe: Any, cfg: Any, elapsed_s: float, shared_by: int = 1) -> dict[str, Any]:
+    def finish(self, L: Any, pipe: Any, elapsed_s: float, shared_by: int = 1) -> dict[str, Any]:
         """Write config, metrics and summary, move the folder into place; → the summary (with
         `metrics`). `shared_by`: runs that shared this one's read of the log (`SharedPass`)."""
         import dataclasses
@@ -173,7 +173,7 @@ class _DetectOutput:
             for f in self._files:
                 f.close()
             self.tum.close()
-            used = dataclasses.replace(cfg, compensation=pipe.cfg)
+            used = dataclasses.replace(self.cfg, compensation=pipe.cfg)
             (self.tmp / "config.yaml").write_text(dump_yaml(used))
             metrics = pipe.metrics()
             if metrics is not None:
@@ -198,6 +198,10 @@ class _DetectOutput:
     def abort(self, exc: BaseException) -> None:
         """Discard the unfinished folder (after `exc`)."""
         self._stack.__exit__(type(exc), exc, exc.__traceback__)
+
+    def lines(self, pipe: Any, summary: dict[str, Any], reader_lines: list[str]) -> tuple[list[str], list[str]]:
+        """The finished run's lines: (stderr, stdout)."""
+        return _report_lines(self.log_path, self.cfg, pipe, summary, reader_lines), _result_lines(summary, self.out)
 
 
 def _report_lines(log_path: Path, cfg: Any, pipe: Any, summary: dict[str, Any], reader_lines: list[str]) -> list[str]:
@@ -248,7 +252,7 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
     start = time.perf_counter()
     with open_log(log_path, cfg.io) as L:
         pipe = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
-        output = _DetectOutput(log_path, out, force)
+        output = _DetectOutput(log_path, out, force, cfg)
         try:
             with ProgressBar(f"detect {log_path.name}") as bar:
                 for res in pipe:
@@ -257,81 +261,31 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
         except BaseException as exc:
             output.abort(exc)
             raise
-        summary = output.finish(L, pipe, cfg, time.perf_counter() - start)
-        reader_lines = read_report(L)
-    for line in _report_lines(log_path, cfg, pipe, summary, reader_lines):
+        summary = output.finish(L, pipe, time.perf_counter() - start)
+        err_lines, out_lines = output.lines(pipe, summary, read_report(L))
+    for line in err_lines:
         click.echo(line, err=True)
     if stdout:
-        for line in _result_lines(summary, out):
+        for line in out_lines:
             click.echo(line)
     return summary
 
 
-def run_detect_shared(log_path: Path, runs: list[tuple[Any, str, Path]], force: bool
-                      ) -> list[tuple[dict[str, Any] | Exception, list[str], list[str]]]:
-    """Several detection runs (config, method, output folder) on one log, from one read of it
-    where their windows are the same (`pipeline.SharedPass`; runs that need other windows or
-    streams get a read each). The runs must have the same `io` configuration (the log is opened
-    once). → per run (summary or its exception, stderr lines, stdout lines); a run that fails does
-    not stop the others; an error opening or reading the log is every unfinished run's."""
-    import time
+def run_detect_shared(log_path: Path, runs: list[tuple[Any, str, Path]]) -> list[Outcome]:
+    """Several detection runs (config, method, new output folder) on one log, from one read of it
+    where their windows are the same (`common.run_shared`); the runs must have the same `io`
+    configuration. → per run its `Outcome`."""
+    from evproc.cli.common import SharedRun, run_shared
+    from evproc.pipeline import DetectionPipeline
 
-    from evproc.cli.common import read_report
-    from evproc.errors import EvprocError
-    from evproc.io.reader import open_log
-    from evproc.pipeline import DetectionPipeline, SharedPass
+    if any(cfg.io != runs[0][0].io for cfg, _, _ in runs):
+        raise ValueError("run_detect_shared: the runs must have the same io configuration")
 
-    results: list[tuple[dict[str, Any] | Exception, list[str], list[str]] | None] = [None] * len(runs)
-    start = time.perf_counter()  # the first pass's time includes opening the log, as in `run_detect`
-    with open_log(log_path, runs[0][0].io) as L:
-        pipes: dict[int, Any] = {}
-        for k, (cfg, method, _out) in enumerate(runs):
-            if cfg.io != runs[0][0].io:
-                raise ValueError("run_detect_shared: the runs must have the same io configuration")
-            try:
-                pipes[k] = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
-            except EvprocError as exc:
-                results[k] = (exc, [], [])
-        passes: dict[Any, list[int]] = {}
-        for k, pipe in pipes.items():
-            passes.setdefault(pipe.compensation.read_key, []).append(k)
-        for members in passes.values():
-            outputs: dict[int, _DetectOutput] = {}
-            try:
-                for k in members:
-                    try:
-                        outputs[k] = _DetectOutput(log_path, runs[k][2], force)
-                    except EvprocError as exc:
-                        results[k] = (exc, [], [])
-                shared = SharedPass([pipes[k] for k in outputs])
-                order = list(outputs)
-                for i, res in shared:
-                    outputs[order[i]].add(res)
-            except BaseException as exc:  # the read failed (or Ctrl-C): every run of this pass
-                for k, output in outputs.items():
-                    output.abort(exc)
-                    results[k] = (exc, [], [])
-                if not isinstance(exc, Exception):
-                    raise
-                start = time.perf_counter()
-                continue
-            elapsed = time.perf_counter() - start
-            start += elapsed
-            reader_lines = read_report(L)
-            for i, k in enumerate(order):
-                cfg, _method, out = runs[k]
-                if i in shared.errors:
-                    outputs[k].abort(shared.errors[i])
-                    results[k] = (shared.errors[i], [], [])
-                    continue
-                try:
-                    summary = outputs[k].finish(L, pipes[k], cfg, elapsed, shared_by=len(order))
-                except Exception as exc:  # noqa: BLE001 - writing this run's outputs failed
-                    results[k] = (exc, [], [])
-                    continue
-                results[k] = (summary, _report_lines(log_path, cfg, pipes[k], summary, reader_lines),
-                              _result_lines(summary, out))
-    return [r if r is not None else (RuntimeError("not run"), [], []) for r in results]
+    def shared_run(cfg: Any, method: str, out: Path) -> SharedRun:
+        return SharedRun(pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
+                         output=lambda L, pipe: _DetectOutput(log_path, out, False, cfg))
+
+    return run_shared(log_path, runs[0][0].io, [shared_run(*r) for r in runs])
 
 
 class _TumWriter:

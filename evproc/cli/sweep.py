@@ -1,7 +1,9 @@
 """`evproc sweep GRID.yaml`: every combination of a grid as one task, on Dask (issue 10).
 
 Each task runs the stage's own command (`evproc <stage> [LOG] <options> --out DIR/runs/<hash>`)
-in-process on a worker, then the stage's metrics reader turns its outputs into one row. Simulated
+in-process on a worker, then the stage's metrics reader turns its outputs into one row; `detect` and
+`compensate` tasks on one log run in groups that read it once (`read_groups`, `run_group`; the
+outputs are those of separate runs), unless `--no-share-reads`. Simulated
 logs are generated once each, by their own task, into `DIR/logs/`, and the stage tasks depend on it.
 
 Execution: a local `dask.distributed` cluster of `--workers N` processes (one thread each) by
@@ -53,13 +55,9 @@ than in a plain process (sys time 3x)."""
 
 # --- on the worker ---------------------------------------------------------------------------------
 
-def run_cli(argv: list[str]) -> tuple[str | None, str, str]:
-    """Run `evproc ARGV` in this process; → (error or None, stdout, stderr). Never raises for the
-    command's own failures: `EvprocError`, click usage errors and any exception become the one-line error."""
-    from evproc.cli.main import cli
-
-    out, err = io.StringIO(), io.StringIO()
-    error: str | None = None
+@contextlib.contextmanager
+def _captured(out: io.StringIO, err: io.StringIO):
+    """One stage run at a time: stdout into `out`, stderr and log records into `err`."""
     root = logging.getLogger()
     with _CLI_LOCK:
         saved = root.handlers[:]
@@ -68,20 +66,42 @@ def run_cli(argv: list[str]) -> tuple[str | None, str, str]:
         root.handlers = [handler]
         try:
             with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-                cli.main(args=argv, prog_name="evproc", standalone_mode=False)
-        except EvprocError as exc:
-            error = str(exc)
-        except click.exceptions.Exit as exc:
-            error = None if exc.exit_code == 0 else f"exit code {exc.exit_code}"
-        except click.ClickException as exc:
-            error = exc.format_message()
-        except click.exceptions.Abort:
-            error = "aborted"
-        except Exception as exc:  # noqa: BLE001 - a task's bug must not stop the sweep
-            error = f"{type(exc).__name__}: {exc}"
+                yield
         finally:
             root.handlers = saved
-    return (None if error is None else " ".join(error.split())), out.getvalue(), err.getvalue()
+
+
+def _error_text(exc: BaseException) -> str:
+    """A failed run's one-line error."""
+    if isinstance(exc, EvprocError):
+        text = str(exc)
+    elif isinstance(exc, click.exceptions.Exit):
+        text = f"exit code {exc.exit_code}"
+    elif isinstance(exc, click.ClickException):
+        text = exc.format_message()
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return " ".join(text.split())
+
+
+def run_cli(argv: list[str]) -> tuple[str | None, str, str]:
+    """Run `evproc ARGV` in this process; → (error or None, stdout, stderr). Never raises for the
+    command's own failures: `EvprocError`, click usage errors and any exception become the one-line
+    error. Ctrl-C (click's `Abort`) stops the sweep: `KeyboardInterrupt`."""
+    from evproc.cli.main import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    error: str | None = None
+    try:
+        with _captured(out, err):
+            cli.main(args=argv, prog_name="evproc", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        error = None if exc.exit_code == 0 else _error_text(exc)
+    except click.exceptions.Abort:
+        raise KeyboardInterrupt from None
+    except Exception as exc:  # noqa: BLE001 - a task's bug must not stop the sweep
+        error = _error_text(exc)
+    return error, out.getvalue(), err.getvalue()
 
 
 def hash_log(path: str) -> dict[str, str]:
@@ -202,77 +222,73 @@ def run_task(spec: dict[str, Any], log_ready: dict[str, Any] | None = None) -> d
     return _finish_run(spec, argv, error, stdout, stderr, time.perf_counter() - t0)
 
 
-def _error_text(exc: BaseException) -> str:
-    """A failed run's one-line error, as `run_cli` words it."""
-    if isinstance(exc, EvprocError):
-        text = str(exc)
-    elif isinstance(exc, click.ClickException):
-        text = exc.format_message()
-    else:
-        text = f"{type(exc).__name__}: {exc}"
-    return " ".join(text.split())
+SHARED_STAGES = {
+    "detect": ("evproc.cli.detect", "detect", "detect_settings", "run_detect_shared"),
+    "compensate": ("evproc.cli.compensate", "compensate", "compensate_settings", "run_compensate_shared"),
+}
+"""Stages whose tasks on one log can share a read of it: (module, command, options → settings,
+settings of several runs → their outcomes)."""
 
 
-def run_detect_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Worker task: several `detect` tasks on one log, from one read of it where their windows are
-    the same (`detect.run_detect_shared`); → their rows, in order. Each task's options are parsed by
-    the `detect` command itself; a task whose options or run fail is reported and the rest go on.
-    The reader's messages (a damaged log) are in every task's `stderr.txt`; each task's
-    `runtime_s` is its share of the group's time."""
+def run_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Worker task: several tasks of one stage (`SHARED_STAGES`) on one log, from one read of it
+    where their windows are the same (the stage's `run_*_shared`); → their rows, in order. Each
+    task's options are parsed by the stage's command itself; a task whose options or run fail is
+    reported and the rest go on. The group's log messages (a damaged log) are in every task's
+    `stderr.txt`; a task's `runtime_s` is the parsing of its options plus its share of its read."""
+    import importlib
+
     if log_ready is not None and "error" in log_ready:
         return [_failed_row(spec, log_ready["error"]) for spec in specs]
-    from evproc.cli.detect import detect, detect_settings, run_detect_shared
     from evproc.io.atomic import check_writable
 
-    t0 = time.perf_counter()
+    module, command_name, settings_name, shared_name = SHARED_STAGES[specs[0]["stage"]]
+    stage = importlib.import_module(module)
+    command, settings_of, run_shared = (getattr(stage, n) for n in (command_name, settings_name, shared_name))
     argvs: list[list[str]] = []
     outcome: dict[int, tuple[str | None, str, str]] = {}
-    runs: list[tuple[int, Path, tuple[Any, str, Path]]] = []
-    root = logging.getLogger()
-    with _CLI_LOCK:
-        saved = root.handlers[:]
-        shared_err = io.StringIO()
-        handler = logging.StreamHandler(shared_err)
-        handler.setFormatter(logging.Formatter("evproc: %(levelname)s: %(message)s"))
-        root.handlers = [handler]
-        try:
-            with contextlib.redirect_stdout(shared_err), contextlib.redirect_stderr(shared_err):
-                for k, spec in enumerate(specs):
-                    argv, _run_dir = _prepare_run(spec)
-                    argvs.append(argv)
-                    try:
-                        params = dict(detect.make_context("detect", argv[1:]).params)
-                        force = params.pop("force")
-                        settings = detect_settings(**params)
-                        check_writable(settings[2], force, [params["log"]])
-                    except (EvprocError, click.ClickException) as exc:
-                        outcome[k] = (_error_text(exc), "", "")
-                        continue
-                    runs.append((k, params["log"], settings))
-                # runs on the same log with the same io configuration share the opened log
-                groups: list[list[tuple[int, Path, tuple[Any, str, Path]]]] = []
-                for run in runs:
-                    for g in groups:
-                        if g[0][1] == run[1] and g[0][2][0].io == run[2][0].io:
-                            g.append(run)
-                            break
-                    else:
-                        groups.append([run])
-                for g in groups:
-                    try:
-                        results = run_detect_shared(g[0][1], [r[2] for r in g], force=False)
-                    except Exception as exc:  # noqa: BLE001 - opening the log failed: all of them
-                        results = [(exc, [], []) for _ in g]
-                    for (k, _log, _settings), (result, err_lines, out_lines) in zip(g, results, strict=True):
-                        error = _error_text(result) if isinstance(result, BaseException) else None
-                        outcome[k] = (error, "\n".join(out_lines) + ("\n" if out_lines else ""),
-                                      "\n".join(err_lines) + ("\n" if err_lines else ""))
-        finally:
-            root.handlers = saved
-    share = (time.perf_counter() - t0) / max(len(specs), 1)
+    seconds = [0.0] * len(specs)
+    runs: list[tuple[int, Path, tuple[Any, ...]]] = []
+    shared_err = io.StringIO()
+    with _captured(shared_err, shared_err):
+        for k, spec in enumerate(specs):
+            t0 = time.perf_counter()
+            argv, _run_dir = _prepare_run(spec)
+            argvs.append(argv)
+            try:
+                params = dict(command.make_context(spec["stage"], argv[1:]).params)
+                force = params.pop("force")
+                settings = settings_of(**params)
+                check_writable(Path(params["out"]), force, [params["log"]])
+            except (EvprocError, click.ClickException) as exc:
+                outcome[k] = (_error_text(exc), "", "")
+                continue
+            finally:
+                seconds[k] = time.perf_counter() - t0
+            runs.append((k, params["log"], settings))
+        # runs on the same log with the same io configuration share the opened log
+        groups: list[list[tuple[int, Path, tuple[Any, ...]]]] = []
+        for run in runs:
+            for g in groups:
+                if g[0][1] == run[1] and g[0][2][0].io == run[2][0].io:
+                    g.append(run)
+                    break
+            else:
+                groups.append([run])
+        for g in groups:
+            t0 = time.perf_counter()
+            try:
+                results = run_shared(g[0][1], [r[2] for r in g])
+            except Exception as exc:  # noqa: BLE001 - opening the log failed: all of them
+                share = (time.perf_counter() - t0) / len(g)
+                results = [(exc, [], [], share) for _ in g]
+            for (k, _log, _settings), (result, err_lines, out_lines, run_s) in zip(g, results, strict=True):
+                error = _error_text(result) if isinstance(result, BaseException) else None
+                outcome[k] = (error, "".join(f"{ln}\n" for ln in out_lines), "".join(f"{ln}\n" for ln in err_lines))
+                seconds[k] += run_s
     common = shared_err.getvalue()
     names = [Path(spec["run_dir"]).name for spec in specs]
-    return [_finish_run(spec, argvs[k], outcome[k][0], outcome[k][1], common + outcome[k][2], share,
+    return [_finish_run(spec, argvs[k], outcome[k][0], outcome[k][1], common + outcome[k][2], seconds[k],
                         {"group": [n for n in names if n != names[k]]})
             for k, spec in enumerate(specs)]
 
@@ -532,6 +548,20 @@ def _read_done(run_dir: Path) -> dict[str, Any] | None:
         return None
 
 
+READ_PARAMS = ("window-ms", "batch-events", "depth-cue", "static-only", "methods", "gamma", "events-topic",
+               "imu-topic", "depth-topic", "camera-info-topic", "odometry-topic", "polarity-inverted", "camera",
+               "compensation.window_ms", "compensation.batch_events", "compensation.depth_max_dt_ms",
+               "compensation.imu_mean_samples", "compensation.imu_max_gap_ms", "compensation.odometry_max_gap_ms",
+               "compensation.lookahead_ms", "compensation.static_only", "compensation.methods", "compensation.gamma",
+               "detection.depth_cue.enabled")
+"""Grid parameters (options and `config:` keys, besides every `io.*` key) that may change which
+windows or streams a task reads: tasks that differ in them are not grouped (they could not share)."""
+
+
+def _read_signature(params: dict[str, Any]) -> tuple[str, ...]:
+    return tuple(f"{k}={params[k]!r}" for k in sorted(params) if k in READ_PARAMS or k.startswith("io."))
+
+
 GROUP_MAX_TASKS = 16
 """At most this many tasks share one read: each adds its own pipeline's memory (about 3 MB at
 240×180) to the worker's."""
@@ -539,17 +569,18 @@ GROUP_MAX_TASKS = 16
 
 def read_groups(stage: str, pending: list[tuple[int, dict[str, Any]]], slots: int
                 ) -> list[list[tuple[int, dict[str, Any]]]]:
-    """The pending tasks in units of work: `detect` tasks on the same log in groups that read it
-    once (`run_detect_group`), at most ceil(tasks / `slots`) (and `GROUP_MAX_TASKS`) per group so
-    that every worker slot gets work; every other task alone. `slots` 0: every task alone."""
-    if stage != "detect" or slots <= 0:
+    """The pending tasks in units of work: tasks of a `SHARED_STAGES` stage on the same log and alike
+    in `READ_PARAMS` in groups that read it once (`run_group`), at most ceil(tasks / `slots`) (and
+    `GROUP_MAX_TASKS`) per group so that every worker slot gets work; every other task alone.
+    `slots` 0: every task alone."""
+    if stage not in SHARED_STAGES or slots <= 0:
         return [[t] for t in pending]
     size = max(1, min(math.ceil(len(pending) / slots), GROUP_MAX_TASKS))
-    by_log: dict[str | None, list[tuple[int, dict[str, Any]]]] = {}
-    for t in pending:
-        by_log.setdefault(t[1]["log"], []).append(t)
+    by_read: dict[tuple[Any, ...], list[tuple[int, dict[str, Any]]]] = {}
+    for t in pending:  # tasks that would read alike, together (the worker checks it exactly)
+        by_read.setdefault((t[1]["log"], *_read_signature(t[1]["params"])), []).append(t)
     units = []
-    for tasks in by_log.values():
+    for tasks in by_read.values():
         n = math.ceil(len(tasks) / size)  # groups of this log, sizes differing by at most one
         units += [tasks[k::n] for k in range(n)]
     return sorted(units, key=lambda u: u[0][0])
@@ -627,7 +658,7 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
         if len(unit) == 1:
             fut = runner.submit(run_task, spec, dep, key=f"{tasks[i].stage}-{Path(spec['run_dir']).name}-{token}")
         else:
-            fut = runner.submit(run_detect_group, [s for _, s in unit], dep,
+            fut = runner.submit(run_group, [s for _, s in unit], dep,
                                 key=f"{tasks[i].stage}-group-{Path(spec['run_dir']).name}-{token}")
         futures[fut] = unit
     for fut, result, exc in runner.as_completed(list(futures)):
@@ -635,8 +666,7 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
         results = result if len(unit) > 1 and exc is None else [result]
         for (i, spec), res in zip(unit, results if exc is None else [None] * len(unit), strict=True):
             if exc is not None:
-                res = {**spec["row"], "runtime_s": 0.0, "status": STATUS_FAILED,
-                       "error": " ".join(f"{type(exc).__name__}: {exc}".split())}
+                res = _failed_row(spec, _error_text(exc))
             rows[i] = res
             bar.update(res["status"])
     for i, j in copies:
@@ -648,9 +678,24 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
             "failed": sum(r["status"] == STATUS_FAILED for r in final),
             "logs_generated": sum(1 for f in gen.values() if (_safe_result(f) or {}).get("generated")),
             "elapsed_s": round(time.perf_counter() - t0, 3), "executor": runner.description,
-            "shared_reads": {"groups": sum(len(u) > 1 for u in units), "tasks": sum(len(u) for u in units if len(u) > 1)}}
+            "shared_reads": _sharing(out, [rows[i] for u in units if len(u) > 1 for i, _ in u], sum(len(u) > 1 for u in units))}
     write_results(out, final, grid, title, info)
     return final, info
+
+
+def _sharing(out: Path, grouped: list[dict[str, Any] | None], groups: int) -> dict[str, int]:
+    """What the groups shared, from their tasks' `summary.json` (`read_shared_by`): groups, tasks
+    in groups, tasks that shared a read with others, and the reads those made."""
+    shared_by = []
+    for r in grouped:
+        try:
+            n = json.loads((out / r["out"] / "summary.json").read_text()).get("read_shared_by", 1)
+        except (TypeError, KeyError, OSError, ValueError):  # failed: no summary
+            continue
+        if isinstance(n, int) and n > 1:
+            shared_by.append(n)
+    return {"groups": groups, "tasks_in_groups": len(grouped), "tasks_sharing_a_read": len(shared_by),
+            "reads_shared": round(sum(1 / n for n in shared_by))}
 
 
 def _safe_result(future: Any) -> Any:

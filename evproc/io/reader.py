@@ -125,6 +125,7 @@ class Log:
         self.damage: str | None = backend.damage
         """What of a damaged container could not be read (also logged as a warning), or None."""
         self.stats = ReadStats()
+        """What the last pass of `iter_streams` dropped or repaired."""
         self._decoders: dict[str, PacketDecoder] = {}
         self.typestore = self._build_typestore()
         self._event_fast = self._event_layout_is_known()
@@ -512,6 +513,7 @@ class Log:
         if not by_topic:
             return
         self._decoders = {}  # driver-packet decoder state: one pass, from the log's start
+        self.stats = ReadStats()  # the counters of this pass (a log may be read more than once)
         events_topic = self.streams.get("events")
         if by_topic.get(events_topic or "") == ["events"] and self.topics[events_topic].msgtype in PACKET_TYPES:
             yield from self._iter_with_packets(by_topic, events_topic)

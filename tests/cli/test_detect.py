@@ -165,3 +165,59 @@ def test_depth_cue_adds_detections_on_the_ball(ball_log, tmp_path):
     assert load_yaml(out / "config.yaml").detection.depth_cue.enabled is True
     tracks = read_csv(out / "tracks.csv")
     assert {r["track_id"] for r in tracks} == {"1"}  # merged with the event detections, one track
+
+
+def _shared_runs(log: Path, outs: list[Path], **options):
+    from evproc.cli.detect import detect, detect_settings
+
+    runs = []
+    for k, out in enumerate(outs):
+        argv = [str(log), "--out", str(out), *(a for kv in options.items() for a in (f"--{kv[0]}", kv[1][k]))]
+        params = dict(detect.make_context("detect", argv).params)
+        params.pop("force")
+        runs.append(detect_settings(**params))
+    return runs
+
+
+def test_shared_runs_write_what_separate_runs_write_and_a_failing_output_fails_alone(ball_log, tmp_path, monkeypatch):
+    from evproc.cli import detect as detect_cli
+
+    outs = [tmp_path / f"r{k}" for k in range(4)]
+    one = str(_no_reader_process(tmp_path))  # reading here, as on a Dask worker: the log's counters per read
+    runs = _shared_runs(ball_log, outs, method=["none", "nonlinear", "nonlinear", "linear"],
+                        **{"window-ms": ["10", "10", "5", "10"], "config": [one] * 4})
+    real_add = detect_cli._DetectOutput.add
+
+    def add(self, res):  # the linear run's rows cannot be written (a full disk, say)
+        if self.out == outs[3]:
+            raise OSError(28, "No space left on device")
+        real_add(self, res)
+
+    monkeypatch.setattr(detect_cli._DetectOutput, "add", add)
+    results = detect_cli.run_detect_shared(ball_log, runs)
+    from evproc.errors import OutputError
+
+    err = results[3][0]  # one line naming the problem, nothing half-written
+    assert isinstance(err, OutputError) and "No space left" in str(err) and not outs[3].exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left
+    monkeypatch.setattr(detect_cli._DetectOutput, "add", real_add)
+    for k in range(3):
+        summary, err_lines, out_lines, seconds = results[k]
+        assert isinstance(summary, dict) and seconds > 0
+        assert summary.get("read_shared_by") == (3 if k < 2 else None)  # with the failed one; 5 ms: its own read
+        assert out_lines[-1].startswith(f"wrote {outs[k]}/")
+        alone = tmp_path / f"alone{k}"
+        code, _, err = run("detect", ball_log, "--out", alone, "--method", runs[k][1],
+                           "--window-ms", ["10", "10", "5"][k], "--config", _no_reader_process(tmp_path))
+        assert code == 0, err
+        for name in ("detections.csv", "tracks.csv", "metrics.json", "config.yaml"):
+            assert (outs[k] / name).read_bytes() == (alone / name).read_bytes(), name
+        mine, theirs = (json.loads((d / "summary.json").read_text()) for d in (outs[k], alone))
+        for key in ("reader", "sync", "pipeline", "detection"):  # counters of its own read, not summed
+            assert mine[key] == theirs[key], key
+
+
+def _no_reader_process(tmp_path: Path) -> Path:
+    cfg = tmp_path / "one_process.yaml"
+    cfg.write_text("compensation:\n  read_ahead_process: false\n")
+    return cfg

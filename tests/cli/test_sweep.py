@@ -89,6 +89,24 @@ def test_serial_rows_values_and_outputs(serial):
     assert info["tasks"] == 8 and info["failed"] == 4 and info["executor"].startswith("serial")
 
 
+def test_compensate_tasks_sharing_a_read_give_the_outputs_of_separate_runs(grid, serial, tmp_path):
+    out = tmp_path / "alone"
+    code, _, err = run("sweep", grid, "--workers", "0", "--no-share-reads", "--out", out)
+    assert code == 1 and "4 of 8 tasks failed" in err
+    rows = read_rows(out)
+    assert same_results(rows, read_rows(serial))
+    for r in rows:
+        if r["status"] == "ok":
+            for name in ("density.csv", "windows.csv", "density_table.csv", "density_table.md"):
+                assert (out / r["out"] / name).read_bytes() == (serial / r["out"] / name).read_bytes(), name
+            shared = json.loads((serial / r["out"] / "summary.json").read_text())
+            assert shared["read_shared_by"] == 2  # the 2 values of η per window length
+            assert "read_shared_by" not in json.loads((out / r["out"] / "summary.json").read_text())
+    # the missing log fails before it is run; the 4 tasks on spin.mcap: 2 window lengths, 2 groups
+    assert json.loads((serial / "sweep.json").read_text())["shared_reads"] == {
+        "groups": 2, "tasks_in_groups": 4, "tasks_sharing_a_read": 4, "reads_shared": 2}
+
+
 def test_local_cluster_gives_the_serial_results_and_resume_reruns_nothing(grid, serial, cluster, tmp_path):
     out = tmp_path / "dask"
     code, _, err = run("sweep", grid, "--scheduler", cluster.scheduler_address, "--out", out)
@@ -248,8 +266,10 @@ def test_detect_tasks_on_one_log_share_its_read_with_the_results_of_separate_run
     assert len(ok) == 4 and all(r["imu-to-camera"] == "" for r in ok)
     assert all("imu-to-camera must be" in r["error"] for r in rows if r["status"] == "failed")
     info = json.loads((out / "sweep.json").read_text())
-    assert info["shared_reads"] == {"groups": 1, "tasks": 8}  # one worker slot: one group
-    assert json.loads((detect_alone / "sweep.json").read_text())["shared_reads"] == {"groups": 0, "tasks": 0}
+    # one worker slot: one group; 4 tasks fail at their options, the other 4 share one read
+    assert info["shared_reads"] == {"groups": 1, "tasks_in_groups": 8, "tasks_sharing_a_read": 4, "reads_shared": 1}
+    assert json.loads((detect_alone / "sweep.json").read_text())["shared_reads"] == {
+        "groups": 0, "tasks_in_groups": 0, "tasks_sharing_a_read": 0, "reads_shared": 0}
     for r in ok:
         summary = json.loads((out / r["out"] / "summary.json").read_text())
         assert summary["read_shared_by"] == 4  # the 4 that parsed
@@ -265,14 +285,16 @@ def test_detect_groups_on_a_cluster_give_the_same_results(detect_grid, detect_al
     rows = read_rows(out)
     assert same_results(rows, read_rows(detect_alone))
     _same_outputs(out, detect_alone, rows)
-    assert json.loads((out / "sweep.json").read_text())["shared_reads"] == {"groups": 2, "tasks": 8}  # 2 slots
+    # 2 slots: 2 groups of every other task, so the 4 good ones in one of them, sharing one read
+    assert json.loads((out / "sweep.json").read_text())["shared_reads"] == {
+        "groups": 2, "tasks_in_groups": 8, "tasks_sharing_a_read": 4, "reads_shared": 1}
 
 
 def test_read_groups_fill_every_slot_and_keep_logs_apart():
     from evproc.cli.sweep import read_groups
 
-    def tasks(logs: list[str]) -> list:
-        return [(i, {"log": log}) for i, log in enumerate(logs)]
+    def tasks(logs: list[str], params: list[dict] | None = None) -> list:
+        return [(i, {"log": log, "params": (params or [{}] * len(logs))[i]}) for i, log in enumerate(logs)]
 
     def shape(units: list) -> list:
         return [[i for i, _ in u] for u in units]
@@ -281,13 +303,34 @@ def test_read_groups_fill_every_slot_and_keep_logs_apart():
     assert shape(read_groups("detect", eight, 2)) == [[0, 2, 4, 6], [1, 3, 5, 7]]
     assert shape(read_groups("detect", eight, 1)) == [list(range(8))]
     assert shape(read_groups("detect", eight, 0)) == [[i] for i in range(8)]  # --no-share-reads
-    assert shape(read_groups("compensate", eight, 2)) == [[i] for i in range(8)]  # detect only
+    assert shape(read_groups("plan", eight, 2)) == [[i] for i in range(8)]  # detect and compensate only
     mixed = tasks(["a", "b", "a", "b", "c", "a"])
     units = shape(read_groups("detect", mixed, 2))  # at most 3 per group, one log per group
     assert sorted(i for u in units for i in u) == list(range(6)) and max(map(len, units)) <= 3
     assert all(len({mixed[i][1]["log"] for i in u}) == 1 for u in units)
     assert shape(read_groups("detect", tasks(["a"] * 3), 8)) == [[0], [1], [2]]  # more slots than tasks
+    # what changes the read keeps tasks apart (so that each group can share one); what does not, not
+    params = [{"window-ms": w, "method": m, "detection.threshold.k_sigma": k}
+              for w in (5, 10) for m in ("none", "linear") for k in (1.0, 2.0)]
+    assert shape(read_groups("detect", tasks(["a"] * 8, params), 2)) == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    params = [{"io.events_topic": t} for t in ("/a", "/b", "/a", "/b")]
+    assert shape(read_groups("compensate", tasks(["a"] * 4, params), 2)) == [[0, 2], [1, 3]]
     from evproc.cli.sweep import GROUP_MAX_TASKS
 
     big = shape(read_groups("detect", tasks(["a"] * (2 * GROUP_MAX_TASKS + 1)), 1))  # memory: capped
     assert len(big) == 3 and max(map(len, big)) <= GROUP_MAX_TASKS
+
+
+def test_ctrl_c_in_a_task_run_here_stops_the_sweep(monkeypatch, tmp_path):
+    """`--workers 0`: Ctrl-C inside a task is the sweep's to handle (exit 130), not a failed task."""
+    from evproc.cli import detect as detect_cli
+    from evproc.cli.sweep import run_cli
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(detect_cli, "run_detect", interrupted)
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"")
+    with pytest.raises(KeyboardInterrupt):
+        run_cli(["detect", str(log), "--out", str(tmp_path / "out")])

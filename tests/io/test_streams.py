@@ -120,3 +120,15 @@ def test_a_topic_override_of_the_wrong_type_is_refused(tmp_path, option, topic, 
         w.write_imu("/imu", ImuSample(6, "imu", np.zeros(3), np.zeros(3)))
     with pytest.raises(InputError, match=f"{kind} topic {topic} (carries|is not in the log)"):
         open_log(path, IoConfig(**{option: topic}))
+
+
+def test_read_stats_are_those_of_the_last_pass(tmp_path):
+    """A log read twice (`evproc sweep`'s shared reads: one per window length) counts each pass alone."""
+    path = tmp_path / "l.mcap"
+    _write_long(path, "mcap", 5)
+    with open_log(path) as L:
+        counts = []
+        for _ in range(2):
+            list(L.iter_streams(["events"]))
+            counts.append((L.stats.event_messages, L.stats.events))
+    assert counts == [(5, 10_000), (5, 10_000)]
