@@ -315,9 +315,10 @@ class CompensationPipeline:
         """Windows read by someone else (`SharedPass`) instead of by this pipeline."""
 
     @property
-    def read_key(self) -> tuple[int, frozenset[str], SyncParams]:
-        """What the windows read depend on: pipelines with equal keys can share one read (`SharedPass`)."""
-        return id(self.log), frozenset(self.setup.kinds), self.sync.p
+    def read_key(self) -> tuple[int, frozenset[str], SyncParams, bool]:
+        """What the windows read depend on, and how they are read: pipelines with equal keys can
+        share one read (`SharedPass`)."""
+        return id(self.log), frozenset(self.setup.kinds), self.sync.p, self.cfg.read_ahead_process
 
     def synchronised(self) -> Iterator[Window]:
         """The log's synchronised windows, read in a second process where that is possible."""
@@ -709,8 +710,7 @@ class SharedPass:
     pipeline order, exactly the results each would give on its own. A pipeline that raises is
     dropped, its exception kept in `errors[index]` (as one whose consumer fails, `drop`); a read
     error ends the pass (raised), and so does the failure of every pipeline. At the end every
-    pipeline's `sync.stats` and `reader_process` are the shared read's (the first pipeline's
-    `read_ahead_process` decides).
+    pipeline's `sync.stats` and `reader_process` are the shared read's.
     """
 
     def __init__(self, pipelines: list[CompensationPipeline] | list[DetectionPipeline]) -> None:

@@ -324,6 +324,9 @@ def test_shared_pass_refuses_pipelines_that_read_other_windows_and_windows_are_r
         b = DetectionPipeline(L, CompensationConfig(window_ms=5.0), DetectionConfig(), "nonlinear")
         with pytest.raises(UsageError, match="same log"):
             SharedPass([a, b])
+        c = DetectionPipeline(L, CompensationConfig(read_ahead_process=False), DetectionConfig(), "nonlinear")
+        with pytest.raises(UsageError, match="same log"):  # read differently: its summary says so
+            SharedPass([a, c])
         with pytest.raises(UsageError):
             SharedPass([])
         _, res = next(iter(SharedPass([a])))

@@ -177,7 +177,6 @@ def run_shared(log_path: Any, io_config: IoConfig, runs: list[SharedRun]) -> lis
     a read of its own). → per run its `Outcome`: a run that fails (its pipeline or its output) does
     not stop the others; an error opening or reading the log is every unfinished run's. A read's
     time (the first one's with the opening) is its runs' `elapsed_s`."""
-    from evproc.errors import EvprocError
     from evproc.io.reader import open_log
     from evproc.pipeline import SharedPass, _reading
 
@@ -188,30 +187,30 @@ def run_shared(log_path: Any, io_config: IoConfig, runs: list[SharedRun]) -> lis
         for k, run in enumerate(runs):
             try:
                 pipes[k] = run.pipeline(L)
-            except EvprocError as exc:
+            except Exception as exc:  # noqa: BLE001 - this run's settings do not fit the log: this run only
                 results[k] = (exc, [], [], 0.0)
         passes: dict[Any, list[int]] = {}
         for k, pipe in pipes.items():
             passes.setdefault(_reading(pipe).read_key, []).append(k)
         for members in passes.values():
             outputs: dict[int, Any] = {}
-            for k in members:
-                try:
-                    outputs[k] = runs[k].output(L, pipes[k])
-                except EvprocError as exc:
-                    results[k] = (exc, [], [], 0.0)
-            order = list(outputs)
-            if not order:
-                continue
-            shared = SharedPass([pipes[k] for k in order])
             try:
+                for k in members:
+                    try:
+                        outputs[k] = runs[k].output(L, pipes[k])
+                    except Exception as exc:  # noqa: BLE001 - this run's output folder: this run only
+                        results[k] = (exc, [], [], 0.0)
+                order = list(outputs)
+                if not order:
+                    continue
+                shared = SharedPass([pipes[k] for k in order])
                 for i, res in shared:
                     try:
                         outputs[order[i]].add(res)
                     except Exception as exc:  # noqa: BLE001 - writing this run's rows failed: this run only
                         shared.drop(i, exc)
             except BaseException as exc:  # the read failed (or Ctrl-C): every run of this read
-                seconds = (time.perf_counter() - start) / len(order)
+                seconds = (time.perf_counter() - start) / max(len(outputs), 1)
                 for k, output in outputs.items():
                     results[k] = (_abort(output, exc if isinstance(exc, Exception) else RuntimeError("interrupted")),
                                   [], [], seconds)

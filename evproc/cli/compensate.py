@@ -11,6 +11,7 @@ why), `config.yaml` (the resolved parameters) and with `--images N` `images/*.pn
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -148,7 +149,7 @@ class _CompensateOutput:
             fd = self._stack.enter_context(open(self.tmp / "density.csv", "w", newline=""))
             fw = self._stack.enter_context(open(self.tmp / "windows.csv", "w", newline=""))
         except BaseException:
-            self._stack.close()
+            self._stack.__exit__(*sys.exc_info())  # discards the temporary (an OSError: OutputError)
             raise
         self._files = (fd, fw)
         self._dens, self._wins = csv.writer(fd), csv.writer(fw)

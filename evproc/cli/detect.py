@@ -12,6 +12,7 @@ parameters) and, when the log has ground truth (/ground_truth/event_labels), `me
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -139,7 +140,7 @@ class _DetectOutput:
             fd = self._stack.enter_context(open(self.tmp / "detections.csv", "w", newline=""))
             ft = self._stack.enter_context(open(self.tmp / "tracks.csv", "w", newline=""))
         except BaseException:
-            self._stack.close()
+            self._stack.__exit__(*sys.exc_info())  # discards the temporary (an OSError: OutputError)
             raise
         self._dets, self._trks = csv.writer(fd), csv.writer(ft)
         self._dets.writerow(DETECTION_COLUMNS)

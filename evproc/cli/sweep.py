@@ -234,8 +234,9 @@ def run_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = No
     """Worker task: several tasks of one stage (`SHARED_STAGES`) on one log, from one read of it
     where their windows are the same (the stage's `run_*_shared`); → their rows, in order. Each
     task's options are parsed by the stage's command itself; a task whose options or run fail is
-    reported and the rest go on. The group's log messages (a damaged log) are in every task's
-    `stderr.txt`; a task's `runtime_s` is the parsing of its options plus its share of its read."""
+    reported and the rest go on. The reads' log messages (a damaged log) are in the `stderr.txt` of
+    every task that read the log; a task's `runtime_s` is the parsing of its options plus its
+    share of its read."""
     import importlib
 
     if log_ready is not None and "error" in log_ready:
@@ -250,9 +251,10 @@ def run_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = No
     seconds = [0.0] * len(specs)
     runs: list[tuple[int, Path, tuple[Any, ...]]] = []
     shared_err = io.StringIO()
+    own_err = [""] * len(specs)  # what parsing each task's options printed
     with _captured(shared_err, shared_err):
         for k, spec in enumerate(specs):
-            t0 = time.perf_counter()
+            t0, mark = time.perf_counter(), shared_err.tell()
             argv, _run_dir = _prepare_run(spec)
             argvs.append(argv)
             try:
@@ -265,7 +267,9 @@ def run_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = No
                 continue
             finally:
                 seconds[k] = time.perf_counter() - t0
+                own_err[k] = shared_err.getvalue()[mark:]
             runs.append((k, params["log"], settings))
+        reading = shared_err.tell()
         # runs on the same log with the same io configuration share the opened log
         groups: list[list[tuple[int, Path, tuple[Any, ...]]]] = []
         for run in runs:
@@ -286,9 +290,11 @@ def run_group(specs: list[dict[str, Any]], log_ready: dict[str, Any] | None = No
                 error = _error_text(result) if isinstance(result, BaseException) else None
                 outcome[k] = (error, "".join(f"{ln}\n" for ln in out_lines), "".join(f"{ln}\n" for ln in err_lines))
                 seconds[k] += run_s
-    common = shared_err.getvalue()
+    common = shared_err.getvalue()[reading:]  # the reads' messages: every task that read the log
+    ran = {k for k, _, _ in runs}
     names = [Path(spec["run_dir"]).name for spec in specs]
-    return [_finish_run(spec, argvs[k], outcome[k][0], outcome[k][1], common + outcome[k][2], seconds[k],
+    return [_finish_run(spec, argvs[k], outcome[k][0], outcome[k][1],
+                        own_err[k] + (common if k in ran else "") + outcome[k][2], seconds[k],
                         {"group": [n for n in names if n != names[k]]})
             for k, spec in enumerate(specs)]
 
@@ -553,7 +559,7 @@ READ_PARAMS = ("window-ms", "batch-events", "depth-cue", "static-only", "methods
                "compensation.window_ms", "compensation.batch_events", "compensation.depth_max_dt_ms",
                "compensation.imu_mean_samples", "compensation.imu_max_gap_ms", "compensation.odometry_max_gap_ms",
                "compensation.lookahead_ms", "compensation.static_only", "compensation.methods", "compensation.gamma",
-               "detection.depth_cue.enabled")
+               "compensation.read_ahead_process", "detection.depth_cue.enabled")
 """Grid parameters (options and `config:` keys, besides every `io.*` key) that may change which
 windows or streams a task reads: tasks that differ in them are not grouped (they could not share)."""
 
@@ -589,8 +595,8 @@ def read_groups(stage: str, pending: list[tuple[int, dict[str, Any]]], slots: in
 def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
               progress_stream: Any = None, share_reads: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run every task of `grid` on `runner`, write `results.csv`, `summary.md` and `sweep.json` into
-    `out`; → (rows in grid order, sweep info). `share_reads`: `detect` tasks on one log share a read
-    of it (`read_groups`); else every task reads its log itself."""
+    `out`; → (rows in grid order, sweep info). `share_reads`: `detect` and `compensate` tasks on one
+    log share a read of it (`read_groups`); else every task reads its log itself."""
     from evproc.config import dump_yaml
     from evproc.io.atomic import remove_stale_temporaries
     from evproc.sweep import (
@@ -747,8 +753,8 @@ def write_results(out: Path, rows: list[dict[str, Any]], grid: Any, title: str, 
 @click.option("--resume", is_flag=True, help="Skip the tasks whose outputs are complete (runs/<hash>/done.json).")
 @click.option("--force", is_flag=True, help="Rerun every task of an existing output folder.")
 @click.option("--share-reads/--no-share-reads", default=True, show_default=True,
-              help="detect tasks on the same log read it once per group of tasks on a worker; with "
-                   "--no-share-reads every task reads its log (runtime_s per task as a plain run).")
+              help="detect and compensate tasks on the same log read it once per group of tasks on a worker; "
+                   "with --no-share-reads every task reads its log (runtime_s per task as a plain run).")
 def sweep(grid_path: Path, out: Path | None, workers: int | None, scheduler: str | None, log_cache: Path | None,
           resume: bool, force: bool, share_reads: bool) -> None:
     """Run every combination of GRID (logs × parameters) as one task, on a Dask cluster."""

@@ -162,3 +162,14 @@ def test_bad_logs_are_one_line_errors(tmp_path):
     assert "no transform" in err  # rigid and depth lack their transforms: said, not silent
     code, _, err = run("compensate", notf, "--out", tmp_path / "o4", "--static-only", "--imu-to-camera", "identity")
     assert code == 3 and "labels" in err
+
+
+def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_nothing(spin_log, tmp_path, monkeypatch):
+    from evproc.cli import compensate as compensate_cli
+    from tests.cli.test_detect import _full_disk_on
+
+    _full_disk_on(monkeypatch, compensate_cli, "windows.csv")
+    out = tmp_path / "out"
+    code, _, err = run("compensate", spin_log, "--out", out)
+    assert code == 3 and "No space left on device" in err and "Traceback" not in err and "internal" not in err
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

@@ -221,3 +221,41 @@ def _no_reader_process(tmp_path: Path) -> Path:
     cfg = tmp_path / "one_process.yaml"
     cfg.write_text("compensation:\n  read_ahead_process: false\n")
     return cfg
+
+
+def _full_disk_on(monkeypatch, module, name: str, folder: Path | None = None) -> None:
+    """`open` in `module` fails with ENOSPC for a file called `name` (in `folder`, if given)."""
+    import builtins
+    import errno
+
+    real = builtins.open
+
+    def fake(file, *args, **kwargs):
+        p = Path(file)
+        if p.name == name and (folder is None or p.parent.name == folder.name):
+            raise OSError(errno.ENOSPC, "No space left on device", str(p))
+        return real(file, *args, **kwargs)
+
+    monkeypatch.setattr(module, "open", fake, raising=False)
+
+
+def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_nothing(ball_log, tmp_path, monkeypatch):
+    from evproc.cli import detect as detect_cli
+
+    _full_disk_on(monkeypatch, detect_cli, "tracks.csv")
+    out = tmp_path / "out"
+    code, _, err = run("detect", ball_log, "--out", out)
+    assert code == 3 and "No space left on device" in err and "Traceback" not in err and "internal" not in err
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_in_shared_runs_an_output_that_cannot_be_opened_fails_its_run_only(ball_log, tmp_path, monkeypatch):
+    from evproc.cli import detect as detect_cli
+
+    outs = [tmp_path / f"r{k}" for k in range(3)]
+    runs = _shared_runs(ball_log, outs, method=["none", "linear", "nonlinear"])
+    _full_disk_on(monkeypatch, detect_cli, "tracks.csv", outs[1])
+    results = detect_cli.run_detect_shared(ball_log, runs)
+    assert "No space left" in str(results[1][0]) and not outs[1].exists()
+    assert [isinstance(r[0], dict) for r in results] == [True, False, True]
+    assert all((o / "detections.csv").exists() for o in (outs[0], outs[2]))
