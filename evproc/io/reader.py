@@ -368,15 +368,20 @@ class Log:
                 raise DecodeError(f"{topic}: {exc.message}", self.path) from None
             return EventChunk(head.stamp_ns, head.frame_id, head.width, head.height, events)
         msg = self.deserialize(topic, raw)
-        evs = msg.events
-        t_ns = np.array([int(e.ts.sec) * 1_000_000_000 + int(e.ts.nanosec) for e in evs], dtype=np.int64)
-        events = Events(
-            t_ns,
-            np.array([e.x for e in evs], dtype=np.uint16),
-            np.array([e.y for e in evs], dtype=np.uint16),
-            np.array([1 if e.polarity else -1 for e in evs], dtype=np.int8),
-        )
-        return EventChunk(messages.stamp_ns(msg.header), msg.header.frame_id, int(msg.width), int(msg.height), events)
+        try:  # the log's own definition may lack a field or give it another type
+            evs = msg.events
+            t_ns = np.array([int(e.ts.sec) * 1_000_000_000 + int(e.ts.nanosec) for e in evs], dtype=np.int64)
+            events = Events(
+                t_ns,
+                np.array([e.x for e in evs], dtype=np.uint16),
+                np.array([e.y for e in evs], dtype=np.uint16),
+                np.array([1 if e.polarity else -1 for e in evs], dtype=np.int8),
+            )
+            return EventChunk(messages.stamp_ns(msg.header), msg.header.frame_id, int(msg.width), int(msg.height),
+                              events)
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+            raise DecodeError(f"{topic}: the log's {msgtype} is not an event array evproc can read: {exc}",
+                              self.path) from None
 
     def count_events(self) -> int:
         """Exact number of change events in the decodable events messages."""
@@ -444,6 +449,15 @@ class Log:
             except DecodeError as exc:
                 raise DecodeError(f"cannot decode a {msgtype} message on {topic}: {exc.message}", self.path) from None
         msg = self.deserialize(topic, raw)
+        try:  # the log's own definition may lack a field or give it another type
+            return self._from_msg(kind, msg, t_ns)
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+            raise DecodeError(f"{topic}: the log's {msgtype} lacks a field evproc needs or holds a bad value: {exc}",
+                              self.path) from None
+
+    @staticmethod
+    def _from_msg(kind: str, msg: Any, t_ns: int) -> Any:
+        """A generically decoded message of stream `kind` → its evproc item."""
         if kind == "imu":
             return messages.imu_from_msg(msg)
         if kind == "depth":

@@ -7,7 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from evproc.errors import EvprocError
@@ -63,8 +63,10 @@ def corruption(draw):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None, derandomize=True,  # the same examples on every run (CI)
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(damage=corruption())
+@example(damage=(0.75, [(0.185824851842066, 12)]))  # an MCAP whose embedded Event definition lost `polarity`
 def test_random_corruption_never_escapes(tmp_path_factory, kind, damage):
     small = make_content(seed=4, messages_n=5, per_message=50)
     base = tmp_path_factory.mktemp("c")
