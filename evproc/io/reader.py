@@ -168,11 +168,14 @@ class Log:
     def _topics_of(self, *msgtypes: str) -> list[str]:
         return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]
 
-    def _first(self, topic: str) -> Any | None:
+    def _first(self, topic: str, pick: Any = None) -> Any | None:
+        """`pick(message)` (default: the message) of the first message of `topic` that decodes
+        generically and has what `pick` reads (the log's own definition may lack a field); None."""
         for _topic, _t, raw in self._raw_messages([topic]):
             try:
-                return self.deserialize(topic, raw)
-            except DecodeError:
+                msg = self.deserialize(topic, raw)
+                return msg if pick is None else pick(msg)
+            except (DecodeError, AttributeError, TypeError, ValueError):
                 continue
         return None
 
@@ -203,16 +206,14 @@ class Log:
         s["imu"] = self._choose("IMU", cfg.imu_topic, self._topics_of("sensor_msgs/msg/Imu"), ("dvs", "event", "imu"),
                                 ("sensor_msgs/msg/Imu",))
         if s["imu"] is not None:
-            first = self._first(s["imu"])
-            self.imu_frame = first.header.frame_id.lstrip("/") if first is not None else None
+            self.imu_frame = self._first(s["imu"], lambda m: str(m.header.frame_id).lstrip("/"))
         images = self._topics_of("sensor_msgs/msg/Image")
         if cfg.depth_topic is None:
             images = [t for t in images if self._is_depth(t)]
         s["depth"] = self._choose("depth", cfg.depth_topic, images, ("depth",), ("sensor_msgs/msg/Image",))
         depth_frame = None
         if s["depth"] is not None:
-            first = self._first(s["depth"])
-            depth_frame = first.header.frame_id.lstrip("/") if first is not None else None
+            depth_frame = self._first(s["depth"], lambda m: str(m.header.frame_id).lstrip("/"))
         self._find_cameras(depth_frame)
         odo = self._topics_of("nav_msgs/msg/Odometry") or self._topics_of("geometry_msgs/msg/PoseStamped")
         s["odometry"] = self._choose("odometry", cfg.odometry_topic, odo, ("ground_truth", "odom"),
@@ -228,6 +229,8 @@ class Log:
                         transforms = messages.transforms_from_msg(self.deserialize(name, raw))
                     except InputError as exc:
                         raise DecodeError(f"unusable transform on {name}: {exc.message}", self.path) from None
+                    except (AttributeError, TypeError, ValueError) as exc:  # the log's own definition
+                        raise DecodeError(f"unusable transform on {name}: {exc}", self.path) from None
                     for tf in transforms:
                         self.tf.add(tf)
 
@@ -244,8 +247,8 @@ class Log:
                     frame_id, width, height = head.frame_id, head.width, head.height
                 else:
                     msg = self.deserialize(topic, raw)
-                    frame_id, width, height = msg.header.frame_id, int(msg.width), int(msg.height)
-            except DecodeError:
+                    frame_id, width, height = str(msg.header.frame_id), int(msg.width), int(msg.height)
+            except (DecodeError, AttributeError, TypeError, ValueError):  # skipped (counted when read)
                 continue
             self.events_frame = frame_id.lstrip("/")
             if width and height:
@@ -253,8 +256,7 @@ class Log:
             return
 
     def _is_depth(self, topic: str) -> bool:
-        first = self._first(topic)
-        return first is not None and first.encoding.upper() in DEPTH_ENCODINGS
+        return self._first(topic, lambda m: str(m.encoding).upper()) in DEPTH_ENCODINGS
 
     def _find_cameras(self, depth_frame: str | None) -> None:
         infos = {}
@@ -266,6 +268,8 @@ class Log:
                 infos[name] = messages.camera_from_msg(msg)
             except DecodeError as exc:
                 logger.warning("%s: ignoring CameraInfo on %s: %s", self.path, name, exc.message)
+            except (AttributeError, TypeError, ValueError) as exc:  # the log's own definition lacks a field
+                logger.warning("%s: ignoring CameraInfo on %s: %s", self.path, name, exc)
         cfg = self.io_config
         if cfg.camera_info_topic is not None:
             if cfg.camera_info_topic not in infos:

@@ -86,3 +86,40 @@ def test_a_log_s_own_definitions_win_over_the_store_s(tmp_path):
     for g, s in zip(got, sets, strict=True):
         assert [o.id for o in g.obstacles] == [3] and g.obstacles[0].radius_m == 0.25
         np.testing.assert_array_equal(g.obstacles[0].centre_world_m, s.obstacles[0].centre_world_m)
+
+
+def test_a_log_s_own_definition_lacking_the_fields_evproc_reads_is_skipped_not_a_crash(tmp_path):
+    """An MCAP whose embedded `Imu` and `EventArray` definitions lack `header`, `polarity` (a
+    damaged or foreign schema): opening says nothing is known of the IMU frame, reading skips and
+    counts the messages, and nothing but `EvprocError`s can come out."""
+    import struct
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from evproc.config import IoConfig
+    from tests.synthetic_logs import make_content, write_with_evproc
+
+    good = write_with_evproc(tmp_path / "good.mcap", "mcap", make_content(seed=1, messages_n=4, per_message=20))
+    path = tmp_path / "odd.mcap"
+    with open(good, "rb") as f, open(path, "wb") as g:
+        r = make_reader(f)
+        s = r.get_summary()
+        w = Writer(g)
+        w.start(profile="ros2")
+        sids = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in s.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id]) for cid, c in s.channels.items()}
+        odd_imu = w.register_channel("/odd/imu", "cdr", w.register_schema("sensor_msgs/msg/Imu", "ros2msg", b"float64 x\n"))
+        odd_ev = w.register_channel("/odd/events", "cdr", w.register_schema(
+            "dvs_msgs/msg/EventArray", "ros2msg",
+            b"uint32 height\nuint32 width\nEvent[] events\n" + b"=" * 80 + b"\nMSG: dvs_msgs/Event\nuint16 x\nuint16 y\n"))
+        for _sc, c, m in r.iter_messages(log_time_order=True):
+            w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
+        for k in range(3):
+            w.add_message(odd_imu, 10**9 + k, b"\x00\x01\x00\x00" + struct.pack("<d", 1.0), 10**9 + k)
+            w.add_message(odd_ev, 10**9 + k, b"\x00\x01\x00\x00" + struct.pack("<IIIHH", 180, 240, 1, 5, 6), 10**9 + k)
+        w.finish()
+    with open_log(path, IoConfig(imu_topic="/odd/imu", events_topic="/odd/events")) as log:
+        assert log.streams["imu"] == "/odd/imu" and log.imu_frame is None
+        assert list(log.iter_streams(["imu", "events"])) == []
+        assert log.stats.undecodable_messages == {"/odd/imu": 3, "/odd/events": 3}
