@@ -149,17 +149,23 @@ def _sigint_handler() -> str:
 def test_a_worker_that_dies_is_a_failed_task_not_a_hang():
     from evproc.cli.sweep import DaskRunner
 
-    with DaskRunner(2, None) as runner:  # the sweep's own local cluster
-        t0 = time.perf_counter()
-        ((_, res, exc),) = list(runner.as_completed([runner.submit(os._exit, 1, key="die")]))
-        elapsed = time.perf_counter() - t0
-        ((_, fine, fine_exc),) = list(runner.as_completed([runner.submit(abs, -3, key="fine")]))
-        runner.client.wait_for_workers(2, timeout=30)
-        # Ctrl-C reaches the whole process group: the workers, the restarted one too, ignore it
-        handlers = runner.client.run(_sigint_handler)
-        main_handler = signal.getsignal(signal.SIGINT)
+    # Python's own Ctrl-C handler here, whatever this process inherited (a shell's background job
+    # starts with SIGINT ignored)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with DaskRunner(2, None) as runner:  # the sweep's own local cluster
+            t0 = time.perf_counter()
+            ((_, res, exc),) = list(runner.as_completed([runner.submit(os._exit, 1, key="die")]))
+            elapsed = time.perf_counter() - t0
+            ((_, fine, fine_exc),) = list(runner.as_completed([runner.submit(abs, -3, key="fine")]))
+            runner.client.wait_for_workers(2, timeout=30)
+            # Ctrl-C reaches the whole process group: the workers, the restarted one too, ignore it
+            handlers = runner.client.run(_sigint_handler)
+            main_handler = signal.getsignal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     assert len(handlers) == 2 and set(handlers.values()) == {"SIG_IGN"}
-    assert main_handler is not signal.SIG_IGN  # this process's is back as it was
+    assert main_handler is signal.default_int_handler  # this process's is back as it was
     assert res is None and type(exc).__name__ == "KilledWorker" and elapsed < 30
     assert (fine, fine_exc) == (3, None)  # the cluster goes on
 
