@@ -148,13 +148,43 @@ def log_fraction(log: Any, t_ns: int) -> float:
     return (int(t_ns) - int(log.start_ns)) / span
 
 
-class SharedRun:
-    """One run of `run_shared`: `pipeline(L)` builds its pipeline on the opened log, `output(L, pipe)`
-    opens its output folder: an object with `add(result)`, `finish(L, pipe, elapsed_s, shared_by)` →
-    the summary, `abort(exc)`, and `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines)."""
+class StageRun:
+    """One run of a stage (`run_one`, `run_shared`): `pipeline(L)` builds its pipeline on the opened
+    log, `output(L, pipe)` opens its output folder: an object with `add(result)`,
+    `finish(L, pipe, elapsed_s, shared_by)` → the summary, `abort(exc)`, and
+    `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines)."""
 
     def __init__(self, pipeline: Callable[[Any], Any], output: Callable[[Any, Any], Any]) -> None:
         self.pipeline, self.output = pipeline, output
+
+
+def run_one(log_path: Any, io_config: IoConfig, run: StageRun, label: str, t_end_ns: Callable[[Any], int],
+            stdout: bool = True) -> dict[str, Any]:
+    """`run` on the log, with a progress bar (`label`; `t_end_ns(result)` places a result in the
+    log), its outputs moved into place, then its lines echoed (stdout's only with `stdout`);
+    → its summary."""
+    from evproc.io.reader import open_log
+
+    start = time.perf_counter()
+    with open_log(log_path, io_config) as L:
+        pipe = run.pipeline(L)
+        output = run.output(L, pipe)
+        try:
+            with ProgressBar(label) as bar:
+                for res in pipe:
+                    bar.update(log_fraction(L, t_end_ns(res)))
+                    output.add(res)
+        except BaseException as exc:
+            output.abort(exc)
+            raise
+        summary = output.finish(L, pipe, time.perf_counter() - start)
+        err_lines, out_lines = output.lines(pipe, summary, read_report(L))
+    for line in err_lines:  # after the move into place
+        click.echo(line, err=True)
+    if stdout:
+        for line in out_lines:
+            click.echo(line)
+    return summary
 
 
 Outcome = tuple["dict[str, Any] | Exception", list[str], list[str], float]
@@ -171,7 +201,7 @@ def _abort(output: Any, exc: Exception) -> Exception:
     return exc
 
 
-def run_shared(log_path: Any, io_config: IoConfig, runs: list[SharedRun]) -> list[Outcome]:
+def run_shared(log_path: Any, io_config: IoConfig, runs: list[StageRun]) -> list[Outcome]:
     """Several runs of a stage on one log opened once, each group of them whose windows are the
     same fed from one read (`pipeline.SharedPass`; a run that needs other windows or streams gets
     a read of its own). → per run its `Outcome`: a run that fails (its pipeline or its output) does

@@ -243,49 +243,29 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
     """Run the pipeline on `log_path` and write every output into `out` (atomically). Returns the
     summary. `stdout=False`: the table and the "wrote" line are left to the caller (`report`, whose
     `out` is still a temporary folder); the notes on stderr stay."""
-    import time
+    from evproc.cli.common import run_one
 
-    from evproc.cli.common import ProgressBar, log_fraction, read_report
-    from evproc.io.reader import open_log
+    return run_one(log_path, cfg.io, _stage_run(log_path, cfg, out, n_images, force), f"compensate {log_path.name}",
+                   lambda res: res.window.t_end_ns, stdout)
+
+
+def _stage_run(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool) -> Any:
+    from evproc.cli.common import StageRun
     from evproc.pipeline import CompensationPipeline
 
-    start = time.perf_counter()
-    with open_log(log_path, cfg.io) as L:
-        pipe = CompensationPipeline(L, cfg.compensation)
-        output = _CompensateOutput(log_path, out, force, cfg, n_images, L, pipe)
-        try:
-            with ProgressBar(f"compensate {log_path.name}") as bar:
-                for res in pipe:
-                    bar.update(log_fraction(L, res.window.t_end_ns))
-                    output.add(res)
-        except BaseException as exc:
-            output.abort(exc)
-            raise
-        summary = output.finish(L, pipe, time.perf_counter() - start)
-        err_lines, out_lines = output.lines(pipe, summary, read_report(L))
-    for line in err_lines:  # after the move into place
-        click.echo(line, err=True)
-    if stdout:
-        for line in out_lines:
-            click.echo(line)
-    return summary
+    return StageRun(pipeline=lambda L: CompensationPipeline(L, cfg.compensation),
+                    output=lambda L, pipe: _CompensateOutput(log_path, out, force, cfg, n_images, L, pipe))
 
 
 def run_compensate_shared(log_path: Path, runs: list[tuple[Any, Path, int]]) -> list[Outcome]:
     """Several compensation runs (config, new output folder, images) on one log, from one read of
     it where their windows are the same (`common.run_shared`); the runs must have the same `io`
     configuration. → per run its `Outcome`."""
-    from evproc.cli.common import SharedRun, run_shared
-    from evproc.pipeline import CompensationPipeline
+    from evproc.cli.common import run_shared
 
     if any(cfg.io != runs[0][0].io for cfg, _, _ in runs):
         raise ValueError("run_compensate_shared: the runs must have the same io configuration")
-
-    def shared_run(cfg: Any, out: Path, n_images: int) -> SharedRun:
-        return SharedRun(pipeline=lambda L: CompensationPipeline(L, cfg.compensation),
-                         output=lambda L, pipe: _CompensateOutput(log_path, out, False, cfg, n_images, L, pipe))
-
-    return run_shared(log_path, runs[0][0].io, [shared_run(*r) for r in runs])
+    return run_shared(log_path, runs[0][0].io, [_stage_run(log_path, cfg, out, n, False) for cfg, out, n in runs])
 
 
 class _ImagePicker:

@@ -244,49 +244,30 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
 
     Returns the summary (with `metrics` when the log has ground truth). `stdout=False`: the metrics
     and "wrote" lines are left to the caller (`report`); the notes on stderr stay."""
-    import time
+    from evproc.cli.common import run_one
 
-    from evproc.cli.common import ProgressBar, log_fraction, read_report
-    from evproc.io.reader import open_log
+    return run_one(log_path, cfg.io, _stage_run(log_path, cfg, method, out, force), f"detect {log_path.name}",
+                   lambda res: res.compensation.window.t_end_ns, stdout)
+
+
+def _stage_run(log_path: Path, cfg: Any, method: str, out: Path, force: bool) -> Any:
+    from evproc.cli.common import StageRun
     from evproc.pipeline import DetectionPipeline
 
-    start = time.perf_counter()
-    with open_log(log_path, cfg.io) as L:
-        pipe = DetectionPipeline(L, cfg.compensation, cfg.detection, method)
-        output = _DetectOutput(log_path, out, force, cfg)
-        try:
-            with ProgressBar(f"detect {log_path.name}") as bar:
-                for res in pipe:
-                    bar.update(log_fraction(L, res.compensation.window.t_end_ns))
-                    output.add(res)
-        except BaseException as exc:
-            output.abort(exc)
-            raise
-        summary = output.finish(L, pipe, time.perf_counter() - start)
-        err_lines, out_lines = output.lines(pipe, summary, read_report(L))
-    for line in err_lines:
-        click.echo(line, err=True)
-    if stdout:
-        for line in out_lines:
-            click.echo(line)
-    return summary
+    return StageRun(pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
+                    output=lambda L, pipe: _DetectOutput(log_path, out, force, cfg))
 
 
 def run_detect_shared(log_path: Path, runs: list[tuple[Any, str, Path]]) -> list[Outcome]:
     """Several detection runs (config, method, new output folder) on one log, from one read of it
     where their windows are the same (`common.run_shared`); the runs must have the same `io`
     configuration. → per run its `Outcome`."""
-    from evproc.cli.common import SharedRun, run_shared
-    from evproc.pipeline import DetectionPipeline
+    from evproc.cli.common import run_shared
 
     if any(cfg.io != runs[0][0].io for cfg, _, _ in runs):
         raise ValueError("run_detect_shared: the runs must have the same io configuration")
-
-    def shared_run(cfg: Any, method: str, out: Path) -> SharedRun:
-        return SharedRun(pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
-                         output=lambda L, pipe: _DetectOutput(log_path, out, False, cfg))
-
-    return run_shared(log_path, runs[0][0].io, [shared_run(*r) for r in runs])
+    return run_shared(log_path, runs[0][0].io,
+                      [_stage_run(log_path, cfg, method, out, False) for cfg, method, out in runs])
 
 
 class _TumWriter:

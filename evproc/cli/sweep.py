@@ -684,7 +684,8 @@ def run_sweep(grid: Any, out: Path, runner: Any, resume: bool, title: str,
             "failed": sum(r["status"] == STATUS_FAILED for r in final),
             "logs_generated": sum(1 for f in gen.values() if (_safe_result(f) or {}).get("generated")),
             "elapsed_s": round(time.perf_counter() - t0, 3), "executor": runner.description,
-            "shared_reads": _sharing(out, [rows[i] for u in units if len(u) > 1 for i, _ in u], sum(len(u) > 1 for u in units))}
+            "shared_reads": _sharing(out, [rows[i] for u in units if len(u) > 1 for i, _ in u],
+                                     sum(len(u) > 1 for u in units))}
     write_results(out, final, grid, title, info)
     return final, info
 
