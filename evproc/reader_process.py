@@ -1,7 +1,8 @@
 """Reading a log in a second process: the synchronised windows of `pipeline.CompensationPipeline`
 produced by a forked reader while this process computes (one core each).
 
-The reader opens the log anew and sends, over a one-way pipe: `("window", Window, same_depth)`
+The reader reads the log through a file handle of its own (`Log.reopen_in_child`: the metadata
+parsed here is inherited, not parsed again) and sends, over a one-way pipe: `("window", Window, same_depth)`
 (a depth frame already sent with the previous window is not sent again: `same_depth` says to
 reuse it; two of five 10 ms windows share their 60 Hz frame, 173 kB each at 240×180), `("log",
 LogRecord)` (its log records, re-emitted here through this process's handlers, so captured or
@@ -123,11 +124,10 @@ class _SendHandler(logging.Handler):
         self.send(("log", record))
 
 
-def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int) -> None:
-    """The reader process: open the log anew, synchronise, send windows, then its counters."""
+def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int) -> None:
+    """The reader process: the parent's opened log with a file handle of its own, synchronise, send
+    windows, then its counters."""
     import signal
-
-    from evproc.io.reader import open_log
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's terminate() ends it at once
@@ -154,7 +154,7 @@ def _reader_main(path: str, io_config: Any, kinds: tuple[str, ...], sync: Synchr
     try:
         handler.muted = True  # opening is deterministic: its warnings (damage) are the parent's too
         try:
-            L = open_log(path, io_config)
+            L.reopen_in_child()  # the parent's metadata (streams, calibration, types) as it is
         finally:
             handler.muted = False
         with L:
@@ -196,7 +196,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         fcntl.fcntl(wfd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
     except OSError:  # above /proc/sys/fs/pipe-max-size: the default buffer
         pass
-    proc = ctx.Process(target=_reader_main, args=(str(L.path), L.io_config, tuple(kinds), sync, wfd, rfd),
+    proc = ctx.Process(target=_reader_main, args=(L, tuple(kinds), sync, wfd, rfd),
                        name="evproc-reader", daemon=True)  # fmt: skip
     try:
         proc.start()

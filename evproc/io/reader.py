@@ -642,6 +642,13 @@ class Log:
                 raise StreamMissingError(f"no {kind} stream in the log{hint}", self.path)
 
     # -- lifecycle -------------------------------------------------------------------------------
+    def reopen_in_child(self) -> None:
+        """In a forked child: read through a container handle of its own (file position, database
+        connection), keeping everything parsed at opening. The parent's handle is kept, never used
+        or closed here (a SQLite connection must not be touched across a fork)."""
+        self._parents_backend = self._backend
+        self._backend = open_backend(self.path)
+
     def close(self) -> None:
         self._backend.close()
 
