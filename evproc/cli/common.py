@@ -148,17 +148,68 @@ def log_fraction(log: Any, t_ns: int) -> float:
     return (int(t_ns) - int(log.start_ns)) / span
 
 
+class RunOutput:
+    """A run's output folder, filled as its pipeline's windows come, inside `atomic_output`: the
+    folder `tmp` with `dirs` and one CSV writer per `{file name: header}` in `csv` (`commit` moves
+    it into place, `abort` or any failure while setting it up discards it: an `OSError` becomes
+    the `OutputError` naming it). The base of each stage's output (`detect`, `compensate`)."""
+
+    def __init__(self, log_path: Any, out: Any, force: bool, tables: dict[str, Any], dirs: tuple[str, ...] = ()) -> None:
+        import contextlib
+        import csv
+
+        from evproc.io.atomic import atomic_output
+
+        self.log_path, self.out = log_path, out
+        self._stack = contextlib.ExitStack()
+        try:
+            self.tmp = self._stack.enter_context(atomic_output(out, overwrite=force, inputs=[log_path]))
+            self.tmp.mkdir()
+            for d in dirs:
+                (self.tmp / d).mkdir()
+            self._files = [self._stack.enter_context(open(self.tmp / name, "w", newline="")) for name in tables]
+        except BaseException:
+            self._stack.__exit__(*sys.exc_info())
+            raise
+        self.csv = {name: csv.writer(f) for name, f in zip(tables, self._files, strict=True)}
+        for name, header in tables.items():
+            self.csv[name].writerow(header)
+
+    def commit(self, write: Callable[[], Any]) -> Any:
+        """Close the tables, `write()` the rest of the folder, move it into place; → what `write`
+        returned. A failure discards the folder (and is raised)."""
+        try:
+            for f in self._files:
+                f.close()
+            result = write()
+        except BaseException as exc:
+            self.abort(exc)
+            raise
+        self._stack.close()  # atomic_output commits
+        return result
+
+    def abort(self, exc: BaseException) -> None:
+        """Discard the unfinished folder (after `exc`)."""
+        self._stack.__exit__(type(exc), exc, exc.__traceback__)
+
+
+def shared_note(summary: dict[str, Any]) -> str:
+    """`, one read shared by N runs` for a run's head line when it shared its read, else empty."""
+    n = summary.get("read_shared_by")
+    return f", one read shared by {n} runs" if n else ""
+
+
 class StageRun:
-    """One run of a stage (`run_one`, `run_shared`): `pipeline(L)` builds its pipeline on the opened
-    log, `output(L, pipe)` opens its output folder: an object with `add(result)`,
-    `finish(L, pipe, elapsed_s, shared_by)` → the summary, `abort(exc)`, and
-    `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines)."""
+    """One run of a stage (`run_one`, `run_shared`): the log is opened with `io_config`;
+    `pipeline(L)` builds its pipeline on the opened log, `output(L, pipe)` opens its output folder
+    (a `RunOutput` with `add(result)`, `finish(L, pipe, elapsed_s, shared_by)` → the summary, and
+    `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines))."""
 
-    def __init__(self, pipeline: Callable[[Any], Any], output: Callable[[Any, Any], Any]) -> None:
-        self.pipeline, self.output = pipeline, output
+    def __init__(self, io_config: IoConfig, pipeline: Callable[[Any], Any], output: Callable[[Any, Any], Any]) -> None:
+        self.io_config, self.pipeline, self.output = io_config, pipeline, output
 
 
-def run_one(log_path: Any, io_config: IoConfig, run: StageRun, label: str, t_end_ns: Callable[[Any], int],
+def run_one(log_path: Any, run: StageRun, label: str, t_end_ns: Callable[[Any], int],
             stdout: bool = True) -> dict[str, Any]:
     """`run` on the log, with a progress bar (`label`; `t_end_ns(result)` places a result in the
     log), its outputs moved into place, then its lines echoed (stdout's only with `stdout`);
@@ -166,7 +217,7 @@ def run_one(log_path: Any, io_config: IoConfig, run: StageRun, label: str, t_end
     from evproc.io.reader import open_log
 
     start = time.perf_counter()
-    with open_log(log_path, io_config) as L:
+    with open_log(log_path, run.io_config) as L:
         pipe = run.pipeline(L)
         output = run.output(L, pipe)
         try:
@@ -201,18 +252,20 @@ def _abort(output: Any, exc: Exception) -> Exception:
     return exc
 
 
-def run_shared(log_path: Any, io_config: IoConfig, runs: list[StageRun]) -> list[Outcome]:
-    """Several runs of a stage on one log opened once, each group of them whose windows are the
-    same fed from one read (`pipeline.SharedPass`; a run that needs other windows or streams gets
-    a read of its own). → per run its `Outcome`: a run that fails (its pipeline or its output) does
+def run_shared(log_path: Any, runs: list[StageRun]) -> list[Outcome]:
+    """Several runs of a stage on one log opened once (they must have the same `io_config`), each
+    group of them whose windows are the same fed from one read (`pipeline.SharedPass`; a run that
+    needs other windows or streams gets a read of its own). → per run its `Outcome`: a run that fails (its pipeline or its output) does
     not stop the others; an error opening or reading the log is every unfinished run's. A read's
     time (the first one's with the opening) is its runs' `elapsed_s`."""
     from evproc.io.reader import open_log
     from evproc.pipeline import SharedPass, _reading
 
+    if any(run.io_config != runs[0].io_config for run in runs):
+        raise ValueError("run_shared: the runs must have the same io configuration")
     results: list[Outcome | None] = [None] * len(runs)
     start = time.perf_counter()
-    with open_log(log_path, io_config) as L:
+    with open_log(log_path, runs[0].io_config) as L:
         pipes: dict[int, Any] = {}
         for k, run in enumerate(runs):
             try:

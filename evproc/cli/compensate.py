@@ -11,13 +11,12 @@ why), `config.yaml` (the resolved parameters) and with `--images N` `images/*.pn
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, io_config_from, io_options
+from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -128,33 +127,16 @@ def compensate_settings(log: Path, methods: str | None, window_ms: float | None,
     return cfg, out if out is not None else default_out(log), images
 
 
-class _CompensateOutput:
-    """One compensation run's output folder, filled window by window inside `atomic_output` (moved
-    into place by `finish`, discarded by `abort`)."""
+class _CompensateOutput(RunOutput):
+    """One compensation run's output folder (`common.RunOutput`)."""
 
     def __init__(self, log_path: Path, out: Path, force: bool, cfg: Any, n_images: int, L: Any, pipe: Any) -> None:
-        import contextlib
-        import csv
-
-        from evproc.io.atomic import atomic_output
         from evproc.pipeline import DENSITY_COLUMNS
 
-        self.log_path, self.out, self.cfg = log_path, out, cfg
+        super().__init__(log_path, out, force, {"density.csv": DENSITY_COLUMNS, "windows.csv": WINDOW_COLUMNS})
+        self.cfg = cfg
         self.methods = list(pipe.cfg.methods)
-        self._stack = contextlib.ExitStack()
-        try:
-            self.tmp = self._stack.enter_context(atomic_output(out, overwrite=force, inputs=[log_path]))
-            self.tmp.mkdir()
-            self.picker = _ImagePicker(n_images, L.start_ns, L.end_ns, self.tmp / "images", pipe)
-            fd = self._stack.enter_context(open(self.tmp / "density.csv", "w", newline=""))
-            fw = self._stack.enter_context(open(self.tmp / "windows.csv", "w", newline=""))
-        except BaseException:
-            self._stack.__exit__(*sys.exc_info())  # discards the temporary (an OSError: OutputError)
-            raise
-        self._files = (fd, fw)
-        self._dens, self._wins = csv.writer(fd), csv.writer(fw)
-        self._dens.writerow(DENSITY_COLUMNS)
-        self._wins.writerow(WINDOW_COLUMNS)
+        self.picker = _ImagePicker(n_images, L.start_ns, L.end_ns, self.tmp / "images", pipe)
         self.table_rows: list[dict[str, object]] = []
         self.md = ""
 
@@ -163,11 +145,11 @@ class _CompensateOutput:
         from evproc.pipeline import DENSITY_COLUMNS
 
         for row in res.rows():
-            self._dens.writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
+            self.csv["density.csv"].writerow([_fmt(row[c]) for c in DENSITY_COLUMNS])
             self.table_rows.append({k: row[k] for k in ("window", "segment", "method", "density")})
         w, comp = res.window, res.compensation
         degraded = comp is not None and "rigid" in comp.results and comp.results["rigid"][0].degraded
-        self._wins.writerow([_fmt(v) for v in (
+        self.csv["windows.csv"].writerow([_fmt(v) for v in (
             w.index, w.t_start_ns, w.t_end_ns, res.segment, w.segment or "", len(w.events),
             res.omega_norm_rad_s, res.speed_m_s, int(comp is not None and comp.depth_used),
             int(w.imu_gap), res.skipped or "", int(degraded))])
@@ -183,9 +165,7 @@ class _CompensateOutput:
         from evproc.compensation import density_table, density_table_markdown
         from evproc.config import dump_yaml
 
-        try:
-            for f in self._files:
-                f.close()
+        def write() -> dict[str, Any]:
             methods, tmp = self.methods, self.tmp
             table = density_table(self.table_rows, methods)
             with open(tmp / "density_table.csv", "w", newline="") as ft:
@@ -208,25 +188,18 @@ class _CompensateOutput:
                 summary["read_shared_by"] = shared_by
             summary["images"] = self.picker.written
             (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        except BaseException as exc:
-            self.abort(exc)
-            raise
-        self._stack.close()  # atomic_output commits
-        return summary
+            return summary
 
-    def abort(self, exc: BaseException) -> None:
-        """Discard the unfinished folder (after `exc`)."""
-        self._stack.__exit__(type(exc), exc, exc.__traceback__)
+        return self.commit(write)
 
     def lines(self, pipe: Any, summary: dict[str, Any], reader_lines: list[str]) -> tuple[list[str], list[str]]:
         """The finished run's lines: (stderr, stdout)."""
         from evproc.pipeline import summary_lines
 
         st, elapsed = pipe.stats, summary["elapsed_s"]
-        shared = f", one read shared by {summary['read_shared_by']} runs" if summary.get("read_shared_by") else ""
         head = (f"{self.log_path}: {st.windows} windows ({_window_text(pipe.cfg)}), {st.events} events compensated "
                 f"with {', '.join(self.methods)} in {elapsed:.1f} s ({st.events / max(elapsed, 1e-9) / 1e6:.2f} "
-                f"Mev/s{shared})")
+                f"Mev/s{shared_note(summary)})")
         err = [f"evproc: compensate: {line}" for line in [head, *summary_lines(summary, pipe.cfg), *reader_lines]]
         images = summary["images"]
         wrote = (f"wrote {self.out}/ (density.csv, density_table.csv, density_table.md, windows.csv, summary.json, "
@@ -245,7 +218,7 @@ def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bo
     `out` is still a temporary folder); the notes on stderr stay."""
     from evproc.cli.common import run_one
 
-    return run_one(log_path, cfg.io, _stage_run(log_path, cfg, out, n_images, force), f"compensate {log_path.name}",
+    return run_one(log_path, _stage_run(log_path, cfg, out, n_images, force), f"compensate {log_path.name}",
                    lambda res: res.window.t_end_ns, stdout)
 
 
@@ -253,7 +226,7 @@ def _stage_run(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool) 
     from evproc.cli.common import StageRun
     from evproc.pipeline import CompensationPipeline
 
-    return StageRun(pipeline=lambda L: CompensationPipeline(L, cfg.compensation),
+    return StageRun(cfg.io, pipeline=lambda L: CompensationPipeline(L, cfg.compensation),
                     output=lambda L, pipe: _CompensateOutput(log_path, out, force, cfg, n_images, L, pipe))
 
 
@@ -263,9 +236,7 @@ def run_compensate_shared(log_path: Path, runs: list[tuple[Any, Path, int]]) -> 
     configuration. → per run its `Outcome`."""
     from evproc.cli.common import run_shared
 
-    if any(cfg.io != runs[0][0].io for cfg, _, _ in runs):
-        raise ValueError("run_compensate_shared: the runs must have the same io configuration")
-    return run_shared(log_path, runs[0][0].io, [_stage_run(log_path, cfg, out, n, False) for cfg, out, n in runs])
+    return run_shared(log_path, [_stage_run(log_path, cfg, out, n, False) for cfg, out, n in runs])
 
 
 class _ImagePicker:

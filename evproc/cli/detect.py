@@ -12,13 +12,12 @@ parameters) and, when the log has ground truth (/ground_truth/event_labels), `me
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, io_config_from, io_options
+from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -119,33 +118,16 @@ def detect_settings(log: Path, method: str, threshold: str | None, window_ms: fl
     return cfg, method, out if out is not None else default_out(log)
 
 
-class _DetectOutput:
-    """One detection run's output folder, filled window by window inside `atomic_output` (moved
-    into place by `finish`, discarded by `abort`)."""
+class _DetectOutput(RunOutput):
+    """One detection run's output folder (`common.RunOutput`)."""
 
     def __init__(self, log_path: Path, out: Path, force: bool, cfg: Any) -> None:
-        import contextlib
-        import csv
-
-        from evproc.io.atomic import atomic_output
         from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS
 
-        self.log_path, self.out, self.cfg = log_path, out, cfg
-        self._stack = contextlib.ExitStack()
-        try:
-            self.tmp = self._stack.enter_context(atomic_output(out, overwrite=force, inputs=[log_path]))
-            self.tmp.mkdir()
-            (self.tmp / "tracks").mkdir()
-            self.tum = _TumWriter(self.tmp / "tracks")
-            fd = self._stack.enter_context(open(self.tmp / "detections.csv", "w", newline=""))
-            ft = self._stack.enter_context(open(self.tmp / "tracks.csv", "w", newline=""))
-        except BaseException:
-            self._stack.__exit__(*sys.exc_info())  # discards the temporary (an OSError: OutputError)
-            raise
-        self._dets, self._trks = csv.writer(fd), csv.writer(ft)
-        self._dets.writerow(DETECTION_COLUMNS)
-        self._trks.writerow(TRACK_COLUMNS)
-        self._files = (fd, ft)
+        super().__init__(log_path, out, force, {"detections.csv": DETECTION_COLUMNS, "tracks.csv": TRACK_COLUMNS},
+                         dirs=("tracks",))
+        self.cfg = cfg
+        self.tum = _TumWriter(self.tmp / "tracks")
         self.track_rows = 0
 
     def add(self, res: Any) -> None:
@@ -156,9 +138,9 @@ class _DetectOutput:
         if wp is None:
             return
         for row in wp.detection_rows():
-            self._dets.writerow([_fmt(row[c]) for c in DETECTION_COLUMNS])
+            self.csv["detections.csv"].writerow([_fmt(row[c]) for c in DETECTION_COLUMNS])
         for row in wp.track_rows():
-            self._trks.writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
+            self.csv["tracks.csv"].writerow([_fmt(row[c]) for c in TRACK_COLUMNS])
             self.track_rows += 1
         self.tum.add(wp.tracks, tum_line)
 
@@ -170,12 +152,9 @@ class _DetectOutput:
 
         from evproc.config import dump_yaml
 
-        try:
-            for f in self._files:
-                f.close()
+        def write() -> dict[str, Any]:
             self.tum.close()
-            used = dataclasses.replace(self.cfg, compensation=pipe.cfg)
-            (self.tmp / "config.yaml").write_text(dump_yaml(used))
+            (self.tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=pipe.cfg)))
             metrics = pipe.metrics()
             if metrics is not None:
                 (self.tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -189,16 +168,9 @@ class _DetectOutput:
             summary["track_rows"] = self.track_rows
             summary["track_files"] = self.tum.files
             (self.tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        except BaseException as exc:
-            self.abort(exc)
-            raise
-        self._stack.close()  # atomic_output commits
-        summary["metrics"] = metrics
-        return summary
+            return {**summary, "metrics": metrics}
 
-    def abort(self, exc: BaseException) -> None:
-        """Discard the unfinished folder (after `exc`)."""
-        self._stack.__exit__(type(exc), exc, exc.__traceback__)
+        return self.commit(write)
 
     def lines(self, pipe: Any, summary: dict[str, Any], reader_lines: list[str]) -> tuple[list[str], list[str]]:
         """The finished run's lines: (stderr, stdout)."""
@@ -212,12 +184,11 @@ def _report_lines(log_path: Path, cfg: Any, pipe: Any, summary: dict[str, Any], 
     st, ps = pipe.stats, pipe.compensation.stats
     c = pipe.cfg
     win = f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
-    shared = f", one read shared by {summary['read_shared_by']} runs" if summary.get("read_shared_by") else ""
     head = (f"{log_path}: {ps.windows} windows ({win}), {ps.events} events, {pipe.method} + "
             f"{cfg.detection.threshold.method}: {st.detections} detections ({st.detections_3d} in 3D), "
             f"{st.tracks_born} tracks born, {st.tracks_died} died, {summary['tracks_alive_at_end']} alive at "
             f"the end; {st.collision_windows} windows with a collision warning; "
-            f"{summary['elapsed_s']:.1f} s ({summary['real_time_factor']}x real time{shared})")
+            f"{summary['elapsed_s']:.1f} s ({summary['real_time_factor']}x real time{shared_note(summary)})")
     lines = [head, *(ln for ln in summary_lines(summary, pipe.cfg)
                      if not ln.startswith("no /ground_truth/segment"))]  # segments: compensate's tables
     if st.windows_without_depth:
@@ -246,7 +217,7 @@ def run_detect(log_path: Path, cfg: Any, method: str, out: Path, force: bool, st
     and "wrote" lines are left to the caller (`report`); the notes on stderr stay."""
     from evproc.cli.common import run_one
 
-    return run_one(log_path, cfg.io, _stage_run(log_path, cfg, method, out, force), f"detect {log_path.name}",
+    return run_one(log_path, _stage_run(log_path, cfg, method, out, force), f"detect {log_path.name}",
                    lambda res: res.compensation.window.t_end_ns, stdout)
 
 
@@ -254,7 +225,7 @@ def _stage_run(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
     from evproc.cli.common import StageRun
     from evproc.pipeline import DetectionPipeline
 
-    return StageRun(pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
+    return StageRun(cfg.io, pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
                     output=lambda L, pipe: _DetectOutput(log_path, out, force, cfg))
 
 
@@ -264,10 +235,7 @@ def run_detect_shared(log_path: Path, runs: list[tuple[Any, str, Path]]) -> list
     configuration. → per run its `Outcome`."""
     from evproc.cli.common import run_shared
 
-    if any(cfg.io != runs[0][0].io for cfg, _, _ in runs):
-        raise ValueError("run_detect_shared: the runs must have the same io configuration")
-    return run_shared(log_path, runs[0][0].io,
-                      [_stage_run(log_path, cfg, method, out, False) for cfg, method, out in runs])
+    return run_shared(log_path, [_stage_run(log_path, cfg, method, out, False) for cfg, method, out in runs])
 
 
 class _TumWriter:

@@ -165,10 +165,10 @@ def test_bad_logs_are_one_line_errors(tmp_path):
 
 
 def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_nothing(spin_log, tmp_path, monkeypatch):
-    from evproc.cli import compensate as compensate_cli
+    from evproc.cli import common
     from tests.cli.test_detect import _full_disk_on
 
-    _full_disk_on(monkeypatch, compensate_cli, "windows.csv")
+    _full_disk_on(monkeypatch, common, "windows.csv")
     out = tmp_path / "out"
     code, _, err = run("compensate", spin_log, "--out", out)
     assert code == 3 and "No space left on device" in err and "Traceback" not in err and "internal" not in err

@@ -224,7 +224,7 @@ def _no_reader_process(tmp_path: Path) -> Path:
 
 
 def _full_disk_on(monkeypatch, module, name: str, folder: Path | None = None) -> None:
-    """`open` in `module` fails with ENOSPC for a file called `name` (in `folder`, if given)."""
+    """`open` in `module` (where the output folders are set up) fails with ENOSPC for a file called `name` (in `folder`, if given)."""
     import builtins
     import errno
 
@@ -240,9 +240,9 @@ def _full_disk_on(monkeypatch, module, name: str, folder: Path | None = None) ->
 
 
 def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_nothing(ball_log, tmp_path, monkeypatch):
-    from evproc.cli import detect as detect_cli
+    from evproc.cli import common
 
-    _full_disk_on(monkeypatch, detect_cli, "tracks.csv")
+    _full_disk_on(monkeypatch, common, "tracks.csv")
     out = tmp_path / "out"
     code, _, err = run("detect", ball_log, "--out", out)
     assert code == 3 and "No space left on device" in err and "Traceback" not in err and "internal" not in err
@@ -250,11 +250,12 @@ def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_no
 
 
 def test_in_shared_runs_an_output_that_cannot_be_opened_fails_its_run_only(ball_log, tmp_path, monkeypatch):
+    from evproc.cli import common
     from evproc.cli import detect as detect_cli
 
     outs = [tmp_path / f"r{k}" for k in range(3)]
     runs = _shared_runs(ball_log, outs, method=["none", "linear", "nonlinear"])
-    _full_disk_on(monkeypatch, detect_cli, "tracks.csv", outs[1])
+    _full_disk_on(monkeypatch, common, "tracks.csv", outs[1])
     results = detect_cli.run_detect_shared(ball_log, runs)
     assert "No space left" in str(results[1][0]) and not outs[1].exists()
     assert [isinstance(r[0], dict) for r in results] == [True, False, True]
