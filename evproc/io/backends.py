@@ -492,9 +492,17 @@ class SqliteBackend(Backend):
         self._dbs = []
         self.topics = {}
         self._ids: list[dict[int, str]] = []
-        starts, ends = [], []
         self._copies: list[Path] = []
+        try:
+            self._open_files(files)
+        except BaseException:
+            self.close()  # the connections opened so far, and the temporary copies of truncated files
+            raise
+
+    def _open_files(self, files: list[Path]) -> None:
+        starts, ends = [], []
         for path in files:
+            db = None
             try:
                 db = _connect_ro(path)
                 try:
@@ -535,8 +543,12 @@ class SqliteBackend(Backend):
                         self.topics[ids[tid]].count += count
                         starts.append(tmin)
                         ends.append(tmax)
-            except _DB_ERRORS as exc:
-                raise LogFormatError(f"not a readable rosbag2 sqlite3 file: {exc}", path) from None
+            except BaseException as exc:
+                if db is not None:
+                    db.close()
+                if isinstance(exc, _DB_ERRORS):
+                    raise LogFormatError(f"not a readable rosbag2 sqlite3 file: {exc}", path) from None
+                raise
             self._dbs.append(db)
             self._ids.append(ids)
         self.start_ns = int(min(starts)) if starts else 0

@@ -4,6 +4,7 @@ lost; random corruption gives a result or an `EvprocError`, never another except
 from __future__ import annotations
 
 import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -70,6 +71,9 @@ def corruption(draw):
 def test_random_corruption_never_escapes(tmp_path_factory, kind, damage):
     small = make_content(seed=4, messages_n=5, per_message=50)
     base = tmp_path_factory.mktemp("c")
+    scratch, saved = base / "tmp", tempfile.tempdir
+    scratch.mkdir()
+    tempfile.tempdir = str(scratch)  # where the reader's temporary copies (a truncated .db3) go
     try:
         path, storage = _write(kind, base, small)
         target = storage or path
@@ -85,7 +89,9 @@ def test_random_corruption_never_escapes(tmp_path_factory, kind, damage):
                 log.count_events()
         except EvprocError:
             pass
+        assert not list(scratch.iterdir())  # nothing left behind, whether the open failed or not
     finally:
+        tempfile.tempdir = saved
         shutil.rmtree(base, ignore_errors=True)
 
 
