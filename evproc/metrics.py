@@ -43,12 +43,14 @@ def event_confusion(
     `labels`: per event; `dynamic`: H×W bool.
     """
     h, w = dynamic.shape
-    idx, inside = pixel_index(x, y, w, h)
     labels = np.asarray(labels)
-    pred = np.zeros(labels.shape, dtype=bool)
-    pred[inside] = dynamic.ravel()[idx[inside]]
     keep = (labels != LABEL_NOISE) & (labels != LABEL_MISSING)
     truth = (labels != LABEL_STATIC) & keep
+    if not dynamic.any():  # most windows: nothing predicted dynamic
+        return 0, 0, int(np.count_nonzero(truth))
+    idx, inside = pixel_index(x, y, w, h)
+    pred = np.zeros(labels.shape, dtype=bool)
+    pred[inside] = dynamic.ravel()[idx[inside]]
     pred &= keep
     tp = int(np.count_nonzero(pred & truth))
     fp = int(np.count_nonzero(pred & ~truth))
@@ -60,6 +62,8 @@ def present_obstacles(labels: np.ndarray, min_events: int) -> dict[int, int]:
     """Obstacle id → event count, for the obstacles with at least `min_events` events."""
     labels = np.asarray(labels)
     obstacle = (labels != LABEL_NOISE) & (labels != LABEL_STATIC) & (labels != LABEL_MISSING)
+    if not obstacle.any():
+        return {}
     ids, counts = np.unique(labels[obstacle], return_counts=True)
     return {int(i): int(c) for i, c in zip(ids, counts, strict=True) if c >= min_events}
 
@@ -74,6 +78,8 @@ def match_detections(
     """For each detection, the obstacle id owning ≥ `majority_fraction` of the events inside its
     rectangle, noise included (event positions rounded to the nearest pixel; events of unknown
     label left out), else None."""
+    if not detections:
+        return []
     labels = np.asarray(labels)
     keep = labels != LABEL_MISSING
     xr = np.rint(np.asarray(x, dtype=np.float64)[keep])

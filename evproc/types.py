@@ -105,13 +105,47 @@ class ImuSample:
     accel_imu: np.ndarray
 
 
-@dataclass(frozen=True, slots=True)
 class DepthFrame:
-    """A depth image in metres (float32, NaN where invalid), in the depth camera's optical frame."""
+    """A depth image in metres (float32, NaN where invalid), in the depth camera's optical frame.
 
-    t_ns: int
-    frame_id: str
-    depth_m: np.ndarray
+    A frame decoded from a 16UC1 image (millimetres, 0 = invalid) may hold the millimetres only
+    (`from_millimetres`): `depth_m` is then computed on first use, and a pickled frame carries the
+    uint16 millimetres until then (half the bytes from the reader process, converted where used).
+    """
+
+    __slots__ = ("_depth_m", "_mm", "frame_id", "t_ns")
+
+    def __init__(self, t_ns: int, frame_id: str, depth_m: np.ndarray) -> None:
+        self.t_ns = t_ns
+        self.frame_id = frame_id
+        self._depth_m: np.ndarray | None = depth_m
+        self._mm: np.ndarray | None = None
+
+    @classmethod
+    def from_millimetres(cls, t_ns: int, frame_id: str, mm: np.ndarray) -> DepthFrame:
+        """A frame of uint16 millimetres (H×W, 0 where invalid), converted to metres when used."""
+        frame = cls(t_ns, frame_id, None)  # type: ignore[arg-type]
+        frame._mm = mm
+        return frame
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        if self._depth_m is None:
+            mm = self._mm
+            depth = mm.astype(np.float32)
+            depth *= np.float32(1e-3)
+            np.copyto(depth, np.float32(np.nan), where=mm == 0)
+            self._depth_m, self._mm = depth, None
+        return self._depth_m
+
+    def __reduce__(self) -> tuple[object, tuple[object, ...]]:
+        if self._depth_m is None:
+            return DepthFrame.from_millimetres, (self.t_ns, self.frame_id, self._mm)
+        return DepthFrame, (self.t_ns, self.frame_id, self._depth_m)
+
+    def __repr__(self) -> str:
+        shape = (self._depth_m if self._depth_m is not None else self._mm).shape
+        return f"DepthFrame(t_ns={self.t_ns}, frame_id={self.frame_id!r}, shape={shape})"
 
 
 @dataclass(frozen=True, slots=True)

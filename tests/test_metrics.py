@@ -31,12 +31,15 @@ def test_event_confusion_by_hand():
     # dynamic events: idx 0 (obst, TP), 1 (obst, TP), 2 (static, FP), 5 (noise, excluded), 7 (TP)
     # obstacle events off dynamic pixels: idx 3 (FN), idx 6 outside the image (FN)
     assert event_confusion(x, y, lab, dynamic) == (3, 1, 2)
+    # nothing dynamic (the shortcut most windows take): every obstacle event is missed, noise excluded
+    assert event_confusion(x, y, lab, np.zeros_like(dynamic)) == (0, 0, 5)
 
 
 def test_present_obstacles_threshold():
     lab = np.array([3] * 20 + [4] * 19 + [0] * 50 + [NOISE] * 30, dtype=np.uint16)
     assert present_obstacles(lab, 20) == {3: 20}
     assert present_obstacles(lab, 19) == {3: 20, 4: 19}
+    assert present_obstacles(lab[39:], 1) == {}  # static and noise only
 
 
 def test_match_detections_majority():
@@ -58,6 +61,7 @@ def test_match_detections_majority():
     dets = [_det(gx, 20, 4, 4) for gx, _lab in groups] + [_det(130, 20, 4, 4)]  # the last one empty
     assert match_detections(x, y, lab, dets, 0.5) == [1, None, None, None, 5, 7, None]
     assert match_detections(x, y, lab, dets, 0.6) == [1, None, None, None, None, None, None]
+    assert match_detections(x, y, lab, [], 0.5) == []
 
 
 def _track(tid, p, v, det_index, misses=0):

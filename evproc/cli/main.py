@@ -76,9 +76,19 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise _Terminated()
 
 
+ONE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+"""Thread pools of numpy's BLAS and OpenCV, one thread each unless the environment says otherwise:
+evproc runs its work in processes (the reader process, sweep workers), one per core, and a
+library's second thread only competes with them (OpenCV's blur of a 240×180 image took 155 µs
+with 2 threads against 88 µs with one, on 2 cores)."""
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI and map errors to exit codes (SIGTERM: cleaned up, exit 143)."""
     import signal
+
+    for name in ONE_THREAD_ENV:  # read when numpy and cv2 are first imported, which is later
+        os.environ.setdefault(name, "1")
 
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:

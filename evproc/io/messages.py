@@ -140,13 +140,10 @@ def depth_from_image(t_ns: int, frame_id: str, encoding: str, is_bigendian: bool
         raise DecodeError(f"depth image data too short for {w}x{h} (step {step}, {data.size} bytes)")
     rows = data[: step * h].reshape(h, step)[:, : w * dtype.itemsize]
     img = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
-    if dtype.kind == "u":
-        depth = img.astype(np.float32)
-        depth *= np.float32(1e-3)
-        np.copyto(depth, np.float32(np.nan), where=img == 0)
-    else:
-        depth = img.astype(np.float32)
-        np.copyto(depth, np.float32(np.nan), where=~((depth > 0) & (depth < np.inf)))
+    if dtype.kind == "u":  # millimetres (a copy, native order): metres when first used
+        return DepthFrame.from_millimetres(t_ns, frame_id, img.astype(np.uint16))
+    depth = img.astype(np.float32)
+    np.copyto(depth, np.float32(np.nan), where=~((depth > 0) & (depth < np.inf)))
     return DepthFrame(t_ns=t_ns, frame_id=frame_id, depth_m=depth)
 
 

@@ -1,0 +1,32 @@
+"""Shared data types: a depth frame of millimetres converts when used and pickles compactly."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+
+from evproc.types import DepthFrame
+
+
+def test_depth_frame_of_millimetres_converts_when_used():
+    mm = np.array([[0, 1000], [2500, 65535]], dtype=np.uint16)
+    frame = DepthFrame.from_millimetres(7, "depth_optical", mm)
+    assert "shape=(2, 2)" in repr(frame)
+    sent = pickle.dumps(frame, protocol=5)
+    full = DepthFrame.from_millimetres(0, "d", np.ones((180, 240), np.uint16))
+    assert len(pickle.dumps(full)) < 0.55 * len(pickle.dumps(DepthFrame(0, "d", full.depth_m)))  # half the bytes
+    for f in (frame, pickle.loads(sent)):  # the same metres here and after the trip
+        assert (f.t_ns, f.frame_id) == (7, "depth_optical")
+        assert f.depth_m.dtype == np.float32
+        np.testing.assert_array_equal(f.depth_m, np.array([[np.nan, 1.0], [2.5, 65.535]], np.float32))
+    used = pickle.loads(pickle.dumps(frame, protocol=5))  # once converted, the metres travel
+    np.testing.assert_array_equal(used.depth_m, frame.depth_m)
+    assert frame.depth_m is frame.depth_m  # converted once
+
+
+def test_depth_frame_of_metres_is_kept_as_given():
+    d = np.full((3, 4), 2.0, np.float32)
+    frame = DepthFrame(t_ns=1, frame_id="d", depth_m=d)
+    assert frame.depth_m is d
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(frame)).depth_m, d)
