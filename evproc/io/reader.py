@@ -29,8 +29,10 @@ from evproc.io.typestore import (
     ROS2_STORE,
     add_missing,
     bundled_types,
+    defines_all,
     embedded_types,
     log_typestore,
+    reference_types,
     same_definitions,
 )
 from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
@@ -141,12 +143,23 @@ class Log:
 
     # -- set-up ----------------------------------------------------------------------------------
     def _build_typestore(self) -> Any:
-        from rosbags.typesys import get_typestore
+        """The log's own definitions, over rosbags' store of its ROS version where they leave a
+        type of one of its topics undefined (a ROS 2 bag before Iron records none)."""
+        from rosbags.typesys import Stores, get_typestore
 
         embedded = {
             t.msgtype: (t.definition, t.definition_encoding) for t in self.topics.values() if t.definition
         }
-        store = log_typestore(get_typestore(ROS2_STORE if self.cdr else ROS1_STORE), embedded_types(embedded))
+        types = embedded_types(embedded)
+        store = None
+        if types and defines_all(types, {t.msgtype for t in self.topics.values()}):
+            store = get_typestore(Stores.EMPTY)  # importing rosbags' full store would take 55–65 ms
+            try:
+                store.register(types)  # type: ignore[arg-type]
+            except Exception:  # noqa: BLE001 - rosbags' classes: then as a log that defines too little
+                store = None
+        if store is None:
+            store = log_typestore(get_typestore(ROS2_STORE if self.cdr else ROS1_STORE), types)
         add_missing(store, bundled_types())
         return store
 
@@ -161,9 +174,7 @@ class Log:
 
     def _std_layout_is_known(self) -> dict[str, bool]:
         """Per `std_codecs` type: does the log define it (and its parts) as rosbags' store does?"""
-        from rosbags.typesys import get_typestore
-
-        return std_codecs.layout_is_standard(self.typestore, get_typestore(ROS2_STORE if self.cdr else ROS1_STORE))
+        return std_codecs.layout_is_standard(self.typestore, reference_types(2 if self.cdr else 1))
 
     def _topics_of(self, *msgtypes: str) -> list[str]:
         return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]

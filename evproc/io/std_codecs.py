@@ -60,15 +60,19 @@ LAYOUT_TYPES = {
                         "sensor_msgs/msg/CompressedImage", "visualization_msgs/msg/UVCoordinate",
                         "visualization_msgs/msg/MeshFile"),
 }  # fmt: skip
-"""Types a fast decoder assumes. Those the reference store lacks (ROS 1 has no MeshFile) are not
+"""Types a fast decoder assumes. Those the reference lacks (ROS 1 has no MeshFile) are not
 compared: the compared type that would hold them is then defined without them."""
+REFERENCE_TYPES = tuple(LAYOUT_TYPES)
+"""The fast types, whose definitions (with their dependencies) are bundled as the reference
+(`typestore.reference_types`)."""
 _IMU = {e: struct.Struct(e + "37d") for e in "<>"}
 _ODOM = {e: struct.Struct(e + "85d") for e in "<>"}
 
 
 def layout_is_standard(store: Any, reference: Any) -> dict[str, bool]:
-    """Per fast type: are the definitions in `store` (the log's) those of `reference` (rosbags' store)?"""
-    ref = reference.fielddefs
+    """Per fast type: are the definitions in `store` (the log's) those of `reference` (rosbags'
+    store, or its field definitions as `typestore.reference_types` gives them)?"""
+    ref = getattr(reference, "fielddefs", reference)
     return {msgtype: same_definitions(store.fielddefs, ref, [n for n in names if n in ref])
             for msgtype, names in LAYOUT_TYPES.items()}
 

@@ -13,6 +13,7 @@ from collections.abc import Iterable, Mapping
 from importlib import resources
 from typing import Any
 
+from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -22,15 +23,52 @@ ROS2_STORE = Stores.ROS2_HUMBLE
 ROS1_STORE = Stores.ROS1_NOETIC
 
 
-def bundled_types() -> dict[str, object]:
-    """Field definitions of the bundled `.msg` files, keyed `pkg/msg/Type`."""
+def _parse_folder(folder: Any) -> dict[str, object]:
+    """Field definitions of the `pkg__Type.msg` files of `folder`, keyed `pkg/msg/Type`."""
     types: dict[str, object] = {}
-    for entry in sorted(resources.files("evproc.io").joinpath("msgdefs").iterdir(), key=str):
+    for entry in sorted(folder.iterdir(), key=str):
         if not entry.name.endswith(".msg"):
             continue
         pkg, name = entry.name[:-4].split("__")
         types.update(get_types_from_msg(entry.read_text(), f"{pkg}/msg/{name}"))
     return types
+
+
+@functools.cache
+def bundled_types() -> Mapping[str, object]:
+    """Field definitions of the bundled `.msg` files, keyed `pkg/msg/Type` (parsed once; read only)."""
+    return _parse_folder(resources.files("evproc.io").joinpath("msgdefs"))
+
+
+@functools.cache
+def reference_types(ros_version: int) -> Mapping[str, object]:
+    """Field definitions of rosbags' ROS 1 Noetic (1) or ROS 2 Humble (2) store for the types the
+    fast codecs assume, with their dependencies (`std_codecs.REFERENCE_TYPES`), from the bundled
+    copies of their definitions (`msgdefs/reference/`; `tools/msgdefs_reference.py` writes them,
+    a test checks they equal the stores): importing a store takes 55–65 ms, parsing these ~8 ms."""
+    return _parse_folder(resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}"))
+
+
+_BUILTIN_TYPES = frozenset({"builtin_interfaces/msg/Time", "builtin_interfaces/msg/Duration"})
+"""Types every store has (`Stores.EMPTY`)."""
+
+
+def defines_all(types: Mapping[str, Any], names: Iterable[str]) -> bool:
+    """Do the field definitions `types` hold each of `names` and every type their fields use?"""
+    todo, seen = list(names), set(_BUILTIN_TYPES)
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        if name not in types:
+            return False
+        seen.add(name)
+        for _field, (kind, detail) in types[name][1]:
+            while kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):  # (element type, size)
+                (kind, detail), _size = detail
+            if kind == Nodetype.NAME:
+                todo.append(detail)
+    return True
 
 
 def _build(store: Stores) -> Typestore:

@@ -1,0 +1,35 @@
+"""Write `evproc/io/msgdefs/reference/ros{1,2}/`: the definitions (with their dependencies) of the
+standard types the fast codecs of `evproc.io.std_codecs` assume, generated from rosbags' ROS 1 Noetic
+and ROS 2 Humble stores. The reader compares a log's definitions with these instead of importing
+a whole store (55–65 ms). `tests/io/test_typestore.py` fails when they no longer equal the stores
+(after a rosbags update): then run `python tools/msgdefs_reference.py` again.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rosbags.typesys import get_typestore
+
+from evproc.io.std_codecs import REFERENCE_TYPES
+from evproc.io.typestore import ROS1_STORE, ROS2_STORE
+
+OUT = Path(__file__).resolve().parents[1] / "evproc" / "io" / "msgdefs" / "reference"
+
+
+def main() -> None:
+    for version, store in ((1, ROS1_STORE), (2, ROS2_STORE)):
+        typestore = get_typestore(store)
+        folder = OUT / f"ros{version}"
+        folder.mkdir(parents=True, exist_ok=True)
+        for old in folder.glob("*.msg"):
+            old.unlink()
+        for msgtype in REFERENCE_TYPES:
+            text, _md5 = typestore.generate_msgdef(msgtype, ros_version=version)
+            pkg, _msg, name = msgtype.split("/")
+            (folder / f"{pkg}__{name}.msg").write_text(text)
+            print(f"wrote {folder / f'{pkg}__{name}.msg'}")
+
+
+if __name__ == "__main__":
+    main()
