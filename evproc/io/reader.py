@@ -550,15 +550,16 @@ class Log:
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             yield from self._items(by_topic[topic], topic, t_ns, raw)
 
-    def _items(self, kinds: list[str], topic: str, t_ns: int, raw: bytes | memoryview) -> Iterator[tuple[str, Any]]:
-        """`(kind, item)` of one raw message for each kind read from its topic."""
+    def _items(self, kinds: list[str], topic: str, t_ns: int, raw: bytes | memoryview) -> list[tuple[str, Any]]:
+        """`(kind, item)` of one raw message for each kind read from its topic (a list: a generator
+        per message costs more, 33 000 messages per 10 s)."""
+        items = []
         for kind in kinds:
             try:
-                item = self._convert(kind, topic, t_ns, raw)
+                items.append((kind, self._convert(kind, topic, t_ns, raw)))
             except InputError as exc:  # a message that cannot be used (DecodeError, bad quaternion, ...)
                 self._skip(topic, exc)
-                continue
-            yield kind, item
+        return items
 
     def _skip(self, topic: str, exc: InputError, n: int = 1) -> None:
         bad = self.stats.undecodable_messages
