@@ -107,44 +107,52 @@ class ImuSample:
 
 class DepthFrame:
     """A depth image in metres (float32, NaN where invalid), in the depth camera's optical frame.
+    Read-only, like the other types here.
 
     A frame decoded from a 16UC1 image (millimetres, 0 = invalid) may hold the millimetres only
-    (`from_millimetres`): `depth_m` is then computed on first use, and a pickled frame carries the
-    uint16 millimetres until then (half the bytes from the reader process, converted where used).
+    (`from_millimetres`): `depth_m` is computed on first use, and a pickled frame carries the
+    uint16 millimetres (half the bytes from the reader process, converted where they are used).
     """
 
     __slots__ = ("_depth_m", "_mm", "frame_id", "t_ns")
+    t_ns: int
+    frame_id: str
 
     def __init__(self, t_ns: int, frame_id: str, depth_m: np.ndarray) -> None:
-        self.t_ns = t_ns
-        self.frame_id = frame_id
-        self._depth_m: np.ndarray | None = depth_m
-        self._mm: np.ndarray | None = None
+        _set = object.__setattr__
+        _set(self, "t_ns", t_ns)
+        _set(self, "frame_id", frame_id)
+        _set(self, "_depth_m", depth_m)
+        _set(self, "_mm", None)
 
     @classmethod
     def from_millimetres(cls, t_ns: int, frame_id: str, mm: np.ndarray) -> DepthFrame:
         """A frame of uint16 millimetres (H×W, 0 where invalid), converted to metres when used."""
         frame = cls(t_ns, frame_id, None)  # type: ignore[arg-type]
-        frame._mm = mm
+        object.__setattr__(frame, "_mm", mm)
         return frame
 
     @property
     def depth_m(self) -> np.ndarray:
-        if self._depth_m is None:
+        depth = self._depth_m
+        if depth is None:  # (the millimetres stay: a concurrent first use computes the same)
             mm = self._mm
             depth = mm.astype(np.float32)
             depth *= np.float32(1e-3)
             np.copyto(depth, np.float32(np.nan), where=mm == 0)
-            self._depth_m, self._mm = depth, None
-        return self._depth_m
+            object.__setattr__(self, "_depth_m", depth)
+        return depth
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"DepthFrame is read-only: cannot set {name}")
 
     def __reduce__(self) -> tuple[object, tuple[object, ...]]:
-        if self._depth_m is None:
+        if self._mm is not None:
             return DepthFrame.from_millimetres, (self.t_ns, self.frame_id, self._mm)
         return DepthFrame, (self.t_ns, self.frame_id, self._depth_m)
 
     def __repr__(self) -> str:
-        shape = (self._depth_m if self._depth_m is not None else self._mm).shape
+        shape = (self._mm if self._mm is not None else self._depth_m).shape
         return f"DepthFrame(t_ns={self.t_ns}, frame_id={self.frame_id!r}, shape={shape})"
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pickle
 
 import numpy as np
+import pytest
 
 from evproc.types import DepthFrame
 
@@ -20,9 +21,11 @@ def test_depth_frame_of_millimetres_converts_when_used():
         assert (f.t_ns, f.frame_id) == (7, "depth_optical")
         assert f.depth_m.dtype == np.float32
         np.testing.assert_array_equal(f.depth_m, np.array([[np.nan, 1.0], [2.5, 65.535]], np.float32))
-    used = pickle.loads(pickle.dumps(frame, protocol=5))  # once converted, the metres travel
+    used = pickle.loads(pickle.dumps(frame, protocol=5))  # still the millimetres once converted
     np.testing.assert_array_equal(used.depth_m, frame.depth_m)
     assert frame.depth_m is frame.depth_m  # converted once
+    with pytest.raises(AttributeError):
+        frame.t_ns = 8  # read-only, like the dataclasses beside it
 
 
 def test_depth_frame_of_metres_is_kept_as_given():

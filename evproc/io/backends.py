@@ -572,7 +572,14 @@ class SqliteBackend(Backend):
                 while block := src.read(1 << 20):
                     dst.write(block)
         self._damaged.add(path)
-        return _connect_ro(copy)
+        db = _connect_ro(copy)
+        db.execute("PRAGMA schema_version").fetchone()  # the file is open from here on
+        try:  # gone from the disk now (POSIX keeps an open file readable): nothing can leak it later,
+            copy.unlink()  # not even a reader process that is terminated
+            self._copies.remove(copy)
+        except OSError:  # an open file cannot be removed (Windows): removed on close
+            pass
+        return db
 
     def _scan_damaged(self, db: sqlite3.Connection, path: Path, exc: Exception) -> list[tuple[int, int, int, int]]:
         """Per-topic (id, count, min, max) of the rows readable in storage order before the damage."""

@@ -29,11 +29,10 @@ from evproc.io.typestore import (
     ROS2_STORE,
     add_missing,
     bundled_types,
-    defines_all,
     embedded_types,
-    log_typestore,
     reference_types,
     same_definitions,
+    typestore_for_log,
 )
 from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
 
@@ -145,21 +144,11 @@ class Log:
     def _build_typestore(self) -> Any:
         """The log's own definitions, over rosbags' store of its ROS version where they leave a
         type of one of its topics undefined (a ROS 2 bag before Iron records none)."""
-        from rosbags.typesys import Stores, get_typestore
-
         embedded = {
             t.msgtype: (t.definition, t.definition_encoding) for t in self.topics.values() if t.definition
         }
-        types = embedded_types(embedded)
-        store = None
-        if types and defines_all(types, {t.msgtype for t in self.topics.values()}):
-            store = get_typestore(Stores.EMPTY)  # importing rosbags' full store would take 55–65 ms
-            try:
-                store.register(types)  # type: ignore[arg-type]
-            except Exception:  # noqa: BLE001 - rosbags' classes: then as a log that defines too little
-                store = None
-        if store is None:
-            store = log_typestore(get_typestore(ROS2_STORE if self.cdr else ROS1_STORE), types)
+        store = typestore_for_log(embedded_types(embedded), {t.msgtype for t in self.topics.values()},
+                                  ROS2_STORE if self.cdr else ROS1_STORE)
         add_missing(store, bundled_types())
         return store
 
@@ -683,3 +672,6 @@ def open_log(path: str | Path, io_config: IoConfig | None = None) -> Log:
     except Exception as exc:
         backend.close()
         raise LogFormatError(f"cannot read the log: {type(exc).__name__}: {exc}", path) from None
+    except BaseException:  # Ctrl-C, SIGTERM: nothing left open
+        backend.close()
+        raise

@@ -23,7 +23,7 @@ In CDR the float64 block is 8-aligned relative to the payload; in ROS 1 it is pa
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -69,10 +69,10 @@ _IMU = {e: struct.Struct(e + "37d") for e in "<>"}
 _ODOM = {e: struct.Struct(e + "85d") for e in "<>"}
 
 
-def layout_is_standard(store: Any, reference: Any) -> dict[str, bool]:
-    """Per fast type: are the definitions in `store` (the log's) those of `reference` (rosbags'
-    store, or its field definitions as `typestore.reference_types` gives them)?"""
-    ref = getattr(reference, "fielddefs", reference)
+def layout_is_standard(store: Any, reference: Mapping[str, Any]) -> dict[str, bool]:
+    """Per fast type: are the definitions in `store` (the log's) those of `reference` (field
+    definitions of rosbags' store of the log's ROS version: `typestore.reference_types`)?"""
+    ref = reference
     return {msgtype: same_definitions(store.fielddefs, ref, [n for n in names if n in ref])
             for msgtype, names in LAYOUT_TYPES.items()}
 

@@ -11,6 +11,7 @@ import logging
 import re
 from collections.abc import Iterable, Mapping
 from importlib import resources
+from types import MappingProxyType
 from typing import Any
 
 from rosbags.interfaces import Nodetype
@@ -36,8 +37,8 @@ def _parse_folder(folder: Any) -> dict[str, object]:
 
 @functools.cache
 def bundled_types() -> Mapping[str, object]:
-    """Field definitions of the bundled `.msg` files, keyed `pkg/msg/Type` (parsed once; read only)."""
-    return _parse_folder(resources.files("evproc.io").joinpath("msgdefs"))
+    """Field definitions of the bundled `.msg` files, keyed `pkg/msg/Type` (parsed once, read-only)."""
+    return MappingProxyType(_parse_folder(resources.files("evproc.io").joinpath("msgdefs")))
 
 
 @functools.cache
@@ -46,7 +47,7 @@ def reference_types(ros_version: int) -> Mapping[str, object]:
     fast codecs assume, with their dependencies (`std_codecs.REFERENCE_TYPES`), from the bundled
     copies of their definitions (`msgdefs/reference/`; `tools/msgdefs_reference.py` writes them,
     a test checks they equal the stores): importing a store takes 55–65 ms, parsing these ~8 ms."""
-    return _parse_folder(resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}"))
+    return MappingProxyType(_parse_folder(resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}")))
 
 
 _BUILTIN_TYPES = frozenset({"builtin_interfaces/msg/Time", "builtin_interfaces/msg/Duration"})
@@ -86,7 +87,7 @@ def same_definitions(defs: Mapping[str, Any], reference: Mapping[str, Any], name
     )
 
 
-def add_missing(typestore: Typestore, types: dict[str, object]) -> None:
+def add_missing(typestore: Typestore, types: Mapping[str, object]) -> None:
     """Register the `types` the store does not know yet (known ones keep the store's definition)."""
     typestore.register({k: v for k, v in types.items() if k not in typestore.fielddefs})  # type: ignore[arg-type]
 
@@ -155,15 +156,12 @@ def log_typestore(base: Typestore, embedded: dict[str, object]) -> Typestore:
     own definitions, which describe its bytes and so take precedence where they differ (a ROS 2
     Foxy `Marker` has no texture fields); `base` itself when none differs (the usual case: no
     copy of its 150 types)."""
-    from rosbags.typesys import Stores, get_typestore
-
     differ = [n for n in embedded if n in base.fielddefs and not same_definitions(embedded, base.fielddefs, [n])]
     if not differ:
         add_missing(base, embedded)
         return base
-    store = get_typestore(Stores.EMPTY)
     try:
-        store.register(embedded)  # type: ignore[arg-type]
+        store = _own_store(embedded)
     except Exception as exc:  # noqa: BLE001 - rosbags' classes; the store's definitions then
         logger.warning("cannot use the log's own definitions of %s: %s", ", ".join(sorted(differ)), exc)
         add_missing(base, embedded)
@@ -171,3 +169,23 @@ def log_typestore(base: Typestore, embedded: dict[str, object]) -> Typestore:
     logger.debug("the log redefines %s: its own definitions are used", ", ".join(sorted(differ)))
     add_missing(store, dict(base.fielddefs))
     return store
+
+
+def _own_store(types: dict[str, object]) -> Typestore:
+    """An empty store (builtin Time and Duration) with `types`; rosbags' exceptions when it refuses them."""
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)  # type: ignore[arg-type]
+    return store
+
+
+def typestore_for_log(embedded: dict[str, object], msgtypes: Iterable[str], ros_store: Stores) -> Typestore:
+    """The store to decode a log with, from its own definitions `embedded` (`embedded_types`):
+    those alone when they define every type of its topics (`msgtypes`) and what these use, else
+    rosbags' `ros_store` with them on top (`log_typestore`; a ROS 2 bag before Iron records no
+    definitions). Importing a rosbags store takes 55–65 ms."""
+    if embedded and defines_all(embedded, msgtypes):
+        try:
+            return _own_store(embedded)
+        except Exception:  # noqa: BLE001, S110 - rosbags' classes: then as a log that defines too little
+            pass
+    return log_typestore(get_typestore(ros_store), embedded)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -173,3 +174,24 @@ def test_shared_recordings_info_and_export(tmp_path, name, size, off, on, trigge
         assert sorted(set(data["trigger_polarity"].tolist())) == [-1, 1]
     else:
         assert "trigger_t_ns" not in data
+
+
+def test_one_library_thread_per_process_unless_told():
+    """The entry point sets numpy's BLAS and OpenCV to one thread each before they are imported
+    (it imports neither itself), and keeps a value the environment already gives."""
+    code = (
+        "import os, sys\n"
+        "from evproc.cli.main import main\n"
+        "assert 'numpy' not in sys.modules and 'cv2' not in sys.modules\n"
+        "try:\n"
+        "    main(['--version'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "import cv2\n"
+        "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'], cv2.getNumThreads())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                                             "OPENCV_FOR_THREADS_NUM")}
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                         env={**env, "OMP_NUM_THREADS": "2"}).stdout.split()
+    assert out[-3:] == ["1", "2", "1"]

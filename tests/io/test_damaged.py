@@ -40,7 +40,10 @@ def content():
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_truncated_reads_the_intact_part(tmp_path, content, kind, caplog):
+def test_truncated_reads_the_intact_part(tmp_path, content, kind, caplog, monkeypatch):
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))  # where a truncated .db3's copy is made
     path, storage = _write(kind, tmp_path, content)
     with open_log(path) as log:
         full = _events(log)
@@ -49,6 +52,8 @@ def test_truncated_reads_the_intact_part(tmp_path, content, kind, caplog):
     data = target.read_bytes()
     target.write_bytes(data[: int(len(data) * 0.7)])
     with caplog.at_level("WARNING"), open_log(path) as log:
+        # the copy is already off the disk while it is read: a reader process killed now leaks nothing
+        assert not list(scratch.iterdir())
         part = _events(log)
         assert log.damage and "could not be read" in log.damage or "lost" in log.damage
     assert any("damaged" in r.message for r in caplog.records)

@@ -95,11 +95,11 @@ def test_truncated_padded_and_zero_quaternion():
 def test_layout_check_refuses_a_changed_definition():
     from rosbags.typesys import get_types_from_msg
 
-    assert std_codecs.layout_is_standard(ROS2, ROS2) == dict.fromkeys(std_codecs.LAYOUT_TYPES, True)
+    assert std_codecs.layout_is_standard(ROS2, ROS2.fielddefs) == dict.fromkeys(std_codecs.LAYOUT_TYPES, True)
     store = get_typestore(Stores.EMPTY)  # a log that reuses the name with another layout
     store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.ODOMETRY_TYPE]})
     store.register(get_types_from_msg("std_msgs/Header header\nfloat32[4] orientation", std_codecs.IMU_TYPE))
-    assert std_codecs.layout_is_standard(store, ROS2) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True,
+    assert std_codecs.layout_is_standard(store, ROS2.fielddefs) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True,
                                                           std_codecs.IMAGE_TYPE: False,
                                                           std_codecs.MARKER_ARRAY_TYPE: False}
 
@@ -212,10 +212,10 @@ def test_obstacles_bad_input_and_layout_check():
             std_codecs.decode_obstacles(raw[:cut], True, 0)
     with pytest.raises(DecodeError, match="size mismatch"):
         std_codecs.decode_obstacles(raw + bytes(8), True, 0)
-    assert std_codecs.layout_is_standard(ROS1, ROS1)[std_codecs.MARKER_ARRAY_TYPE]  # no MeshFile in ROS 1
+    assert std_codecs.layout_is_standard(ROS1, ROS1.fielddefs)[std_codecs.MARKER_ARRAY_TYPE]  # no MeshFile in ROS 1
     # a ROS 2 log with ROS 1's Marker (no texture, no mesh_file) is not read with the ROS 2 layout
     store = get_typestore(Stores.EMPTY)
     marker = "visualization_msgs/msg/Marker"
     store.register({marker: ROS1.fielddefs[marker]})
     store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.MARKER_ARRAY_TYPE] if n != marker})
-    assert not std_codecs.layout_is_standard(store, ROS2)[std_codecs.MARKER_ARRAY_TYPE]
+    assert not std_codecs.layout_is_standard(store, ROS2.fielddefs)[std_codecs.MARKER_ARRAY_TYPE]

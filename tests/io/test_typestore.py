@@ -3,6 +3,7 @@ all its types is decoded without rosbags' store of its ROS version."""
 
 from __future__ import annotations
 
+import sqlite3
 import sys
 
 import pytest
@@ -21,9 +22,7 @@ def test_reference_definitions_equal_rosbags_stores(version, store):
     assert defines_all(ref, REFERENCE_TYPES)
     for name, defs in ref.items():
         assert [tuple(f) for f in defs[1]] == [tuple(f) for f in full[name][1]], name
-    # every type a fast codec assumes that the store has is in the reference when a fast type uses it
-    for names in LAYOUT_TYPES.values():
-        assert defines_all(full, [names[0]]) and names[0] in ref
+    assert set(LAYOUT_TYPES) <= set(ref)  # every fast type, with what it uses
 
 
 def test_defines_all_follows_fields_arrays_and_sequences():
@@ -34,13 +33,19 @@ def test_defines_all_follows_fields_arrays_and_sequences():
     assert not defines_all(ref, ["nav_msgs/msg/Path"])
 
 
-@pytest.mark.parametrize("kind", ["mcap", "rosbag1", "rosbag2-sqlite3"])
+@pytest.mark.parametrize("kind", ["mcap", "rosbag1", "rosbag2-sqlite3", "rosbag2-sqlite3-humble"])
 def test_a_log_defining_its_types_needs_no_rosbags_store(tmp_path, kind, monkeypatch):
-    """MCAP and ROS 1 logs carry their definitions: the reader uses them alone (and the fast
-    codecs); a ROS 2 sqlite3 bag written without definitions takes rosbags' store."""
+    """MCAP, ROS 1 and ROS 2 Iron+ sqlite3 logs carry their definitions: the reader uses them
+    alone (and the fast codecs); a sqlite3 bag of Humble or before records none and takes
+    rosbags' store."""
     content = make_content(seed=3, messages_n=4, per_message=20)
-    if kind == "rosbag2-sqlite3":
+    if kind.startswith("rosbag2-sqlite3"):
         path = write_with_rosbags(tmp_path / "b", "rosbag2-sqlite3", content)
+        if kind.endswith("humble"):
+            db = sqlite3.connect(next(path.glob("*.db3")))
+            db.execute("DROP TABLE message_definitions")
+            db.commit()
+            db.close()
     else:
         path = write_with_evproc(tmp_path / ("l.mcap" if kind == "mcap" else "l.bag"), kind, content)
     for mod in [m for m in sys.modules if m.startswith("rosbags.typesys.stores.") and not m.endswith(".empty")]:
@@ -53,7 +58,5 @@ def test_a_log_defining_its_types_needs_no_rosbags_store(tmp_path, kind, monkeyp
         assert len(items) > 0 and not log.stats.undecodable_messages
         carried = {t.msgtype for t in log.topics.values()} & set(LAYOUT_TYPES)
         assert carried and all(log._std_fast[t] for t in carried)  # the fast codecs for all of them
-    if kind == "rosbag2-sqlite3" and not any(t.definition for t in log.topics.values()):
-        assert imported
-    else:
-        assert not imported
+    assert bool(imported) == kind.endswith("humble"), imported
+    assert any(t.definition for t in log.topics.values()) != kind.endswith("humble")
