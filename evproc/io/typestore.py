@@ -1,7 +1,10 @@
 """Type stores for decoding and encoding ROS messages: rosbags' stores plus evproc's bundled types.
 
 The bundled definitions (`msgdefs/pkg__Type.msg`) cover the event and ground-truth messages that
-rosbags does not ship (and `tf2_msgs/TFMessage`, missing from its ROS 1 store). Definitions embedded in a log are registered on top by the readers.
+rosbags does not ship (and `tf2_msgs/TFMessage`, missing from its ROS 1 store). Definitions
+embedded in a log are used by the readers, alone when they define all of the log's types
+(`typestore_for_log`). `msgdefs/reference/ros{1,2}/` holds copies of rosbags' Noetic and Humble
+definitions of the types evproc's fast codecs assume (`reference_types`).
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ def reference_types(ros_version: int) -> Mapping[str, object]:
     fast codecs assume, with their dependencies (`std_codecs.REFERENCE_TYPES`), from the bundled
     copies of their definitions (`msgdefs/reference/`; `tools/msgdefs_reference.py` writes them,
     a test checks they equal the stores): importing a store takes 55–65 ms, parsing these ~8 ms."""
-    return MappingProxyType(_parse_folder(resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}")))
+    folder = resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}")
+    return MappingProxyType(_parse_folder(folder))
 
 
 _BUILTIN_TYPES = frozenset({"builtin_interfaces/msg/Time", "builtin_interfaces/msg/Duration"})
