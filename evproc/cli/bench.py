@@ -12,7 +12,7 @@ import click
 
 FAST_STAGES = ("decode", "packets", "compensation", "detection", "planning")
 """Run by default (about a minute)."""
-SLOW_STAGES = ("sim", "sweep", "streaming")
+SLOW_STAGES = ("sim", "sweep", "streaming", "realtime")
 """Minutes each (they generate logs): with --stage NAME or --all."""
 
 
@@ -27,7 +27,7 @@ def _format_value(value: float, unit: str) -> str:
 @click.option("--quick", is_flag=True, help="Shorter runs (noisier figures).")
 @click.option("--stage", "stages", multiple=True, type=click.Choice(FAST_STAGES + SLOW_STAGES),
               help="Only these stages (repeatable).")
-@click.option("--all", "all_stages", is_flag=True, help="Every stage, the slow ones (simulator, sweep, streaming) too.")
+@click.option("--all", "all_stages", is_flag=True, help="Every stage, the slow ones (simulator, sweep, streaming, realtime) too.")
 def bench(as_json: bool, quick: bool, stages: tuple[str, ...], all_stages: bool) -> None:
     """Measure each stage's speed, with a reference run in the same process and the paper's figures."""
     from evproc.bench import BenchRow
