@@ -193,6 +193,11 @@ class RunOutput:
         self._stack.__exit__(type(exc), exc, exc.__traceback__)
 
 
+def window_text(c: Any) -> str:
+    """A compensation config's windows for a head line: `10 ms` or `5000-event`."""
+    return f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
+
+
 def shared_note(summary: dict[str, Any]) -> str:
     """`, one read shared by N runs` for a run's head line when it shared its read, else empty."""
     n = summary.get("read_shared_by")

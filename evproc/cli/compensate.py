@@ -16,7 +16,7 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note
+from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -176,7 +176,7 @@ class _CompensateOutput(RunOutput):
                     tw.writerow([_fmt(r.get(c, math.nan)) for c in cols])
             c = pipe.cfg
             caption = (f"Mean pixel event density (events per pixel hit) per motion segment, {self.log_path.name}: "
-                       f"{_window_text(c)} windows, {c.imu_mode}, η = {c.eta:g}, γ = {c.gamma:g} m"
+                       f"{window_text(c)} windows, {c.imu_mode}, η = {c.eta:g}, γ = {c.gamma:g} m"
                        f"{', static-scene events only' if c.static_only else ''}; gains relative to linear.\n\n")
             self.md = density_table_markdown(table, methods) if table else "(no windows)\n"
             (tmp / "density_table.md").write_text(caption + self.md)
@@ -197,7 +197,7 @@ class _CompensateOutput(RunOutput):
         from evproc.pipeline import summary_lines
 
         st, elapsed = pipe.stats, summary["elapsed_s"]
-        head = (f"{self.log_path}: {st.windows} windows ({_window_text(pipe.cfg)}), {st.events} events compensated "
+        head = (f"{self.log_path}: {st.windows} windows ({window_text(pipe.cfg)}), {st.events} events compensated "
                 f"with {', '.join(self.methods)} in {elapsed:.1f} s ({st.events / max(elapsed, 1e-9) / 1e6:.2f} "
                 f"Mev/s{shared_note(summary)})")
         err = [f"evproc: compensate: {line}" for line in [head, *summary_lines(summary, pipe.cfg), *reader_lines]]
@@ -205,10 +205,6 @@ class _CompensateOutput(RunOutput):
         wrote = (f"wrote {self.out}/ (density.csv, density_table.csv, density_table.md, windows.csv, summary.json, "
                  f"config.yaml{f', {len(images)} images' if images else ''})")
         return err, [self.md.rstrip("\n"), wrote]
-
-
-def _window_text(c: Any) -> str:
-    return f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
 
 
 def run_compensate(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool,

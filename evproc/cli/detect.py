@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note
+from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -182,9 +182,7 @@ def _report_lines(log_path: Path, cfg: Any, pipe: Any, summary: dict[str, Any], 
     from evproc.pipeline import summary_lines
 
     st, ps = pipe.stats, pipe.compensation.stats
-    c = pipe.cfg
-    win = f"{c.batch_events}-event" if c.batch_events is not None else f"{c.window_ms:g} ms"
-    head = (f"{log_path}: {ps.windows} windows ({win}), {ps.events} events, {pipe.method} + "
+    head = (f"{log_path}: {ps.windows} windows ({window_text(pipe.cfg)}), {ps.events} events, {pipe.method} + "
             f"{cfg.detection.threshold.method}: {st.detections} detections ({st.detections_3d} in 3D), "
             f"{st.tracks_born} tracks born, {st.tracks_died} died, {summary['tracks_alive_at_end']} alive at "
             f"the end; {st.collision_windows} windows with a collision warning; "

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from evproc.config import Config, load_yaml
-from tests.cli.run import run
+from tests.cli.run import check_full_disk_left_nothing, full_disk_on, run
 from tests.test_pipeline import SPIN, STILL, write_spin_log
 
 DENSITY_COLUMNS = ["window", "t_start_ns", "t_end_ns", "segment", "method", "events", "pixels", "density",
@@ -166,10 +166,8 @@ def test_bad_logs_are_one_line_errors(tmp_path):
 
 def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_nothing(spin_log, tmp_path, monkeypatch):
     from evproc.cli import common
-    from tests.cli.test_detect import _full_disk_on
 
-    _full_disk_on(monkeypatch, common, "windows.csv")
+    full_disk_on(monkeypatch, common, "windows.csv")
     out = tmp_path / "out"
     code, _, err = run("compensate", spin_log, "--out", out)
-    assert code == 3 and "No space left on device" in err and "Traceback" not in err and "internal" not in err
-    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    check_full_disk_left_nothing(code, err, out, tmp_path)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from evproc.config import Config, load_yaml
-from tests.cli.run import run
+from tests.cli.run import check_full_disk_left_nothing, full_disk_on, run
 from tests.test_detect_pipeline import N_WIN, K, ball_cam, ball_world, write_ball_log
 
 DETECTION_COLUMNS = ["t_ns", "window", "det_id", "track_id", "cx_px", "cy_px", "width_px", "height_px",
@@ -223,30 +223,13 @@ def _no_reader_process(tmp_path: Path) -> Path:
     return cfg
 
 
-def _full_disk_on(monkeypatch, module, name: str, folder: Path | None = None) -> None:
-    """`open` in `module` (where the output folders are set up) fails with ENOSPC for a file called `name` (in `folder`, if given)."""
-    import builtins
-    import errno
-
-    real = builtins.open
-
-    def fake(file, *args, **kwargs):
-        p = Path(file)
-        if p.name == name and (folder is None or p.parent.name == folder.name):
-            raise OSError(errno.ENOSPC, "No space left on device", str(p))
-        return real(file, *args, **kwargs)
-
-    monkeypatch.setattr(module, "open", fake, raising=False)
-
-
 def test_a_full_disk_while_opening_the_outputs_is_a_one_line_error_and_leaves_nothing(ball_log, tmp_path, monkeypatch):
     from evproc.cli import common
 
-    _full_disk_on(monkeypatch, common, "tracks.csv")
+    full_disk_on(monkeypatch, common, "tracks.csv")
     out = tmp_path / "out"
     code, _, err = run("detect", ball_log, "--out", out)
-    assert code == 3 and "No space left on device" in err and "Traceback" not in err and "internal" not in err
-    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    check_full_disk_left_nothing(code, err, out, tmp_path)
 
 
 def test_in_shared_runs_an_output_that_cannot_be_opened_fails_its_run_only(ball_log, tmp_path, monkeypatch):
@@ -255,7 +238,7 @@ def test_in_shared_runs_an_output_that_cannot_be_opened_fails_its_run_only(ball_
 
     outs = [tmp_path / f"r{k}" for k in range(3)]
     runs = _shared_runs(ball_log, outs, method=["none", "linear", "nonlinear"])
-    _full_disk_on(monkeypatch, common, "tracks.csv", outs[1])
+    full_disk_on(monkeypatch, common, "tracks.csv", outs[1])
     results = detect_cli.run_detect_shared(ball_log, runs)
     assert "No space left" in str(results[1][0]) and not outs[1].exists()
     assert [isinstance(r[0], dict) for r in results] == [True, False, True]

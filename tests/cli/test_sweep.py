@@ -107,12 +107,19 @@ def test_compensate_tasks_sharing_a_read_give_the_outputs_of_separate_runs(grid,
         "groups": 2, "tasks_in_groups": 4, "tasks_sharing_a_read": 4, "reads_shared": 2}
 
 
-def test_local_cluster_gives_the_serial_results_and_resume_reruns_nothing(grid, serial, cluster, tmp_path):
-    out = tmp_path / "dask"
+def _on_the_cluster(grid, cluster, out: Path, reference: Path) -> list[dict]:
+    """The grid (8 tasks, 4 of them bad) swept on `cluster` into `out`: its rows, which must be
+    `reference`'s."""
     code, _, err = run("sweep", grid, "--scheduler", cluster.scheduler_address, "--out", out)
     assert code == 1 and "4 of 8 tasks failed" in err
     rows = read_rows(out)
-    assert same_results(rows, read_rows(serial))
+    assert same_results(rows, read_rows(reference))
+    return rows
+
+
+def test_local_cluster_gives_the_serial_results_and_resume_reruns_nothing(grid, serial, cluster, tmp_path):
+    out = tmp_path / "dask"
+    rows = _on_the_cluster(grid, cluster, out, serial)
     assert json.loads((out / "sweep.json").read_text())["executor"].endswith("2 workers")
     marker_mtime = {r["task"]: (out / r["out"] / "done.json").stat().st_mtime_ns for r in rows if r["status"] == "ok"}
     code, _, err = run("sweep", grid, "--scheduler", cluster.scheduler_address, "--out", out, "--resume")
@@ -286,10 +293,7 @@ def test_detect_tasks_on_one_log_share_its_read_with_the_results_of_separate_run
 
 def test_detect_groups_on_a_cluster_give_the_same_results(detect_grid, detect_alone, cluster, tmp_path):
     out = tmp_path / "dask"
-    code, _, err = run("sweep", detect_grid, "--scheduler", cluster.scheduler_address, "--out", out)
-    assert code == 1 and "4 of 8 tasks failed" in err
-    rows = read_rows(out)
-    assert same_results(rows, read_rows(detect_alone))
+    rows = _on_the_cluster(detect_grid, cluster, out, detect_alone)
     _same_outputs(out, detect_alone, rows)
     # 2 slots: 2 groups of every other task, so the 4 good ones in one of them, sharing one read
     assert json.loads((out / "sweep.json").read_text())["shared_reads"] == {
