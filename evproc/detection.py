@@ -94,6 +94,22 @@ def pixel_index(
     return yi * width + xi, inside
 
 
+def _binned_index(x: np.ndarray, y: np.ndarray, width: int, height: int) -> np.ndarray:
+    """`pixel_index`'s linear index, with `width·height` (one bin past the image) for the events
+    outside it: they go to a bin that is dropped, which costs less than selecting the others."""
+    n_pix = width * height
+    if np.issubdtype(np.asarray(x).dtype, np.integer):
+        idx, inside = pixel_index(x, y, width, height)
+        return idx if inside.all() else np.where(inside, idx, n_pix)
+    xf, yf = np.rint(x), np.rint(y)
+    inside = (xf >= 0) & (xf < width) & (yf >= 0) & (yf < height)  # False for NaN
+    flat = yf * width
+    flat += xf  # exact: integers below 2**24 even in float32
+    if not inside.all():
+        flat = np.where(inside, flat, n_pix)
+    return flat.astype(np.intp)
+
+
 def mean_timestamp_image(
     x: np.ndarray,
     y: np.ndarray,
@@ -132,10 +148,7 @@ def _mean_timestamp(
     if dt_ns < 0:
         raise UsageError(f"window must not end before it starts, got {dt_ns} ns")
     n_pix = width * height
-    idx, inside = pixel_index(x, y, width, height)
-    if not inside.all():
-        idx = idx[inside]
-        t_ns = np.asarray(t_ns)[inside]
+    idx = _binned_index(x, y, width, height)
     # a window of no duration (a batch of events at one time) has no temporal information: ρ = 0
     rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns if dt_ns else 0.0)
     np.clip(rel, 0.0, 1.0, out=rel)  # events outside the window count at its bounds
@@ -143,7 +156,7 @@ def _mean_timestamp(
     # holds _PACK·count + Σrel with Σrel ≤ count < _PACK: floor(·/_PACK) is the count, and T̄ is
     # accurate to ~1e-7 Δt for any realistic count (float64).
     rel += _PACK
-    packed = np.bincount(idx, weights=rel, minlength=n_pix)
+    packed = np.bincount(idx, weights=rel, minlength=n_pix + 1)[:n_pix]  # bin n_pix: outside
     active_idx = np.flatnonzero(packed > 0)  # nonzero of a bool array is much faster
     sums = packed[active_idx]
     counts_active = np.floor(sums * (1.0 / _PACK))

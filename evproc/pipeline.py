@@ -342,7 +342,7 @@ class CompensationPipeline:
                 keep = np.flatnonzero(w.labels == LABEL_STATIC)
                 st.events_dropped_not_static += len(w.events) - keep.shape[0]
                 w = dataclasses.replace(w, events=w.events.select(keep), labels=w.labels[keep])
-            if reg is not None and w.depth is not None and w.depth.depth_m.shape != reg.depth_shape:
+            if reg is not None and w.depth is not None and w.depth.shape != reg.depth_shape:
                 st.depth_frames_bad_size += 1
                 w = dataclasses.replace(w, depth=None)
             if self.setup.segments_from == "log":

@@ -33,6 +33,8 @@ import threading
 from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from evproc.errors import EvprocError, InputError
 
 if TYPE_CHECKING:
@@ -81,8 +83,9 @@ def _write_all(fd: int, parts: list[bytes | memoryview]) -> None:
 
 def _read(fd: int, n: int) -> memoryview:
     """The next `n` bytes of the pipe, in a buffer of their own (an array received into it keeps
-    only it alive; malloc aligns it); EOFError when the writer is gone first."""
-    buf = memoryview(bytearray(n))
+    only it alive; malloc aligns it; not zeroed first, unlike a bytearray); EOFError when the
+    writer is gone first."""
+    buf = memoryview(np.empty(n, dtype=np.uint8))
     got = 0
     while got < n:
         k = os.readv(fd, [buf[got:]])

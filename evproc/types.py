@@ -109,12 +109,13 @@ class DepthFrame:
     """A depth image in metres (float32, NaN where invalid), in the depth camera's optical frame.
     Read-only, like the other types here.
 
-    A frame decoded from a 16UC1 image (millimetres, 0 = invalid) may hold the millimetres only
-    (`from_millimetres`): `depth_m` is computed on first use, and a pickled frame carries the
-    uint16 millimetres (half the bytes from the reader process, converted where they are used).
+    A frame decoded from an image may hold the image as it came (`from_millimetres`: 16UC1,
+    0 = invalid; `from_metres`: 32FC1 in either byte order, not finite or <= 0 = invalid):
+    `depth_m` is then computed on first use, and a pickled frame carries the image as it came
+    (16UC1: half the bytes). Most frames are never used when nothing is detected.
     """
 
-    __slots__ = ("_depth_m", "_mm", "frame_id", "t_ns")
+    __slots__ = ("_depth_m", "_image", "frame_id", "t_ns")
     t_ns: int
     frame_id: str
 
@@ -123,23 +124,45 @@ class DepthFrame:
         _set(self, "t_ns", t_ns)
         _set(self, "frame_id", frame_id)
         _set(self, "_depth_m", depth_m)
-        _set(self, "_mm", None)
+        _set(self, "_image", None)
 
     @classmethod
     def from_millimetres(cls, t_ns: int, frame_id: str, mm: np.ndarray) -> DepthFrame:
         """A frame of uint16 millimetres (H×W, 0 where invalid), converted to metres when used."""
+        return cls._from_image(t_ns, frame_id, mm, "u")
+
+    @classmethod
+    def from_metres(cls, t_ns: int, frame_id: str, image: np.ndarray) -> DepthFrame:
+        """A frame of float32 metres (H×W, any byte order; invalid where not finite or <= 0),
+        made native with NaN where invalid when used. `image` is kept as it is (it may be a
+        read-only view of the message)."""
+        return cls._from_image(t_ns, frame_id, image, "f")
+
+    @classmethod
+    def _from_image(cls, t_ns: int, frame_id: str, image: np.ndarray, kind: str) -> DepthFrame:
+        if image.ndim != 2 or image.dtype.kind != kind or image.dtype.itemsize != (2 if kind == "u" else 4):
+            raise ValueError(f"depth image must be 2-D {'uint16' if kind == 'u' else 'float32'}, got {image.dtype} {image.shape}")
         frame = cls(t_ns, frame_id, None)  # type: ignore[arg-type]
-        object.__setattr__(frame, "_mm", mm)
+        object.__setattr__(frame, "_image", image)
         return frame
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """(H, W), without converting the image."""
+        return (self._image if self._image is not None else self._depth_m).shape
 
     @property
     def depth_m(self) -> np.ndarray:
         depth = self._depth_m
-        if depth is None:  # (the millimetres stay: a concurrent first use computes the same)
-            mm = self._mm
-            depth = mm.astype(np.float32)
-            depth *= np.float32(1e-3)
-            np.copyto(depth, np.float32(np.nan), where=mm == 0)
+        if depth is None:  # (the image stays: a concurrent first use computes the same)
+            image = self._image
+            depth = image.astype(np.float32)  # a native copy
+            if image.dtype.kind == "u":
+                depth *= np.float32(1e-3)
+                np.copyto(depth, np.float32(np.nan), where=image == 0)
+            else:
+                np.copyto(depth, np.float32(np.nan), where=~((depth > 0) & (depth < np.inf)))
+            depth.flags.writeable = False  # shared by whoever uses the frame
             object.__setattr__(self, "_depth_m", depth)
         return depth
 
@@ -147,13 +170,13 @@ class DepthFrame:
         raise AttributeError(f"DepthFrame is read-only: cannot set {name}")
 
     def __reduce__(self) -> tuple[object, tuple[object, ...]]:
-        if self._mm is not None:
-            return DepthFrame.from_millimetres, (self.t_ns, self.frame_id, self._mm)
+        image = self._image
+        if image is not None:
+            return DepthFrame._from_image, (self.t_ns, self.frame_id, image, image.dtype.kind)
         return DepthFrame, (self.t_ns, self.frame_id, self._depth_m)
 
     def __repr__(self) -> str:
-        shape = (self._mm if self._mm is not None else self._depth_m).shape
-        return f"DepthFrame(t_ns={self.t_ns}, frame_id={self.frame_id!r}, shape={shape})"
+        return f"DepthFrame(t_ns={self.t_ns}, frame_id={self.frame_id!r}, shape={self.shape})"
 
 
 @dataclass(frozen=True, slots=True)

@@ -47,6 +47,24 @@ def test_mean_timestamp_image_by_hand():
     assert not rho.any()
 
 
+def test_mean_timestamp_image_ignores_outside_and_nan_events_exactly():
+    # the events outside the image (or NaN after a warp) must not change a single bit of the rest
+    rng = np.random.default_rng(4)
+    n = 5000
+    x = rng.uniform(-20, 260, n)
+    y = rng.uniform(-20, 200, n).astype(np.float32)
+    x[::97] = np.nan
+    t = np.sort(rng.integers(0, 10 * MS, n))
+    inside = np.flatnonzero((np.rint(x) >= 0) & (np.rint(x) < 240) & (np.rint(y) >= 0) & (np.rint(y) < 180))
+    assert 0 < inside.size < n
+    rho, counts = mean_timestamp_image(x, y, t, 0, 10 * MS, 240, 180)
+    rho_in, counts_in = mean_timestamp_image(x[inside], y[inside], t[inside], 0, 10 * MS, 240, 180)
+    np.testing.assert_array_equal(counts, counts_in)
+    np.testing.assert_array_equal(rho, rho_in)
+    xi, yi = np.rint(x[inside]).astype(int), np.rint(y[inside]).astype(int)
+    assert counts.sum() == inside.size and counts[yi[0], xi[0]] >= 1
+
+
 def test_mean_timestamp_image_integer_coordinates_and_empty():
     x = np.array([2, 2], dtype=np.uint16)
     y = np.array([0, 0], dtype=np.uint16)

@@ -1,4 +1,5 @@
-"""Shared data types: a depth frame of millimetres converts when used and pickles compactly."""
+"""Shared data types: a depth frame of millimetres or float metres converts when used and pickles
+as it came."""
 
 from __future__ import annotations
 
@@ -33,3 +34,23 @@ def test_depth_frame_of_metres_is_kept_as_given():
     frame = DepthFrame(t_ns=1, frame_id="d", depth_m=d)
     assert frame.depth_m is d
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(frame)).depth_m, d)
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_depth_frame_of_float_metres_converts_when_used(order):
+    raw = np.array([[0.0, 1.5], [-2.0, np.inf], [np.nan, 3.25]], dtype=order + "f4")
+    raw.flags.writeable = False  # as a view of a message is
+    frame = DepthFrame.from_metres(3, "d", raw)
+    assert frame.shape == (3, 2) and frame._depth_m is None  # the shape without converting
+    for f in (pickle.loads(pickle.dumps(frame, protocol=5)), frame):
+        depth = f.depth_m
+        assert depth.dtype == np.float32 and depth.dtype.isnative and not depth.flags.writeable
+        np.testing.assert_array_equal(depth, np.array([[np.nan, 1.5], [np.nan, np.nan], [np.nan, 3.25]], np.float32))
+    assert frame.depth_m is frame.depth_m  # converted once
+    sent = pickle.loads(pickle.dumps(frame, protocol=5))._image  # still the image as it came
+    assert sent.dtype == raw.dtype
+    np.testing.assert_array_equal(sent, raw)
+    with pytest.raises(ValueError, match="float32"):
+        DepthFrame.from_metres(0, "d", np.zeros((2, 2)))  # float64
+    with pytest.raises(ValueError, match="uint16"):
+        DepthFrame.from_millimetres(0, "d", np.zeros(4, np.uint16))  # not 2-D

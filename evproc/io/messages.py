@@ -129,8 +129,8 @@ _DEPTH_DTYPES = {"32FC1": np.dtype("f4"), "16UC1": np.dtype("u2"), "MONO16": np.
 
 def depth_from_image(t_ns: int, frame_id: str, encoding: str, is_bigendian: bool, height: int, width: int,
                      step: int, data: np.ndarray) -> DepthFrame:
-    """The fields of a depth `Image` (`data` uint8) → metres (float32), NaN where invalid (16UC1: 0;
-    32FC1: not finite or <= 0)."""
+    """The fields of a depth `Image` (`data` uint8) → a frame of metres (float32), NaN where
+    invalid (16UC1: 0; 32FC1: not finite or <= 0), converted when first used."""
     base = _DEPTH_DTYPES.get(encoding.upper())
     if base is None:
         raise DecodeError(f"depth image encoding {encoding!r} is not 32FC1 or 16UC1")
@@ -142,9 +142,7 @@ def depth_from_image(t_ns: int, frame_id: str, encoding: str, is_bigendian: bool
     img = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
     if dtype.kind == "u":  # millimetres (a copy, native order): metres when first used
         return DepthFrame.from_millimetres(t_ns, frame_id, img.astype(np.uint16))
-    depth = img.astype(np.float32)
-    np.copyto(depth, np.float32(np.nan), where=~((depth > 0) & (depth < np.inf)))
-    return DepthFrame(t_ns=t_ns, frame_id=frame_id, depth_m=depth)
+    return DepthFrame.from_metres(t_ns, frame_id, img)  # metres (native, NaN) when first used
 
 
 def transforms_from_msg(msg: Any) -> list[Transform]:
