@@ -536,8 +536,47 @@ class Log:
         if by_topic.get(events_topic or "") == ["events"] and self.topics[events_topic].msgtype in PACKET_TYPES:
             yield from self._iter_with_packets(by_topic, events_topic)
             return
+        batched = {t for t, k in by_topic.items() if k in (["imu"], ["odometry"])
+                   and self.topics[t].msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(self.topics[t].msgtype)}
+        if batched:
+            yield from self._iter_batched(by_topic, batched)
+            return
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             yield from self._items(by_topic[topic], topic, t_ns, raw)
+
+    def _iter_batched(self, by_topic: dict[str, list[str]], batched: set[str], group: int = 256) -> Iterator[tuple[str, Any]]:
+        """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second)
+        decoded `group` messages at a time by one `std_codecs.BATCH_DECODERS` call each (a third of
+        the time of one by one), everything yielded in log order; messages a batch decoder does
+        not take (sizes or frame ids that vary, a bad one among them) are decoded one by one."""
+        buffer: list[tuple[str, int, Any]] = []
+
+        def flush() -> Iterator[tuple[str, Any]]:
+            decoded: dict[int, Any] = {}
+            for topic in batched:
+                at = [i for i, m in enumerate(buffer) if m[0] == topic]
+                if not at:
+                    continue
+                try:
+                    items = std_codecs.BATCH_DECODERS[self.topics[topic].msgtype]([buffer[i][2] for i in at], self.cdr)
+                except InputError:  # the first message is bad: one by one says which
+                    items = None
+                if items is not None:
+                    kind = by_topic[topic][0]
+                    decoded.update((i, (kind, item)) for i, item in zip(at, items, strict=True))
+            for i, (topic, t_ns, raw) in enumerate(buffer):
+                item = decoded.get(i)
+                if item is not None:
+                    yield item
+                else:
+                    yield from self._items(by_topic[topic], topic, t_ns, raw)
+            buffer.clear()
+
+        for message in self._raw_messages(list(by_topic)):
+            buffer.append(message)
+            if len(buffer) >= group:
+                yield from flush()
+        yield from flush()
 
     def _items(self, kinds: list[str], topic: str, t_ns: int, raw: bytes | memoryview) -> list[tuple[str, Any]]:
         """`(kind, item)` of one raw message for each kind read from its topic (a list: a generator

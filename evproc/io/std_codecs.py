@@ -30,6 +30,7 @@ import numpy as np
 
 from evproc.geometry import quat_rows
 from evproc.io.event_codecs import (
+    NS,
     _cdr_align,
     _check_size,
     _need,
@@ -110,6 +111,63 @@ def decode_odometry(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> Odomet
     vx, vy, vz = f[43], f[44], f[45]
     v_world = [r[0] * vx + r[1] * vy + r[2] * vz for r in R]
     return Odometry(stamp_ns, np.array(f[0:3]), np.array(R), np.array(v_world), np.array(f[46:49]))
+
+
+def _stacked(raws: list[memoryview | bytes], cdr: bool, floats_at: int, n_floats: int) -> tuple[list[int], np.ndarray] | None:
+    """Messages of one size, identical but for their stamp (and ROS 1 seq) up to `floats_at` (the
+    first's layout then holds for all), as (stamps ns, their `n_floats` float64s, native, (k, n));
+    None when they differ."""
+    size = len(raws[0])
+    if any(len(r) != size for r in raws):
+        return None
+    rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+    fixed = rows[:, 12:floats_at]  # frame ids (their lengths, padding)
+    if not (fixed == fixed[0]).all() or (cdr and not (rows[:, :4] == rows[0, :4]).all()):
+        return None
+    endian = cdr_endian(raws[0]) if cdr else "<"
+    sec = rows[:, 4:8].copy().view(endian + "i4").ravel().astype(np.int64)
+    nsec = rows[:, 8:12].copy().view(endian + "u4").ravel()
+    floats = rows[:, floats_at : floats_at + 8 * n_floats].copy().view(endian + "f8").astype(np.float64)
+    return (sec * NS + nsec).tolist(), floats
+
+
+def decode_imu_batch(raws: list[memoryview | bytes], cdr: bool) -> list[ImuSample] | None:
+    """`decode_imu` of each message at once, for the usual case of a topic's messages: one size and
+    frame id (None otherwise: decode them one by one). Raises as `decode_imu` on the first message."""
+    endian, _stamp, frame_id, pos = _header(raws[0], cdr)
+    _floats(raws[0], pos, endian, cdr, _IMU, "Imu fields")  # the first one's size is right
+    got = _stacked(raws, cdr, _cdr_align(pos, 8) if cdr else pos, 37)
+    if got is None:
+        return None
+    stamps, f = got
+    omega, accel = f[:, 13:16].copy(), f[:, 25:28].copy()
+    return [ImuSample(t, frame_id, omega[i], accel[i]) for i, t in enumerate(stamps)]
+
+
+def decode_odometry_batch(raws: list[memoryview | bytes], cdr: bool) -> list[Odometry] | None:
+    """`decode_odometry` of each message at once (one size, frame ids and valid quaternions; None
+    otherwise: decode them one by one, which skips a bad one; a bad layout of the first raises as
+    `decode_odometry`). The same arithmetic as `quat_rows` and `decode_odometry`, in the same
+    order: the same bits."""
+    endian, _stamp, _frame_id, pos = _header(raws[0], cdr)
+    _child, pos = _string(raws[0], _cdr_align(pos, 4) if cdr else pos, endian, cdr)
+    _floats(raws[0], pos, endian, cdr, _ODOM, "Odometry fields")
+    got = _stacked(raws, cdr, _cdr_align(pos, 8) if cdr else pos, 85)
+    if got is None:
+        return None
+    stamps, f = got
+    x, y, z, w = f[:, 3], f[:, 4], f[:, 5], f[:, 6]
+    n = np.sqrt(x * x + y * y + z * z + w * w)
+    if not (np.isfinite(n) & (n >= 1e-12)).all():
+        return None
+    x, y, z, w = x / n, y / n, z / n, w / n
+    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                  2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                  2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
+    vx, vy, vz = f[:, 43], f[:, 44], f[:, 45]
+    v_world = np.stack([R[:, k, 0] * vx + R[:, k, 1] * vy + R[:, k, 2] * vz for k in range(3)], axis=1)
+    p, omega = f[:, 0:3].copy(), f[:, 46:49].copy()
+    return [Odometry(t, p[i], R[i], v_world[i], omega[i]) for i, t in enumerate(stamps)]
 
 
 def decode_depth_image(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> DepthFrame:  # noqa: ARG001
@@ -213,3 +271,8 @@ DECODERS: dict[str, Callable[[memoryview | bytes, bool, int], Any]] = {
 }
 """The fast decoder of each type, `(raw, cdr, log time ns) → item` (the log time is the stamp of
 an empty `MarkerArray`); used where `layout_is_standard` holds."""
+BATCH_DECODERS: dict[str, Callable[[list[memoryview | bytes], bool], list[Any] | None]] = {
+    IMU_TYPE: decode_imu_batch, ODOMETRY_TYPE: decode_odometry_batch,
+}
+"""Many messages of one topic at once, `(raws, cdr) → items`, or None where they are not uniform;
+the same items as `DECODERS` one by one (tests/io/test_std_codecs.py)."""

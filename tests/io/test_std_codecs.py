@@ -219,3 +219,50 @@ def test_obstacles_bad_input_and_layout_check():
     store.register({marker: ROS1.fielddefs[marker]})
     store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.MARKER_ARRAY_TYPE] if n != marker})
     assert not std_codecs.layout_is_standard(store, ROS2.fielddefs)[std_codecs.MARKER_ARRAY_TYPE]
+
+
+def _bits_equal(a, b) -> None:
+    """The same fields to the bit (a batch must not differ from one by one in any digit)."""
+    assert type(a) is type(b)
+    for name in a.__slots__:
+        u, v = getattr(a, name), getattr(b, name)
+        if isinstance(u, np.ndarray):
+            assert u.dtype == v.dtype and u.shape == v.shape and u.tobytes() == v.tobytes(), name
+        else:
+            assert u == v and type(u) is type(v), name
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+def test_batches_equal_one_by_one(name, cdr, little):
+    store = ROS2 if cdr else ROS1
+    rng = np.random.default_rng(5)
+    for msgtype, make, one, batch in [
+        (std_codecs.IMU_TYPE, lambda: _imu(store, rng, 5), std_codecs.decode_imu, std_codecs.decode_imu_batch),
+        (std_codecs.ODOMETRY_TYPE, lambda: _odometry(store, rng, 3, 6), std_codecs.decode_odometry,
+         std_codecs.decode_odometry_batch),
+    ]:
+        raws = [_serialise(store, make(), msgtype, cdr, little) for _ in range(40)]
+        if not cdr:  # ROS 1 seq differs per message and is not part of the layout
+            raws = [bytes([k]) + r[1:] for k, r in enumerate(raws)]
+        got = batch([memoryview(r) for r in raws], cdr)
+        assert got is not None and len(got) == 40
+        for raw, item in zip(raws, got, strict=True):
+            _bits_equal(item, one(raw, cdr))
+
+
+def test_batches_refuse_what_is_not_uniform():
+    rng = np.random.default_rng(6)
+    imu = [_serialise(ROS2, _imu(ROS2, rng, 4), std_codecs.IMU_TYPE, True, True) for _ in range(3)]
+    assert std_codecs.decode_imu_batch(imu, True) is not None
+    other_size = _serialise(ROS2, _imu(ROS2, rng, 9), std_codecs.IMU_TYPE, True, True)
+    assert std_codecs.decode_imu_batch([*imu, other_size], True) is None
+    same_size = bytearray(imu[0])
+    same_size[16] = ord("g")  # another frame id of the same length
+    assert std_codecs.decode_imu_batch([*imu, bytes(same_size)], True) is None
+    odo = [_odometry(ROS2, rng, 2, 3) for _ in range(3)]
+    odo[1].pose.pose.orientation = ROS2.types["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 0.0)
+    raws = [_serialise(ROS2, m, std_codecs.ODOMETRY_TYPE, True, True) for m in odo]
+    assert std_codecs.decode_odometry_batch(raws, True) is None  # one by one skips just that one
+    assert std_codecs.decode_odometry_batch(raws[1:], True) is None  # a bad first one too
+    with pytest.raises(DecodeError, match="truncated"):
+        std_codecs.decode_imu_batch([imu[0][:-8], imu[1]], True)

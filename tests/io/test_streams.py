@@ -132,3 +132,53 @@ def test_read_stats_are_those_of_the_last_pass(tmp_path):
             list(L.iter_streams(["events"]))
             counts.append((L.stats.event_messages, L.stats.events))
     assert counts == [(5, 10_000), (5, 10_000)]
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
+def test_imu_and_odometry_read_in_batches_equal_one_by_one(tmp_path, monkeypatch, fmt):
+    """`iter_streams` decodes IMU and odometry messages in groups (`Log._iter_batched`): the items,
+    their order among the other streams, and the skipped messages are those of one by one, across
+    a frame id that changes and a bad quaternion inside a group."""
+    from evproc.io import messages, std_codecs
+    from evproc.types import ImuSample, Odometry
+
+    path = tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag")
+    rng = np.random.default_rng(8)
+    with LogWriter(path, fmt) as w:
+        w.write_camera_info("/dvs/camera_info", 0, CAMERA)
+        for k in range(700):
+            t = 10**9 + k * 10**6
+            w.write_imu("/dvs/imu", ImuSample(t, "imu" if k < 400 else "imu_link", rng.normal(size=3), rng.normal(size=3)))
+            odo = Odometry(t, rng.normal(size=3), _rot_z(0.01 * k), rng.normal(size=3), rng.normal(size=3))
+            msg = messages.odometry_to_msg(w.store, odo, "world", "base_link")
+            if k == 300:  # a zero quaternion: skipped
+                msg.pose.pose.orientation = messages.make(w.store, "geometry_msgs/msg/Quaternion")
+            w.write_message("/odom", "nav_msgs/msg/Odometry", msg, t)
+            if k % 5 == 0:
+                ev = Events(np.array([t]), np.array([1], np.uint16), np.array([2], np.uint16), np.array([1], np.int8))
+                w.write_events("/dvs/events", t, "cam", CAMERA.width, CAMERA.height, ev)
+    batches = []
+    for msgtype, decode in list(std_codecs.BATCH_DECODERS.items()):
+        def counted(raws, cdr, decode=decode):
+            out = decode(raws, cdr)
+            batches.append(out is not None)
+            return out
+        monkeypatch.setitem(std_codecs.BATCH_DECODERS, msgtype, counted)
+    with open_log(path) as log:
+        kinds = ["imu", "odometry", "events"]
+        got = list(log.iter_streams(kinds))
+        assert sum(batches) >= 4 and not all(batches)  # most groups in one call, those across changes not
+        assert log.stats.undecodable_messages == {"/odom": 1}
+        expected = []
+        by_topic = {log.streams[k]: [k] for k in kinds}
+        for topic, t_ns, raw in log._raw_messages(list(by_topic)):
+            expected += log._items(by_topic[topic], topic, t_ns, raw)
+    assert std_codecs.BATCH_DECODERS and len(got) == len(expected) == 700 + 699 + 140
+    assert [k for k, _ in got] == [k for k, _ in expected]
+    for (kind, a), (_, b) in zip(got, expected, strict=True):
+        if kind == "events":
+            np.testing.assert_array_equal(a.events.t_ns, b.events.t_ns)
+            continue
+        for name in a.__slots__:
+            u, v = getattr(a, name), getattr(b, name)
+            assert (u.tobytes() == v.tobytes()) if isinstance(u, np.ndarray) else (u == v), name
