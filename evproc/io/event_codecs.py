@@ -162,6 +162,61 @@ def decode_event_array(raw: memoryview | bytes, cdr: bool) -> tuple[EventArrayHe
     return head, _assemble(rec, x, y)
 
 
+def decode_event_arrays(raws: list[memoryview | bytes], cdr: bool
+                        ) -> tuple[list[tuple[EventArrayHeader, Events] | None], Events]:
+    """`decode_event_array` of many messages at once: each header is read as there, the events of
+    all of them are converted by one pass over their joined records (one message's fixed cost
+    is most of its time at ~1 000 events), each message's `Events` a view of the joint arrays.
+    → (per message (header, events), or None for one whose header does not decode or of another
+    byte order than the first decodable one: decode it alone, it raises there; the joint events,
+    message after message)."""
+    heads: list[tuple[EventArrayHeader, int] | None] = []  # (header, first event in the joint arrays)
+    endian = None
+    parts: list[memoryview | bytes] = []
+    total = 0
+    for raw in raws:
+        try:
+            e, head = event_array_header(raw, cdr)
+        except DecodeError:
+            heads.append(None)
+            continue
+        if endian is None:
+            endian = e
+        if e != endian:
+            heads.append(None)
+            continue
+        n, pos = head.count, head.offset
+        heads.append((head, total))
+        if n:
+            if cdr:  # from 2 bytes before event 0, padded to whole 16-byte periods (`_CDR_RECORD`)
+                parts += [memoryview(raw)[pos - 2 : pos + 13 + CDR_EVENT_PERIOD * (n - 1)], b"\0"]
+            else:
+                parts.append(memoryview(raw)[pos : pos + ROS1_EVENT_SIZE * n])
+            total += n
+    if not total or endian is None:
+        return [None if h is None else (h[0], Events.empty()) for h in heads], Events.empty()
+    joint = b"".join(parts)
+    if not cdr:
+        rec = np.frombuffer(joint, dtype=_ROS1_RECORD, count=total)
+        ev = _assemble(rec, rec["x"].astype(np.uint16), rec["y"].astype(np.uint16))
+    else:
+        rec = np.ndarray((total,), dtype=_CDR_RECORD[endian], buffer=joint, strides=(CDR_EVENT_PERIOD,))
+        x, y = rec["x"].astype(np.uint16), rec["y"].astype(np.uint16)
+        firsts = np.array([h[1] for h in heads if h is not None and h[0].count], dtype=np.intp)
+        u16 = np.frombuffer(joint, dtype=_U2[endian])  # each message's event 0: x, y at bytes 2, 4
+        x[firsts], y[firsts] = u16[8 * firsts + 1], u16[8 * firsts + 2]
+        ev = _assemble(rec, x, y)
+    out: list[tuple[EventArrayHeader, Events] | None] = []
+    for h in heads:
+        if h is None:
+            out.append(None)
+        elif not h[0].count:
+            out.append((h[0], Events.empty()))
+        else:
+            out.append((h[0], ev.select(slice(h[1], h[1] + h[0].count))))
+    return out, ev
+
+
 def _split_time(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sec, nsec = np.divmod(np.asarray(t_ns, dtype=np.int64), NS)
     return sec, nsec

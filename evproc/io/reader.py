@@ -476,8 +476,9 @@ class Log:
             return messages.camera_from_msg(msg)
         raise InputError(f"unknown stream kind {kind!r}")
 
-    def _clean_events(self, chunk: EventChunk) -> EventChunk:
-        """Drop events outside the sensor and sort out-of-order ones (stable), counting both.
+    def _clean_events(self, chunk: EventChunk, checked: bool = False) -> EventChunk:
+        """Drop events outside the sensor and sort out-of-order ones (stable), counting both
+        (`checked`: the caller found all inside and in order).
 
         The selection is kept in the chunk (`kept`), so that the sync can apply it to the message's
         `EventLabels` whichever of the two comes first. Polarity is inverted here when configured.
@@ -489,11 +490,11 @@ class Log:
             return chunk
         index: np.ndarray | None = None
         width, height = self.sensor_size(chunk)
-        if width and height and (int(ev.x.max()) >= width or int(ev.y.max()) >= height):
+        if not checked and width and height and (int(ev.x.max()) >= width or int(ev.y.max()) >= height):
             index = np.flatnonzero((ev.x < width) & (ev.y < height))
             st.events_outside_sensor += len(ev) - index.shape[0]
             ev = ev.select(index)
-        if len(ev) > 1 and bool((ev.t_ns[1:] < ev.t_ns[:-1]).any()):
+        if not checked and len(ev) > 1 and bool((ev.t_ns[1:] < ev.t_ns[:-1]).any()):
             order = np.argsort(ev.t_ns, kind="stable")
             index = order if index is None else index[order]
             ev = ev.select(order)
@@ -538,24 +539,33 @@ class Log:
             return
         batched = {t for t, k in by_topic.items() if k in (["imu"], ["odometry"])
                    and self.topics[t].msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(self.topics[t].msgtype)}
+        if events_topic and by_topic.get(events_topic) == ["events"] and self._event_fast.get(self.topics[events_topic].msgtype):
+            batched.add(events_topic)
         if batched:
             yield from self._iter_batched(by_topic, batched)
             return
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             yield from self._items(by_topic[topic], topic, t_ns, raw)
 
-    def _iter_batched(self, by_topic: dict[str, list[str]], batched: set[str], group: int = 256) -> Iterator[tuple[str, Any]]:
-        """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second)
-        decoded `group` messages at a time by one `std_codecs.BATCH_DECODERS` call each (a third of
+    def _iter_batched(self, by_topic: dict[str, list[str]], batched: set[str], group: int = 256,
+                      group_bytes: int = 1 << 20) -> Iterator[tuple[str, Any]]:  # fmt: skip
+        """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second;
+        events arrays) decoded `group` messages at a time by one call each
+        (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`: a third to a half of
         the time of one by one), everything yielded in log order; messages a batch decoder does
-        not take (sizes or frame ids that vary, a bad one among them) are decoded one by one."""
+        not take (sizes or frame ids that vary, a bad one among them) are decoded one by one. A
+        group ends at `group` messages or `group_bytes` of them (memory stays bounded)."""
         buffer: list[tuple[str, int, Any]] = []
+        events_topic = self.streams.get("events") if self.streams.get("events") in batched else None
 
         def flush() -> Iterator[tuple[str, Any]]:
             decoded: dict[int, Any] = {}
             for topic in batched:
                 at = [i for i, m in enumerate(buffer) if m[0] == topic]
                 if not at:
+                    continue
+                if topic == events_topic:
+                    decoded.update(self._event_batch(at, [buffer[i][2] for i in at]))
                     continue
                 try:
                     items = std_codecs.BATCH_DECODERS[self.topics[topic].msgtype]([buffer[i][2] for i in at], self.cdr)
@@ -572,11 +582,34 @@ class Log:
                     yield from self._items(by_topic[topic], topic, t_ns, raw)
             buffer.clear()
 
+        size = 0
         for message in self._raw_messages(list(by_topic)):
             buffer.append(message)
-            if len(buffer) >= group:
+            size += len(message[2])
+            if len(buffer) >= group or size >= group_bytes:
                 yield from flush()
+                size = 0
         yield from flush()
+
+    def _event_batch(self, at: list[int], raws: list[Any]) -> Iterator[tuple[int, tuple[str, EventChunk]]]:
+        """(position, ("events", chunk)) of the events messages `raws` (at `at` in a group) that
+        decode together (`_iter_batched`); the others are left to be decoded one by one. The
+        sensor and order checks of `_clean_events` are made once on all of them when that gives
+        each message's answer (a known sensor size; boundaries between messages not compared)."""
+        decoded, joint = event_codecs.decode_event_arrays(raws, self.cdr)
+        checked = False
+        if self.camera is not None and len(joint):
+            t = joint.t_ns
+            backwards = t[1:] < t[:-1]
+            ends = np.cumsum([len(d[1]) for d in decoded if d is not None])[:-1] - 1  # last event of a message
+            backwards[ends[(ends >= 0) & (ends < backwards.shape[0])]] = False  # (empty messages at either end)
+            checked = (int(joint.x.max()) < self.camera.width and int(joint.y.max()) < self.camera.height
+                       and not backwards.any())
+        for i, d in zip(at, decoded, strict=True):
+            if d is not None:
+                head, events = d
+                chunk = EventChunk(head.stamp_ns, head.frame_id, head.width, head.height, events)
+                yield i, ("events", self._clean_events(chunk, checked))
 
     def _items(self, kinds: list[str], topic: str, t_ns: int, raw: bytes | memoryview) -> list[tuple[str, Any]]:
         """`(kind, item)` of one raw message for each kind read from its topic (a list: a generator

@@ -146,3 +146,38 @@ def test_corrupted_messages_decode_like_rosbags_or_raise(cdr, data):
     assert (head.frame_id, head.count, head.width, head.height) == (ref.header.frame_id, len(ref.events), ref.width, ref.height)
     want = [(e.x, e.y, e.ts.sec * NS + e.ts.nanosec, 1 if e.polarity else -1) for e in ref.events]
     assert list(zip(ours.x.tolist(), ours.y.tolist(), ours.t_ns.tolist(), ours.p.tolist(), strict=True)) == want
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(event_messages(), min_size=1, max_size=6), st.booleans(), st.integers(0, 6))
+def test_many_messages_at_once_equal_one_by_one(msgs, cdr, bad_at):
+    """`decode_event_arrays` = `decode_event_array` on each, to the bit, with empty messages and a
+    truncated one (None: decoded alone, it raises) among them."""
+    raws = [event_codecs.encode_event_array(s, f, h, w, ev, cdr=cdr) for s, f, ev, w, h in msgs]
+    if bad_at < len(raws):
+        raws[bad_at] = raws[bad_at][:6]
+    decoded, joint = event_codecs.decode_event_arrays([memoryview(r) for r in raws], cdr)
+    assert len(decoded) == len(raws)
+    parts = []
+    for raw, got in zip(raws, decoded, strict=True):
+        try:
+            head, events = event_codecs.decode_event_array(raw, cdr)
+        except DecodeError:
+            assert got is None
+            continue
+        assert got is not None and got[0].stamp_ns == head.stamp_ns and got[0].count == head.count
+        for name in ("t_ns", "x", "y", "p"):
+            a, b = getattr(got[1], name), getattr(events, name)
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+        parts.append(events)
+    assert_events_equal(joint, Events.concat(parts))
+
+
+def test_many_messages_of_two_byte_orders():
+    events = Events(np.array([5, 7 * NS + 3]), np.array([1, 2], np.uint16), np.array([3, 4], np.uint16), np.array([1, -1], np.int8))
+    little = event_codecs.encode_event_array(11, "cam", 9, 8, events, cdr=True)
+    other = bytearray(little)
+    other[1] = 0  # big endian from here on: a garbled message, not decoded with the others
+    decoded, joint = event_codecs.decode_event_arrays([little, bytes(other), little], True)
+    assert decoded[1] is None and len(joint) == 4
+    assert_events_equal(decoded[2][1], events)

@@ -182,3 +182,41 @@ def test_imu_and_odometry_read_in_batches_equal_one_by_one(tmp_path, monkeypatch
         for name in a.__slots__:
             u, v = getattr(a, name), getattr(b, name)
             assert (u.tobytes() == v.tobytes()) if isinstance(u, np.ndarray) else (u == v), name
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
+@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted")])
+def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
+    """Events messages decoded together (`Log._event_batch`): the chunks and the read counters are
+    those of one by one, with events outside the sensor or out of order in one message of a group."""
+    path = tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag")
+    rng = np.random.default_rng(9)
+    with LogWriter(path, fmt) as w:
+        w.write_camera_info("/dvs/camera_info", 0, CAMERA)
+        for k in range(300):
+            n = int(rng.integers(0, 30)) if 0 < k < 297 else 0  # empty ones at the ends too
+            t = np.sort(rng.integers(0, 10**6, n)) + 10**9 + k * 10**6
+            x = rng.integers(0, CAMERA.width, n).astype(np.uint16)
+            if k == 100 and "outside" in dirty and n:
+                x[0] = CAMERA.width + 3
+            if k == 150 and "unsorted" in dirty and n > 1:
+                t = t[::-1].copy()
+            ev = Events(t, x, rng.integers(0, CAMERA.height, n).astype(np.uint16), np.ones(n, np.int8))
+            w.write_events("/dvs/events", 10**9 + k * 10**6, "cam", CAMERA.width, CAMERA.height, ev)
+    with open_log(path) as log:
+        got = list(log.iter_streams(["events"]))
+        stats = log.stats
+    with open_log(path) as log:
+        expected = []
+        for topic, t_ns, raw in log._raw_messages([log.streams["events"]]):
+            expected += log._items(["events"], topic, t_ns, raw)
+        assert log.stats == stats
+    assert ("outside" in dirty) == (stats.events_outside_sensor > 0)
+    assert ("unsorted" in dirty) == (stats.events_unsorted_messages == 1)
+    assert len(got) == len(expected) == 300
+    for (_, a), (_, b) in zip(got, expected, strict=True):
+        assert (a.stamp_ns, a.message_events) == (b.stamp_ns, b.message_events)
+        assert (a.kept is None and b.kept is None) or np.array_equal(a.kept, b.kept)
+        for name in ("t_ns", "x", "y", "p"):
+            u, v = getattr(a.events, name), getattr(b.events, name)
+            assert u.dtype == v.dtype and u.tobytes() == v.tobytes(), name
