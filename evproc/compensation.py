@@ -90,7 +90,7 @@ def prepare(model: WarpModel, events: Events, t_ref_ns: int) -> Prepared:
     idx += events.x
     dt = np.subtract(t_ref_ns, events.t_ns, dtype=np.int64).astype(np.float32)
     dt *= np.float32(1e-9)
-    return Prepared(u=model.lut_u[idx], v=model.lut_v[idx], dt_s=dt, idx=idx)
+    return Prepared(u=model.lut_u.take(idx), v=model.lut_v.take(idx), dt_s=dt, idx=idx)  # take: faster than [idx]
 
 
 # ---------------------------------------------------------------- rotations per event

@@ -311,10 +311,13 @@ def detect(
     closing → 8-connected components ≥ min area → oriented rectangles.
     """
     rho, counts, active_idx = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
-    active = counts > 0
     rho = smooth_rho(rho, cfg.smoothing_sigma_px)
-    tau = compute_threshold(rho.ravel()[active_idx], omega_norm_rad_s, v_norm_m_s, cfg.threshold)
-    mask = ((rho > tau) & active).view(np.uint8)
+    rho_active = rho.ravel().take(active_idx)
+    tau = compute_threshold(rho_active, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
+    if not (rho_active.size and rho_active.max() > tau):  # no pixel with events above τ (most windows)
+        log.debug("window %d: tau=%.3f, nothing above it", t_end_ns, tau)
+        return DetectionResult(rho, counts, np.zeros(rho.shape, bool), np.zeros(rho.shape, np.int32), tau, [])
+    mask = ((rho > tau) & (counts > 0)).view(np.uint8)
     mask = morphology(mask, cfg.open_px, cfg.close_px)
     labels, detections = components(mask, cfg.min_area_px, cfg.max_detections)
     log.debug("window %d: tau=%.3f, %d detections", t_end_ns, tau, len(detections))

@@ -255,3 +255,21 @@ def test_a_window_of_no_duration_detects_nothing_and_does_not_fail():
     assert res.counts.sum() == 3
     with pytest.raises(UsageError, match="must not end before it starts"):
         detect(x, y, t, 7_000, 6_999, 240, 180, 0.5, 1.0, DetectionConfig())
+
+
+@pytest.mark.parametrize("above", [True, False])
+def test_a_window_with_nothing_above_the_threshold_ends_early_with_the_same_result(above):
+    """`detect` stops after τ when no pixel with events exceeds it (most windows of a flight):
+    its mask, labels and detections are then those the full path gives to an empty mask."""
+    w = synthetic_window(np.random.default_rng(11))
+    probe = detect(w.x, w.y, w.t_ns, w.t_start_ns, w.t_end_ns, 240, 180, 0.0, 0.0, DetectionConfig())
+    top = float(probe.rho[probe.counts > 0].max())
+    cfg = DetectionConfig(threshold=ThresholdConfig(method="fixed", fixed_b=top + 1e-3 if above else top - 0.05))
+    got = detect(w.x, w.y, w.t_ns, w.t_start_ns, w.t_end_ns, 240, 180, 0.0, 0.0, cfg)
+    full_mask = morphology(((got.rho > got.threshold) & (got.counts > 0)).view(np.uint8), cfg.open_px, cfg.close_px)
+    labels, detections = components(full_mask, cfg.min_area_px, cfg.max_detections)
+    np.testing.assert_array_equal(got.rho, probe.rho)
+    assert got.mask.dtype == bool and got.labels.dtype == labels.dtype
+    np.testing.assert_array_equal(got.mask, full_mask.astype(bool))
+    np.testing.assert_array_equal(got.labels, labels)
+    assert got.detections == detections and (not got.mask.any()) == above
