@@ -2,17 +2,18 @@
 produced by a forked reader while this process computes (one core each).
 
 The reader reads the log through a file handle of its own (`Log.reopen_in_child`: the metadata
-parsed here is inherited, not parsed again) and sends, over a one-way pipe: `("window", Window, same_depth)`
-(a depth frame already sent with the previous window is not sent again: `same_depth` says to
-reuse it; two of five 10 ms windows share their 60 Hz frame, 173 kB each at 240×180), `("log",
+parsed here is inherited, not parsed again) and sends, over a one-way pipe: `("window", state)`
+(`_window_state`: the window as a flat tuple; a depth frame already sent with the previous window
+is not sent again, the state says to reuse it; two of five 10 ms windows share their 60 Hz frame,
+173 kB each at 240×180), `("log",
 LogRecord)` (its log records, re-emitted here through this process's handlers, so captured or
 redirected logging sees them), and finally `("end", ReadStats, damage, SyncStats)` or `("error",
 ...)`. It sends from its one thread: the pipe's buffer, enlarged to `PIPE_BYTES`, is the
 read-ahead (a few windows), so memory stays bounded. (Pickling in a sender thread fed by a
 queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) A message is
 one frame (`_frame`): pickle protocol 5 with the arrays of `OOB_MIN_BYTES` or more out of band,
-written from their own memory with one `writev` and each read into its own buffer, which the
-array then lives in, so the events and depth images are copied only by the kernel. Either
+written from their own memory with one `writev` and read with two reads into one buffer, which
+the arrays then live in (aligned), so the events and depth images are copied only by the kernel. Either
 side's death is seen by the other: here through the process sentinel and EOF on the pipe (an
 `InputError`, never a hang), there through a broken pipe (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
@@ -22,7 +23,6 @@ worker); elsewhere the caller reads in-process.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import importlib
 import logging
 import os
@@ -40,18 +40,25 @@ from evproc.errors import EvprocError, InputError
 if TYPE_CHECKING:
     from evproc.io.reader import Log
     from evproc.sync import Synchronizer, Window
+    from evproc.types import DepthFrame
 
 PIPE_BYTES = 1 << 20
 """Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
 process may be this far ahead of the computing one, about four 10 ms windows with depth."""
 OOB_MIN_BYTES = 4096
 """Arrays at least this large travel out of band (smaller ones inside the pickle)."""
-_HEAD = struct.Struct("<I")  # number of parts (the pickle, then its out-of-band buffers)
+_LENGTH = struct.Struct("<Q")  # bytes of the frame after this
+_ALIGN = 16  # every part starts at a multiple of this in the frame (arrays live in it aligned)
+_PAD = bytes(_ALIGN)
+
+
+def _padded(n: int) -> int:
+    return -(-n // _ALIGN) * _ALIGN
 
 
 def _frame(msg: object) -> list[bytes | memoryview]:
-    """`msg` as one frame: part count, part sizes (u64), then the parts (the pickle, its
-    out-of-band buffers)."""
+    """`msg` as one frame: its length (u64), then the part count (u64) and sizes (u64), the
+    pickle and its out-of-band buffers, each part padded to `_ALIGN` bytes."""
     bufs: list[memoryview] = []
 
     def out_of_band(b: pickle.PickleBuffer) -> bool:
@@ -66,7 +73,16 @@ def _frame(msg: object) -> list[bytes | memoryview]:
 
     head = pickle.dumps(msg, protocol=5, buffer_callback=out_of_band)
     sizes = [len(head), *(m.nbytes for m in bufs)]
-    return [_HEAD.pack(len(sizes)) + struct.pack(f"<{len(sizes)}Q", *sizes), head, *bufs]
+    table = struct.pack(f"<{len(sizes) + 1}Q", len(sizes), *sizes)
+    parts: list[bytes | memoryview] = []
+    length = 0
+    for part in (table, head, *bufs):
+        n = len(part) if isinstance(part, bytes) else part.nbytes
+        parts.append(part)
+        if n % _ALIGN:
+            parts.append(_PAD[: _ALIGN - n % _ALIGN])
+        length += _padded(n)
+    return [_LENGTH.pack(length), *parts]
 
 
 def _write_all(fd: int, parts: list[bytes | memoryview]) -> None:
@@ -82,9 +98,9 @@ def _write_all(fd: int, parts: list[bytes | memoryview]) -> None:
 
 
 def _read(fd: int, n: int) -> memoryview:
-    """The next `n` bytes of the pipe, in a buffer of their own (an array received into it keeps
-    only it alive; malloc aligns it; not zeroed first, unlike a bytearray); EOFError when the
-    writer is gone first."""
+    """The next `n` bytes of the pipe, in a buffer of their own (the arrays received into it keep
+    it alive; malloc aligns it; not zeroed first, unlike a bytearray); EOFError when the writer
+    is gone first."""
     buf = memoryview(np.empty(n, dtype=np.uint8))
     got = 0
     while got < n:
@@ -96,10 +112,47 @@ def _read(fd: int, n: int) -> memoryview:
 
 
 def _receive(fd: int) -> Any:
-    """One frame of `_frame` → the message; EOFError when the writer died before or within it."""
-    (count,) = _HEAD.unpack(_read(fd, _HEAD.size))
-    parts = [_read(fd, n) for n in struct.unpack(f"<{count}Q", _read(fd, 8 * count))]
+    """One frame of `_frame` → the message, read with two reads into one buffer (the message's
+    arrays are views of it); EOFError when the writer died before or within it."""
+    (length,) = _LENGTH.unpack(_read(fd, _LENGTH.size))
+    frame = _read(fd, length)
+    (count,) = struct.unpack_from("<Q", frame)
+    sizes = struct.unpack_from(f"<{count}Q", frame, 8)
+    pos = _padded(8 * (count + 1))
+    parts = []
+    for n in sizes:
+        parts.append(frame[pos : pos + n])
+        pos += _padded(n)
     return pickle.loads(parts[0], buffers=parts[1:])
+
+
+def _window_state(w: Window, same_depth: bool) -> tuple[Any, ...]:
+    """`w` as a flat tuple of plain values and arrays (`_window_from_state` undoes it): unpickling
+    it costs a third of unpickling the dataclasses, whose `__setstate__` is Python code. The depth
+    frame is `True` when `same_depth` (the receiver has it from the window before)."""
+    ev, o, d, obs = w.events, w.odometry, w.depth_odometry, w.obstacles
+    return (w.index, w.t_start_ns, w.t_end_ns, ev.t_ns, ev.x, ev.y, ev.p, w.labels, w.imu_t_ns, w.omega_imu,
+            w.imu_frame_id, w.imu_gap, True if same_depth else w.depth,
+            None if o is None else (o.t_ns, o.p_world_m, o.R_world_body, o.v_world_m_s, o.omega_body),
+            w.segment,
+            None if obs is None else (obs.t_ns, tuple((q.id, q.centre_world_m, q.radius_m, q.velocity_world_m_s)
+                                                      for q in obs.obstacles)),
+            None if d is None else (d.t_ns, d.p_world_m, d.R_world_body, d.v_world_m_s, d.omega_body))
+
+
+def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None) -> Window:
+    """The `Window` of `_window_state` (`depth`: the frame to use when it was not sent)."""
+    from evproc.sync import Window
+    from evproc.types import Events, Obstacle, ObstacleSet, Odometry
+
+    o, obs, d = s[13], s[15], s[16]
+    return Window(
+        index=s[0], t_start_ns=s[1], t_end_ns=s[2], events=Events(s[3], s[4], s[5], s[6]), labels=s[7],
+        imu_t_ns=s[8], omega_imu=s[9], imu_frame_id=s[10], imu_gap=s[11], depth=depth if s[12] is True else s[12],
+        odometry=None if o is None else Odometry(*o), segment=s[14],
+        obstacles=None if obs is None else ObstacleSet(obs[0], tuple(Obstacle(*q) for q in obs[1])),
+        depth_odometry=None if d is None else Odometry(*d),
+    )
 
 
 def can_fork() -> bool:
@@ -165,7 +218,7 @@ def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, r
             for w in sync.windows(L.iter_streams(kinds)):
                 same = w.depth is not None and w.depth.t_ns == last_depth_ns
                 last_depth_ns = w.depth.t_ns if w.depth is not None else None
-                put(("window", dataclasses.replace(w, depth=None) if same else w, same))
+                put(("window", _window_state(w, same)))
             put(("end", L.stats, L.damage, sync.stats))
     except BaseException as exc:  # noqa: BLE001 - sent to the parent, raised there
         cls = type(exc)
@@ -227,9 +280,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
                 raise died() from None
             kind = msg[0]
             if kind == "window":
-                w, same_depth = msg[1], msg[2]
-                if same_depth:
-                    w = dataclasses.replace(w, depth=depth)
+                w = _window_from_state(msg[1], depth)
                 depth = w.depth
                 yield w
             elif kind == "log":

@@ -59,21 +59,27 @@ def test_frames_round_trip_large_small_and_strided_arrays():
     for name in ("t_ns", "x", "y", "p"):
         a, b = getattr(g_ev, name), getattr(ev, name)
         assert a.dtype == b.dtype and np.array_equal(a, b)
-        assert a.ctypes.data % 16 == 0  # each array in its own (malloc-aligned) buffer
+        assert a.ctypes.data % 16 == 0  # each array aligned in the frame's (malloc-aligned) buffer
     assert (g_depth.t_ns, g_depth.frame_id) == (5, "depth") and np.array_equal(g_depth.depth_m, depth.depth_m)
     assert g_depth.depth_m.dtype == np.float32 and g_depth.depth_m.flags.writeable
     np.testing.assert_array_equal(g_small, small)
     np.testing.assert_array_equal(g_strided, strided)
     np.testing.assert_array_equal(g_fortran, fortran)
     g_ev.t_ns[0] = -1  # received arrays are the receiver's own (writable)
-    assert _buffer_bytes(g_depth.depth_m) == depth.depth_m.nbytes  # a kept depth frame pins nothing else
+    # a kept array pins its own message's buffer, nothing else
+    (length,) = rp._LENGTH.unpack(rp._frame(msgs[0])[0])
+    assert _buffer_bytes(g_depth.depth_m) == length
+    raw = DepthFrame.from_metres(6, "d", depth.depth_m)  # a frame as a log gives it: metres made when used
+    g_raw = _through_pipe([raw])[0]
+    assert _buffer_bytes(g_raw.depth_m) == depth.depth_m.nbytes and np.array_equal(g_raw.depth_m, depth.depth_m)
 
 
 def test_large_arrays_travel_out_of_band():
     big = np.zeros(rp.OOB_MIN_BYTES // 8 + 1)
     parts = rp._frame(("window", big, np.zeros(4)))
-    table = bytes(parts[0])
-    (count,) = rp._HEAD.unpack_from(table)
+    (length,) = rp._LENGTH.unpack(parts[0])
+    assert length == sum(memoryview(p).nbytes for p in parts[1:]) and length % 16 == 0
+    (count,) = np.frombuffer(bytes(parts[1])[:8], "<u8")
     assert count == 2  # the pickle and the one large array; the small one is inside the pickle
     assert any(isinstance(p, memoryview) and p.nbytes == big.nbytes for p in parts)
 
