@@ -94,3 +94,44 @@ def test_a_frame_cut_short_is_eof():
             rp._receive(rfd)
     finally:
         os.close(rfd)
+
+
+def test_windows_travel_flat_and_come_back_equal():
+    """`_window_state` / `_window_from_state` over a pipe: every field back as it was, with and
+    without depth, pose, obstacles and labels; a shared depth frame is not sent again."""
+    from evproc.sync import Window
+    from evproc.types import Obstacle, ObstacleSet, Odometry
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    ev = Events(np.sort(rng.integers(0, 10**7, n)), rng.integers(0, 240, n).astype(np.uint16),
+                rng.integers(0, 180, n).astype(np.uint16), rng.choice(np.array([-1, 1], np.int8), n))
+    depth = DepthFrame.from_metres(9, "depth", rng.uniform(0.3, 9.0, (180, 240)).astype(np.float32))
+    odo = Odometry(7, rng.normal(size=3), np.eye(3), rng.normal(size=3), None)
+    obs = ObstacleSet(8, (Obstacle(3, rng.normal(size=3), 0.2, rng.normal(size=3)), Obstacle(4, rng.normal(size=3), 0.1)))
+    full = Window(0, 0, 10**7, ev, rng.integers(0, 3, n).astype(np.uint16), np.arange(5) * 10**6,
+                  rng.normal(size=(5, 3)), "imu", False, depth, odo, "forward", obs, odo)
+    bare = Window(1, 10**7, 2 * 10**7, Events.empty(), None, np.empty(0, np.int64), np.empty((0, 3)), None, True,
+                  None, None, None)
+    sent = [("window", rp._window_state(w, same)) for w, same in [(full, False), (full, True), (bare, False)]]
+    assert sent[1][1][12] is True  # not the frame again
+    got, depth_before = [], None
+    for msg in _through_pipe(sent):
+        w = rp._window_from_state(msg[1], depth_before)
+        depth_before = w.depth
+        got.append(w)
+    for a, b in zip(got, [full, full, bare], strict=True):
+        for name in Window.__dataclass_fields__:
+            u, v = getattr(a, name), getattr(b, name)
+            if name == "events":
+                for f in ("t_ns", "x", "y", "p"):
+                    assert np.array_equal(getattr(u, f), getattr(v, f)) and getattr(u, f).dtype == getattr(v, f).dtype
+            elif name == "depth":
+                assert (u is None) == (v is None) and (u is None or np.array_equal(u.depth_m, v.depth_m, equal_nan=True))
+            elif isinstance(v, np.ndarray):
+                assert u.dtype == v.dtype and np.array_equal(u, v), name
+            elif isinstance(v, (Odometry, ObstacleSet)):
+                assert repr(u) == repr(v), name
+            else:
+                assert u == v, name
+    assert got[1].depth is got[0].depth
