@@ -187,6 +187,16 @@ def threshold_falanga(omega_norm_rad_s: float, a: float, b: float) -> float:
     return float(a * omega_norm_rad_s + b)
 
 
+def _mean_std(a: np.ndarray) -> tuple[float, float]:
+    """`a.mean(dtype=float64)` and `a.std(dtype=float64)` of a 1-D array, the same sums in the
+    same order as numpy's (`_methods._mean`, `_var`) without their wrappers (every window)."""
+    n = a.shape[0]
+    mean = np.add.reduce(a, dtype=np.float64) / n
+    dev = np.subtract(a, mean, dtype=np.float64)
+    np.square(dev, out=dev)
+    return float(mean), float(np.sqrt(np.add.reduce(dev, dtype=np.float64) / n))
+
+
 def threshold_adaptive(
     rho_active: np.ndarray,
     omega_norm_rad_s: float,
@@ -199,8 +209,7 @@ def threshold_adaptive(
     standard deviation of `rho_active`, the values of ρ at the pixels with events.
     """
     if rho_active.size:
-        mu = float(rho_active.mean(dtype=np.float64))
-        sigma = float(rho_active.std(dtype=np.float64))
+        mu, sigma = _mean_std(rho_active)
     else:
         mu = sigma = 0.0
     tau = (mu + cfg.k_sigma * sigma + cfg.k_omega_s_rad * omega_norm_rad_s

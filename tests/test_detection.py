@@ -273,3 +273,12 @@ def test_a_window_with_nothing_above_the_threshold_ends_early_with_the_same_resu
     np.testing.assert_array_equal(got.mask, full_mask.astype(bool))
     np.testing.assert_array_equal(got.labels, labels)
     assert got.detections == detections and (not got.mask.any()) == above
+
+
+def test_threshold_statistics_equal_numpys_to_the_bit():
+    from evproc.detection import _mean_std
+
+    rng = np.random.default_rng(12)
+    for n in [1, 2, 7, 8, 9, 127, 128, 129, 3000, 5001]:
+        a = (rng.normal(size=n) * 0.3 + 0.1).astype(np.float32)
+        assert _mean_std(a) == (float(a.mean(dtype=np.float64)), float(a.std(dtype=np.float64)))
