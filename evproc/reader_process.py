@@ -40,7 +40,7 @@ from evproc.errors import EvprocError, InputError
 if TYPE_CHECKING:
     from evproc.io.reader import Log
     from evproc.sync import Synchronizer, Window
-    from evproc.types import DepthFrame
+    from evproc.types import DepthFrame, Odometry
 
 PIPE_BYTES = 1 << 20
 """Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
@@ -126,32 +126,81 @@ def _receive(fd: int) -> Any:
     return pickle.loads(parts[0], buffers=parts[1:])
 
 
+def _packed(a: np.ndarray | None) -> Any:
+    """An array as (dtype, shape, `PickleBuffer`): a fifth of the pickling and a third of the
+    unpickling of the array itself (numpy's reduce is Python-level work per array, ~17 per
+    window); out of band from `OOB_MIN_BYTES` like any buffer. Not C-contiguous: the array."""
+    if a is None or not a.flags.c_contiguous:
+        return a
+    return a.dtype.str, a.shape, pickle.PickleBuffer(a)
+
+
+def _unpacked(p: Any) -> np.ndarray | None:
+    if p is None or isinstance(p, np.ndarray):
+        return p
+    dtype, shape, buf = p
+    return np.frombuffer(buf, dtype=dtype).reshape(shape)  # writable: the buffer is the receiver's
+
+
+def _odometry_state(o: Odometry | None) -> tuple[Any, ...] | None:
+    if o is None:
+        return None
+    return o.t_ns, _packed(o.p_world_m), _packed(o.R_world_body), _packed(o.v_world_m_s), _packed(o.omega_body)
+
+
+def _odometry_from_state(s: tuple[Any, ...] | None) -> Odometry | None:
+    from evproc.types import Odometry
+
+    return None if s is None else Odometry(s[0], *(_unpacked(a) for a in s[1:]))
+
+
+def _depth_state(d: DepthFrame | None) -> tuple[Any, ...] | None:
+    if d is None:
+        return None
+    image = d._image  # as it came (converted where it is used), else the metres
+    return d.t_ns, d.frame_id, image is not None, _packed(image if image is not None else d.depth_m)
+
+
+def _depth_from_state(s: tuple[Any, ...] | None) -> DepthFrame | None:
+    from evproc.types import DepthFrame
+
+    if s is None:
+        return None
+    t_ns, frame_id, as_image, array = s[0], s[1], s[2], _unpacked(s[3])
+    if not as_image:
+        return DepthFrame(t_ns, frame_id, array)
+    return DepthFrame._from_image(t_ns, frame_id, array, array.dtype.kind)
+
+
 def _window_state(w: Window, same_depth: bool) -> tuple[Any, ...]:
-    """`w` as a flat tuple of plain values and arrays (`_window_from_state` undoes it): unpickling
-    it costs a third of unpickling the dataclasses, whose `__setstate__` is Python code. The depth
-    frame is `True` when `same_depth` (the receiver has it from the window before)."""
-    ev, o, d, obs = w.events, w.odometry, w.depth_odometry, w.obstacles
-    return (w.index, w.t_start_ns, w.t_end_ns, ev.t_ns, ev.x, ev.y, ev.p, w.labels, w.imu_t_ns, w.omega_imu,
-            w.imu_frame_id, w.imu_gap, True if same_depth else w.depth,
-            None if o is None else (o.t_ns, o.p_world_m, o.R_world_body, o.v_world_m_s, o.omega_body),
-            w.segment,
-            None if obs is None else (obs.t_ns, tuple((q.id, q.centre_world_m, q.radius_m, q.velocity_world_m_s)
-                                                      for q in obs.obstacles)),
-            None if d is None else (d.t_ns, d.p_world_m, d.R_world_body, d.v_world_m_s, d.omega_body))
+    """`w` as a flat tuple of plain values and packed arrays (`_window_from_state` undoes it):
+    unpickling it costs a fraction of unpickling the dataclasses, whose `__setstate__` is Python
+    code. The depth frame is `True` when `same_depth` (the receiver has it from the window
+    before)."""
+    ev, obs = w.events, w.obstacles
+    return (w.index, w.t_start_ns, w.t_end_ns, _packed(ev.t_ns), _packed(ev.x), _packed(ev.y), _packed(ev.p),
+            _packed(w.labels), _packed(w.imu_t_ns), _packed(w.omega_imu), w.imu_frame_id, w.imu_gap,
+            True if same_depth else _depth_state(w.depth), _odometry_state(w.odometry), w.segment,
+            None if obs is None else (obs.t_ns, tuple((q.id, _packed(q.centre_world_m), q.radius_m,
+                                                       _packed(q.velocity_world_m_s)) for q in obs.obstacles)),
+            _odometry_state(w.depth_odometry))
 
 
 def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None) -> Window:
     """The `Window` of `_window_state` (`depth`: the frame to use when it was not sent)."""
     from evproc.sync import Window
-    from evproc.types import Events, Obstacle, ObstacleSet, Odometry
+    from evproc.types import Events, Obstacle, ObstacleSet
 
-    o, obs, d = s[13], s[15], s[16]
+    obs = s[15]
     return Window(
-        index=s[0], t_start_ns=s[1], t_end_ns=s[2], events=Events(s[3], s[4], s[5], s[6]), labels=s[7],
-        imu_t_ns=s[8], omega_imu=s[9], imu_frame_id=s[10], imu_gap=s[11], depth=depth if s[12] is True else s[12],
-        odometry=None if o is None else Odometry(*o), segment=s[14],
-        obstacles=None if obs is None else ObstacleSet(obs[0], tuple(Obstacle(*q) for q in obs[1])),
-        depth_odometry=None if d is None else Odometry(*d),
+        index=s[0], t_start_ns=s[1], t_end_ns=s[2],
+        events=Events(_unpacked(s[3]), _unpacked(s[4]), _unpacked(s[5]), _unpacked(s[6])),
+        labels=_unpacked(s[7]), imu_t_ns=_unpacked(s[8]), omega_imu=_unpacked(s[9]), imu_frame_id=s[10],
+        imu_gap=s[11], depth=depth if s[12] is True else _depth_from_state(s[12]),
+        odometry=_odometry_from_state(s[13]), segment=s[14],
+        obstacles=None if obs is None else ObstacleSet(
+            obs[0], tuple(Obstacle(q[0], _unpacked(q[1]), q[2], _unpacked(q[3])) for q in obs[1])),
+        depth_odometry=_odometry_from_state(s[16]),
     )
 
 
