@@ -168,14 +168,19 @@ class Log:
     def _topics_of(self, *msgtypes: str) -> list[str]:
         return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]
 
-    def _first(self, topic: str, pick: Any = None) -> Any | None:
+    def _first(self, topic: str, pick: Any = None, pick_raw: Any = None) -> Any | None:
         """`pick(message)` (default: the message) of the first message of `topic` that decodes
-        generically and has what `pick` reads (the log's own definition may lack a field); None."""
+        generically and has what `pick` reads (the log's own definition may lack a field); None.
+        `pick_raw(raw)`: the same from the serialised message by a `std_codecs` decoder, used where
+        the log's definition is the standard one (no generic decoder to build: ~5 ms a type)."""
+        fast = pick_raw is not None and self._std_fast.get(self.topics[topic].msgtype)
         for _topic, _t, raw in self._raw_messages([topic]):
             try:
+                if fast:
+                    return pick_raw(raw)
                 msg = self.deserialize(topic, raw)
                 return msg if pick is None else pick(msg)
-            except (DecodeError, AttributeError, TypeError, ValueError):
+            except (InputError, AttributeError, TypeError, ValueError):
                 continue
         return None
 
@@ -206,14 +211,16 @@ class Log:
         s["imu"] = self._choose("IMU", cfg.imu_topic, self._topics_of("sensor_msgs/msg/Imu"), ("dvs", "event", "imu"),
                                 ("sensor_msgs/msg/Imu",))
         if s["imu"] is not None:
-            self.imu_frame = self._first(s["imu"], lambda m: str(m.header.frame_id).lstrip("/"))
+            self.imu_frame = self._first(s["imu"], lambda m: str(m.header.frame_id).lstrip("/"),
+                                         lambda raw: std_codecs.imu_frame_id(raw, self.cdr).lstrip("/"))
         images = self._topics_of("sensor_msgs/msg/Image")
         if cfg.depth_topic is None:
             images = [t for t in images if self._is_depth(t)]
         s["depth"] = self._choose("depth", cfg.depth_topic, images, ("depth",), ("sensor_msgs/msg/Image",))
         depth_frame = None
         if s["depth"] is not None:
-            depth_frame = self._first(s["depth"], lambda m: str(m.header.frame_id).lstrip("/"))
+            depth_frame = self._first(s["depth"], lambda m: str(m.header.frame_id).lstrip("/"),
+                                      lambda raw: std_codecs.image_fields(raw, self.cdr)[1].lstrip("/"))
         self._find_cameras(depth_frame)
         odo = self._topics_of("nav_msgs/msg/Odometry") or self._topics_of("geometry_msgs/msg/PoseStamped")
         s["odometry"] = self._choose("odometry", cfg.odometry_topic, odo, ("ground_truth", "odom"),
@@ -256,7 +263,8 @@ class Log:
             return
 
     def _is_depth(self, topic: str) -> bool:
-        return self._first(topic, lambda m: str(m.encoding).upper()) in DEPTH_ENCODINGS
+        return self._first(topic, lambda m: str(m.encoding).upper(),
+                           lambda raw: std_codecs.image_fields(raw, self.cdr)[2].upper()) in DEPTH_ENCODINGS
 
     def _find_cameras(self, depth_frame: str | None) -> None:
         infos = {}

@@ -170,8 +170,9 @@ def decode_odometry_batch(raws: list[memoryview | bytes], cdr: bool) -> list[Odo
     return [Odometry(t, p[i], R[i], v_world[i], omega[i]) for i, t in enumerate(stamps)]
 
 
-def decode_depth_image(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> DepthFrame:  # noqa: ARG001
-    """A serialised `sensor_msgs/Image` → `DepthFrame` (as `messages.depth_from_msg`)."""
+def image_fields(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, str, bool, int, int, int, np.ndarray]:
+    """A serialised `sensor_msgs/Image`, its size checked → (stamp ns, frame id, encoding,
+    is_bigendian, height, width, step, data as a uint8 view of the message)."""
     endian, stamp_ns, frame_id, pos = _header(raw, cdr)
     if cdr:
         pos = _cdr_align(pos, 4)
@@ -186,7 +187,17 @@ def decode_depth_image(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> Dep
     pos += 8
     _check_size(raw, pos + size, cdr, f"{size} bytes of Image data")
     data = np.frombuffer(raw, dtype=np.uint8, count=size, offset=pos)
-    return depth_from_image(stamp_ns, frame_id, encoding, big, height, width, step, data)
+    return stamp_ns, frame_id, encoding, big, height, width, step, data
+
+
+def decode_depth_image(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> DepthFrame:  # noqa: ARG001
+    """A serialised `sensor_msgs/Image` → `DepthFrame` (as `messages.depth_from_msg`)."""
+    return depth_from_image(*image_fields(raw, cdr))
+
+
+def imu_frame_id(raw: memoryview | bytes, cdr: bool) -> str:
+    """The frame id of a serialised `sensor_msgs/Imu`, the whole message checked as `decode_imu` does."""
+    return decode_imu(raw, cdr).frame_id
 
 
 class _Cursor:

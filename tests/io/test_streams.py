@@ -220,3 +220,21 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
         for name in ("t_ns", "x", "y", "p"):
             u, v = getattr(a.events, name), getattr(b.events, name)
             assert u.dtype == v.dtype and u.tobytes() == v.tobytes(), name
+
+
+def test_frame_ids_at_open_come_from_the_first_whole_message(tmp_path):
+    """Read at open without a generic decoder where the definition is the standard one
+    (`Log._first` with `std_codecs`): a truncated first message is passed over, as generic."""
+    from evproc.io import messages
+    from evproc.types import DepthFrame, ImuSample
+
+    path = tmp_path / "log.mcap"
+    with LogWriter(path, "mcap") as w:
+        good = bytes(w.store.serialize_cdr(messages.imu_to_msg(w.store, ImuSample(1, "first", np.zeros(3), np.zeros(3))),
+                                           "sensor_msgs/msg/Imu"))
+        w.write_raw("/dvs/imu", "sensor_msgs/msg/Imu", 1, good[:-16])  # truncated
+        w.write_imu("/dvs/imu", ImuSample(2, "/imu_link", np.zeros(3), np.zeros(3)))
+        w.write_depth("/cam/depth", DepthFrame(3, "depth_optical", np.ones((2, 3), np.float32)))
+    with open_log(path) as log:
+        assert log._std_fast["sensor_msgs/msg/Imu"] and log._std_fast["sensor_msgs/msg/Image"]
+        assert log.imu_frame == "imu_link" and log.streams["depth"] == "/cam/depth"
