@@ -22,7 +22,9 @@ worker); elsewhere the caller reads in-process.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import functools
 import importlib
 import logging
 import os
@@ -30,21 +32,25 @@ import pickle
 import struct
 import sys
 import threading
+import weakref
 from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from evproc.errors import EvprocError, InputError
+from evproc.types import DepthFrame
 
 if TYPE_CHECKING:
     from evproc.io.reader import Log
     from evproc.sync import Synchronizer, Window
-    from evproc.types import DepthFrame, Odometry
+    from evproc.types import Odometry
 
 PIPE_BYTES = 1 << 20
 """Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
 process may be this far ahead of the computing one, about four 10 ms windows with depth."""
+DEPTH_SLOTS = 16
+"""Depth images the reader may have put in shared memory ahead of this process (`DepthSlots`)."""
 OOB_MIN_BYTES = 4096
 """Arrays at least this large travel out of band (smaller ones inside the pickle)."""
 _LENGTH = struct.Struct("<Q")  # bytes of the frame after this
@@ -154,25 +160,110 @@ def _odometry_from_state(s: tuple[Any, ...] | None) -> Odometry | None:
     return None if s is None else Odometry(s[0], *(_unpacked(a) for a in s[1:]))
 
 
-def _depth_state(d: DepthFrame | None) -> tuple[Any, ...] | None:
+class DepthSlots:
+    """Shared memory for the depth images the reader sends: a ring of `n` slots (a seq u64, then
+    the image) mapped before the fork, so an image travels as a slot number instead of through
+    the pipe, and is copied here only if it is used (when something is detected: a few frames in
+    a hundred). The reader takes a slot per frame (`free`, a semaphore: it waits while all are
+    taken); this process gives one back when its windows have moved to the next frame, in the
+    order they were taken, so the ring order is the slot order (`read_ahead`: two frames after,
+    a frame still held by someone copied out first)."""
+
+    HEAD = 64
+
+    def __init__(self, ctx: Any, n: int, image_bytes: int) -> None:
+        import mmap
+
+        if n < 3:  # two frames stay given out (`read_ahead`) while the reader fills a third
+            raise ValueError(f"DepthSlots needs at least 3 slots, got {n}")
+        self.n, self.image_bytes = n, image_bytes
+        self.slot_bytes = self.HEAD + _padded(image_bytes)
+        self.mem = mmap.mmap(-1, n * self.slot_bytes)  # anonymous and shared: the child sees it
+        self.free = ctx.Semaphore(n)
+        self.seq = 0  # the reader's count of frames put (each process has its own copy)
+        self.parent = os.getpid()
+
+    def put(self, image: np.ndarray) -> tuple[int, int] | None:
+        """(Reader.) Copy `image` into the next slot → (slot, seq); None if it does not fit."""
+        if image.nbytes > self.image_bytes or not image.flags.c_contiguous:
+            return None
+        while not self.free.acquire(timeout=1.0):
+            if os.getppid() != self.parent:  # the computing process is gone: nobody gives slots back
+                os._exit(0)
+        slot, seq = self.seq % self.n, self.seq
+        self.seq += 1
+        at = slot * self.slot_bytes
+        struct.pack_into("<Q", self.mem, at, seq)
+        np.frombuffer(self.mem, np.uint8, image.nbytes, at + self.HEAD)[:] = image.reshape(-1).view(np.uint8)
+        return slot, seq
+
+    def get(self, slot: int, seq: int, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+        """(Here.) A copy of frame `seq`'s image from `slot`; `RuntimeError` if the slot already
+        holds a later frame (its window was given back before the frame was used: a bug)."""
+        at = slot * self.slot_bytes
+        size = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        image = np.frombuffer(self.mem, np.dtype(dtype), size // np.dtype(dtype).itemsize, at + self.HEAD).copy()
+        if struct.unpack_from("<Q", self.mem, at)[0] != seq:
+            raise RuntimeError(f"depth frame {seq} was overwritten in its shared slot before it was used")
+        return image.reshape(shape)
+
+
+class _SharedDepthFrame(DepthFrame):  # type: ignore[misc, valid-type]
+    """A depth frame whose image is in a `DepthSlots` slot: copied out on first use."""
+
+    __slots__ = ("__weakref__", "_load", "_shape")
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self._shape
+
+    def materialize(self) -> None:
+        """Copy the image out of its slot (before the slot is given back, for a frame still held)."""
+        if self._depth_m is None and self._image is None:
+            object.__setattr__(self, "_image", self._load())
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        self.materialize()
+        return DepthFrame.depth_m.fget(self)  # type: ignore[attr-defined]
+
+    def __reduce__(self) -> tuple[object, tuple[object, ...]]:
+        self.materialize()  # the frame travels as an ordinary one
+        return DepthFrame.__reduce__(self)
+
+
+def _depth_state(d: DepthFrame | None, slots: DepthSlots | None = None) -> tuple[Any, ...] | None:
     if d is None:
         return None
     image = d._image  # as it came (converted where it is used), else the metres
+    if image is not None and slots is not None:
+        at = slots.put(image)
+        if at is not None:
+            return d.t_ns, d.frame_id, "slot", (at[0], at[1], image.dtype.str, image.shape)
     return d.t_ns, d.frame_id, image is not None, _packed(image if image is not None else d.depth_m)
 
 
-def _depth_from_state(s: tuple[Any, ...] | None) -> DepthFrame | None:
+def _depth_from_state(s: tuple[Any, ...] | None, slots: DepthSlots | None = None) -> DepthFrame | None:
     from evproc.types import DepthFrame
 
     if s is None:
         return None
-    t_ns, frame_id, as_image, array = s[0], s[1], s[2], _unpacked(s[3])
-    if not as_image:
+    t_ns, frame_id, kind = s[0], s[1], s[2]
+    if kind == "slot":
+        if slots is None:
+            raise RuntimeError("reader process: a depth frame in a shared slot, but no slots here")
+        slot, seq, dtype, shape = s[3]
+        frame = _SharedDepthFrame(t_ns, frame_id, None)
+        object.__setattr__(frame, "_load", functools.partial(slots.get, slot, seq, dtype, tuple(shape)))
+        object.__setattr__(frame, "_shape", tuple(shape))
+        return frame
+    array = _unpacked(s[3])
+    if not kind:
         return DepthFrame(t_ns, frame_id, array)
     return DepthFrame._from_image(t_ns, frame_id, array, array.dtype.kind)
 
 
-def _window_state(w: Window, same_depth: bool) -> tuple[Any, ...]:
+def _window_state(w: Window, same_depth: bool, slots: DepthSlots | None = None) -> tuple[Any, ...]:
     """`w` as a flat tuple of plain values and packed arrays (`_window_from_state` undoes it):
     unpickling it costs a fraction of unpickling the dataclasses, whose `__setstate__` is Python
     code. The depth frame is `True` when `same_depth` (the receiver has it from the window
@@ -180,13 +271,13 @@ def _window_state(w: Window, same_depth: bool) -> tuple[Any, ...]:
     ev, obs = w.events, w.obstacles
     return (w.index, w.t_start_ns, w.t_end_ns, _packed(ev.t_ns), _packed(ev.x), _packed(ev.y), _packed(ev.p),
             _packed(w.labels), _packed(w.imu_t_ns), _packed(w.omega_imu), w.imu_frame_id, w.imu_gap,
-            True if same_depth else _depth_state(w.depth), _odometry_state(w.odometry), w.segment,
+            True if same_depth else _depth_state(w.depth, slots), _odometry_state(w.odometry), w.segment,
             None if obs is None else (obs.t_ns, tuple((q.id, _packed(q.centre_world_m), q.radius_m,
                                                        _packed(q.velocity_world_m_s)) for q in obs.obstacles)),
             _odometry_state(w.depth_odometry))
 
 
-def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None) -> Window:
+def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None, slots: DepthSlots | None = None) -> Window:
     """The `Window` of `_window_state` (`depth`: the frame to use when it was not sent)."""
     from evproc.sync import Window
     from evproc.types import Events, Obstacle, ObstacleSet
@@ -196,7 +287,7 @@ def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None) -> Window:
         index=s[0], t_start_ns=s[1], t_end_ns=s[2],
         events=Events(_unpacked(s[3]), _unpacked(s[4]), _unpacked(s[5]), _unpacked(s[6])),
         labels=_unpacked(s[7]), imu_t_ns=_unpacked(s[8]), omega_imu=_unpacked(s[9]), imu_frame_id=s[10],
-        imu_gap=s[11], depth=depth if s[12] is True else _depth_from_state(s[12]),
+        imu_gap=s[11], depth=depth if s[12] is True else _depth_from_state(s[12], slots),
         odometry=_odometry_from_state(s[13]), segment=s[14],
         obstacles=None if obs is None else ObstacleSet(
             obs[0], tuple(Obstacle(q[0], _unpacked(q[1]), q[2], _unpacked(q[3])) for q in obs[1])),
@@ -229,7 +320,8 @@ class _SendHandler(logging.Handler):
         self.send(("log", record))
 
 
-def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int) -> None:
+def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int,
+                 slots: DepthSlots | None = None) -> None:
     """The reader process: the parent's opened log with a file handle of its own, synchronise, send
     windows, then its counters."""
     import signal
@@ -267,7 +359,7 @@ def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, r
             for w in sync.windows(L.iter_streams(kinds)):
                 same = w.depth is not None and w.depth.t_ns == last_depth_ns
                 last_depth_ns = w.depth.t_ns if w.depth is not None else None
-                put(("window", _window_state(w, same)))
+                put(("window", _window_state(w, same, slots)))
             put(("end", L.stats, L.damage, sync.stats))
     except BaseException as exc:  # noqa: BLE001 - sent to the parent, raised there
         cls = type(exc)
@@ -301,7 +393,10 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         fcntl.fcntl(wfd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
     except OSError:  # above /proc/sys/fs/pipe-max-size: the default buffer
         pass
-    proc = ctx.Process(target=_reader_main, args=(L, tuple(kinds), sync, wfd, rfd),
+    kinds = tuple(kinds)
+    cam = L.depth_camera
+    slots = DepthSlots(ctx, DEPTH_SLOTS, 4 * cam.width * cam.height) if "depth" in kinds and cam is not None else None
+    proc = ctx.Process(target=_reader_main, args=(L, kinds, sync, wfd, rfd, slots),
                        name="evproc-reader", daemon=True)  # fmt: skip
     try:
         proc.start()
@@ -312,6 +407,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         os.close(wfd)  # only the reader writes: its death is EOF here
 
     depth = None  # the last window's depth frame
+    given: collections.deque[weakref.ref[_SharedDepthFrame]] = collections.deque()  # frames in slots, oldest first
 
     def died() -> InputError:
         return InputError(f"the reader process ended unexpectedly (exit code {proc.exitcode})", L.path)
@@ -329,7 +425,16 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
                 raise died() from None
             kind = msg[0]
             if kind == "window":
-                w = _window_from_state(msg[1], depth)
+                w = _window_from_state(msg[1], depth, slots)
+                if isinstance(w.depth, _SharedDepthFrame) and w.depth is not depth:
+                    given.append(weakref.ref(w.depth))
+                    # give back the slots of all but the last two frames (the consumer's loop may
+                    # still hold the window before); a frame still alive is copied out first
+                    while len(given) > 2:
+                        old = given.popleft()()
+                        if old is not None:
+                            old.materialize()
+                        slots.free.release()  # type: ignore[union-attr]
                 depth = w.depth
                 yield w
             elif kind == "log":
@@ -344,4 +449,4 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         os.close(rfd)
         if proc.is_alive():
             proc.terminate()
-        proc.join()
+        proc.join()  # (the slots stay mapped while a frame of theirs is alive)

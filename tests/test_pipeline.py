@@ -292,17 +292,50 @@ def test_can_fork_refuses_threads_and_daemons():
 
 
 @FORK
-def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path, forked):
+@pytest.mark.parametrize("slots", [16, 3])
+def test_read_ahead_process_gives_the_same_windows_and_counters(tmp_path, forked, monkeypatch, slots):
+    """With the depth images in shared slots too, even with the slots reused while this test
+    still holds every window (the frames still held are copied out before a slot is given back)."""
+    monkeypatch.setattr("evproc.reader_process.DEPTH_SLOTS", slots)
     path = write_spin_log(tmp_path / "gap.mcap", imu_gap_ms=(35.0, 52.0), labels=True)
     ahead, pipe_a = run(path, read_ahead_process=True)
     here, pipe_h = run(path, read_ahead_process=False)
     _same_windows([r for r in ahead if r.compensation], [r for r in here if r.compensation])
     depth_ns = [r.window.depth.t_ns for r in ahead if r.window.depth is not None]
     assert len(set(depth_ns)) < len(depth_ns)  # some windows share their depth frame
+    assert len(set(depth_ns)) > slots or slots == 16  # with 3 slots, slots were reused
+    from evproc.reader_process import _SharedDepthFrame
+
+    assert all(isinstance(r.window.depth, _SharedDepthFrame) for r in ahead if r.window.depth is not None)
     assert [r.skipped for r in ahead] == [r.skipped for r in here] and pipe_a.stats.windows_skipped_imu_gap > 0
     sa, sh = pipe_a.summary(), pipe_h.summary()
     assert (sa.pop("reader_process"), sh.pop("reader_process")) == (True, False)
     assert sa == sh  # reader and sync counters came back from the reader process
+
+
+@FORK
+def test_depth_frames_held_past_their_shared_slot_are_copied_out(tmp_path, monkeypatch):
+    """Windows kept by the consumer, their depth never touched while reading, 3 slots reused:
+    every frame still reads as the log's (copied out of its slot before the slot was reused)."""
+    from evproc.reader_process import _SharedDepthFrame, read_ahead
+    from evproc.sync import Synchronizer
+
+    monkeypatch.setattr("evproc.reader_process.DEPTH_SLOTS", 3)
+    path = write_spin_log(tmp_path / "spin.mcap")
+    with open_log(path) as L:
+        pipe = CompensationPipeline(L, CompensationConfig(methods=("none",)), with_depth=True)
+        kinds = pipe.setup.kinds
+        assert "depth" in kinds
+        ahead = list(read_ahead(L, kinds, Synchronizer(pipe.sync.p)))
+        here = list(Synchronizer(pipe.sync.p).windows(L.iter_streams(kinds)))
+    frames = {w.depth.t_ns: w.depth for w in ahead if w.depth is not None}
+    assert len(frames) > 3 and all(isinstance(f, _SharedDepthFrame) for f in frames.values())
+    assert len(here) == len(ahead)
+    for a, b in zip(ahead, here, strict=True):
+        assert (a.depth is None) == (b.depth is None)
+        if a.depth is not None:
+            assert a.depth.shape == b.depth.shape
+            np.testing.assert_array_equal(a.depth.depth_m, b.depth.depth_m)
 
 
 @FORK

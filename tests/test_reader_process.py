@@ -135,3 +135,34 @@ def test_windows_travel_flat_and_come_back_equal():
             else:
                 assert u == v, name
     assert got[1].depth is got[0].depth
+
+
+def test_depth_slots_round_trip_and_refuse_what_does_not_fit():
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    slots = rp.DepthSlots(ctx, 3, 4 * 6 * 4)
+    rng = np.random.default_rng(4)
+    metres = rng.uniform(0.3, 9, (4, 6)).astype(">f4")  # any byte order travels as it is
+    mm = rng.integers(0, 9000, (4, 6)).astype(np.uint16)
+    a, b = slots.put(metres), slots.put(mm)
+    assert a == (0, 0) and b == (1, 1)
+    got = slots.get(*a, metres.dtype.str, metres.shape)
+    assert got.dtype == metres.dtype and np.array_equal(got, metres)
+    assert np.array_equal(slots.get(*b, mm.dtype.str, mm.shape), mm)
+    assert slots.put(np.zeros((5, 6), np.float32)) is None  # larger than a slot: sent in the pipe
+    assert slots.put(np.zeros((4, 12), np.float32)[:, ::2]) is None  # not contiguous
+    slots.free.release()
+    slots.free.release()  # (as read_ahead gives them back)
+    slots.put(mm)
+    slots.put(mm)  # frame 3 is in slot 0 now
+    with pytest.raises(RuntimeError, match="overwritten"):
+        slots.get(*a, metres.dtype.str, metres.shape)
+    with pytest.raises(ValueError, match="at least 3"):
+        rp.DepthSlots(ctx, 2, 16)
+    frame = rp._depth_from_state(rp._depth_state(DepthFrame.from_millimetres(5, "d", mm), slots), slots)
+    assert isinstance(frame, rp._SharedDepthFrame) and frame.shape == (4, 6) and frame._image is None
+    import pickle
+
+    again = pickle.loads(pickle.dumps(frame))  # copied out: an ordinary frame
+    assert type(again) is DepthFrame and np.array_equal(again.depth_m, frame.depth_m)
