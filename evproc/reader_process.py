@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import functools
 import importlib
 import logging
 import os
@@ -50,7 +49,11 @@ PIPE_BYTES = 1 << 20
 """Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
 process may be this far ahead of the computing one, about four 10 ms windows with depth."""
 DEPTH_SLOTS = 16
-"""Depth images the reader may have put in shared memory ahead of this process (`DepthSlots`)."""
+"""Depth images the reader may have put in shared memory ahead of this process (`SharedSlots`)."""
+EVENT_SLOTS = 16
+"""Windows whose events and labels the reader may have put in shared memory ahead of this process."""
+EVENT_SLOT_BYTES = 1 << 19
+"""Bytes of events and labels in one slot (35 000 events with labels); larger windows go through the pipe."""
 OOB_MIN_BYTES = 4096
 """Arrays at least this large travel out of band (smaller ones inside the pickle)."""
 _LENGTH = struct.Struct("<Q")  # bytes of the frame after this
@@ -160,56 +163,70 @@ def _odometry_from_state(s: tuple[Any, ...] | None) -> Odometry | None:
     return None if s is None else Odometry(s[0], *(_unpacked(a) for a in s[1:]))
 
 
-class DepthSlots:
-    """Shared memory for the depth images the reader sends: a ring of `n` slots (a seq u64, then
-    the image) mapped before the fork, so an image travels as a slot number instead of through
-    the pipe, and is copied here only if it is used (when something is detected: a few frames in
-    a hundred). The reader takes a slot per frame (`free`, a semaphore: it waits while all are
-    taken); this process gives one back when its windows have moved to the next frame, in the
-    order they were taken, so the ring order is the slot order (`read_ahead`: two frames after,
-    a frame still held by someone copied out first)."""
+Spec = tuple[str, tuple[int, ...], int]
+"""Where an array lies in a slot: (dtype, shape, byte offset after the slot's head)."""
+
+
+class SharedSlots:
+    """Shared memory for the bulk arrays the reader sends: a ring of `n` slots (a seq u64, then
+    the arrays, 16-byte aligned) mapped before the fork, so the arrays travel as a slot number
+    instead of through the pipe (two kernel copies become two memory copies). The reader takes a
+    slot per message (`free`, a semaphore: it waits while all are taken, so it is at most `n`
+    messages ahead); this process gives them back in the order they were taken, so the ring
+    order is the slot order. Arrays that do not fit a slot go through the pipe."""
 
     HEAD = 64
 
-    def __init__(self, ctx: Any, n: int, image_bytes: int) -> None:
+    def __init__(self, ctx: Any, n: int, payload_bytes: int, what: str) -> None:
         import mmap
 
-        if n < 3:  # two frames stay given out (`read_ahead`) while the reader fills a third
-            raise ValueError(f"DepthSlots needs at least 3 slots, got {n}")
-        self.n, self.image_bytes = n, image_bytes
-        self.slot_bytes = self.HEAD + _padded(image_bytes)
+        self.n, self.payload_bytes, self.what = n, payload_bytes, what
+        self.slot_bytes = self.HEAD + _padded(payload_bytes)
         self.mem = mmap.mmap(-1, n * self.slot_bytes)  # anonymous and shared: the child sees it
         self.free = ctx.Semaphore(n)
-        self.seq = 0  # the reader's count of frames put (each process has its own copy)
+        self.seq = 0  # the reader's count of messages put (each process has its own copy)
         self.parent = os.getpid()
 
-    def put(self, image: np.ndarray) -> tuple[int, int] | None:
-        """(Reader.) Copy `image` into the next slot → (slot, seq); None if it does not fit."""
-        if image.nbytes > self.image_bytes or not image.flags.c_contiguous:
+    def put(self, arrays: list[np.ndarray]) -> tuple[int, int, tuple[Spec, ...]] | None:
+        """(Reader.) Copy `arrays` into the next slot → (slot, seq, specs); None if they do not fit."""
+        specs, at = [], 0
+        for a in arrays:
+            if not a.flags.c_contiguous:
+                return None
+            specs.append((a.dtype.str, a.shape, at))
+            at += _padded(a.nbytes)
+        if at > self.payload_bytes:
             return None
         while not self.free.acquire(timeout=1.0):
             if os.getppid() != self.parent:  # the computing process is gone: nobody gives slots back
                 os._exit(0)
         slot, seq = self.seq % self.n, self.seq
         self.seq += 1
-        at = slot * self.slot_bytes
-        struct.pack_into("<Q", self.mem, at, seq)
-        np.frombuffer(self.mem, np.uint8, image.nbytes, at + self.HEAD)[:] = image.reshape(-1).view(np.uint8)
-        return slot, seq
+        base = slot * self.slot_bytes
+        struct.pack_into("<Q", self.mem, base, seq)
+        for a, (_d, _s, off) in zip(arrays, specs, strict=True):
+            if a.nbytes:
+                np.frombuffer(self.mem, np.uint8, a.nbytes, base + self.HEAD + off)[:] = a.reshape(-1).view(np.uint8)
+        return slot, seq, tuple(specs)
 
-    def get(self, slot: int, seq: int, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-        """(Here.) A copy of frame `seq`'s image from `slot`; `RuntimeError` if the slot already
-        holds a later frame (its window was given back before the frame was used: a bug)."""
-        at = slot * self.slot_bytes
-        size = int(np.prod(shape)) * np.dtype(dtype).itemsize
-        image = np.frombuffer(self.mem, np.dtype(dtype), size // np.dtype(dtype).itemsize, at + self.HEAD).copy()
-        if struct.unpack_from("<Q", self.mem, at)[0] != seq:
-            raise RuntimeError(f"depth frame {seq} was overwritten in its shared slot before it was used")
-        return image.reshape(shape)
+    def get(self, slot: int, seq: int, specs: tuple[Spec, ...]) -> list[np.ndarray]:
+        """(Here.) Copies of message `seq`'s arrays from `slot`; `RuntimeError` if the slot already
+        holds a later message (it was given back before it was read: a bug)."""
+        base = slot * self.slot_bytes + self.HEAD
+        out = []
+        for dtype, shape, off in specs:
+            dt = np.dtype(dtype)
+            n = int(np.prod(shape))
+            out.append(np.frombuffer(self.mem, dt, n, base + off).reshape(shape).copy())
+        if struct.unpack_from("<Q", self.mem, base - self.HEAD)[0] != seq:
+            raise RuntimeError(f"{self.what} {seq} was overwritten in its shared slot before it was read")
+        return out
 
 
 class _SharedDepthFrame(DepthFrame):  # type: ignore[misc, valid-type]
-    """A depth frame whose image is in a `DepthSlots` slot: copied out on first use."""
+    """A depth frame whose image is in a `SharedSlots` slot: copied out on first use (a few frames
+    in a hundred without the depth cue: those of windows with detections). `read_ahead` gives
+    the slot back two frames later, after copying out a frame someone still holds."""
 
     __slots__ = ("__weakref__", "_load", "_shape")
 
@@ -232,18 +249,18 @@ class _SharedDepthFrame(DepthFrame):  # type: ignore[misc, valid-type]
         return DepthFrame.__reduce__(self)
 
 
-def _depth_state(d: DepthFrame | None, slots: DepthSlots | None = None) -> tuple[Any, ...] | None:
+def _depth_state(d: DepthFrame | None, slots: SharedSlots | None = None) -> tuple[Any, ...] | None:
     if d is None:
         return None
     image = d._image  # as it came (converted where it is used), else the metres
     if image is not None and slots is not None:
-        at = slots.put(image)
+        at = slots.put([image])
         if at is not None:
-            return d.t_ns, d.frame_id, "slot", (at[0], at[1], image.dtype.str, image.shape)
+            return d.t_ns, d.frame_id, "slot", at
     return d.t_ns, d.frame_id, image is not None, _packed(image if image is not None else d.depth_m)
 
 
-def _depth_from_state(s: tuple[Any, ...] | None, slots: DepthSlots | None = None) -> DepthFrame | None:
+def _depth_from_state(s: tuple[Any, ...] | None, slots: SharedSlots | None = None) -> DepthFrame | None:
     from evproc.types import DepthFrame
 
     if s is None:
@@ -252,10 +269,10 @@ def _depth_from_state(s: tuple[Any, ...] | None, slots: DepthSlots | None = None
     if kind == "slot":
         if slots is None:
             raise RuntimeError("reader process: a depth frame in a shared slot, but no slots here")
-        slot, seq, dtype, shape = s[3]
+        slot, seq, specs = s[3]
         frame = _SharedDepthFrame(t_ns, frame_id, None)
-        object.__setattr__(frame, "_load", functools.partial(slots.get, slot, seq, dtype, tuple(shape)))
-        object.__setattr__(frame, "_shape", tuple(shape))
+        object.__setattr__(frame, "_load", lambda: slots.get(slot, seq, specs)[0])
+        object.__setattr__(frame, "_shape", tuple(specs[0][1]))
         return frame
     array = _unpacked(s[3])
     if not kind:
@@ -263,35 +280,54 @@ def _depth_from_state(s: tuple[Any, ...] | None, slots: DepthSlots | None = None
     return DepthFrame._from_image(t_ns, frame_id, array, array.dtype.kind)
 
 
-def _window_state(w: Window, same_depth: bool, slots: DepthSlots | None = None) -> tuple[Any, ...]:
+class Shared:
+    """The shared slots of one reader process: `events` for each window's events and labels, `depth`
+    for the depth images (None where not used)."""
+
+    def __init__(self, events: SharedSlots | None, depth: SharedSlots | None) -> None:
+        self.events, self.depth = events, depth
+
+
+def _window_state(w: Window, same_depth: bool, shared: Shared | None = None) -> tuple[Any, ...]:
     """`w` as a flat tuple of plain values and packed arrays (`_window_from_state` undoes it):
     unpickling it costs a fraction of unpickling the dataclasses, whose `__setstate__` is Python
-    code. The depth frame is `True` when `same_depth` (the receiver has it from the window
-    before)."""
+    code. The events and labels are in a shared slot when they fit one; the depth frame is `True`
+    when `same_depth` (the receiver has it from the window before)."""
     ev, obs = w.events, w.obstacles
-    return (w.index, w.t_start_ns, w.t_end_ns, _packed(ev.t_ns), _packed(ev.x), _packed(ev.y), _packed(ev.p),
-            _packed(w.labels), _packed(w.imu_t_ns), _packed(w.omega_imu), w.imu_frame_id, w.imu_gap,
-            True if same_depth else _depth_state(w.depth, slots), _odometry_state(w.odometry), w.segment,
+    bulk = [ev.t_ns, ev.x, ev.y, ev.p] if w.labels is None else [ev.t_ns, ev.x, ev.y, ev.p, w.labels]
+    at = shared.events.put(bulk) if shared is not None and shared.events is not None else None
+    return (w.index, w.t_start_ns, w.t_end_ns, ("slot", at) if at is not None else tuple(_packed(a) for a in bulk),
+            _packed(w.imu_t_ns), _packed(w.omega_imu), w.imu_frame_id, w.imu_gap,
+            True if same_depth else _depth_state(w.depth, shared.depth if shared is not None else None),
+            _odometry_state(w.odometry), w.segment,
             None if obs is None else (obs.t_ns, tuple((q.id, _packed(q.centre_world_m), q.radius_m,
                                                        _packed(q.velocity_world_m_s)) for q in obs.obstacles)),
             _odometry_state(w.depth_odometry))
 
 
-def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None, slots: DepthSlots | None = None) -> Window:
-    """The `Window` of `_window_state` (`depth`: the frame to use when it was not sent)."""
+def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None, shared: Shared | None = None) -> Window:
+    """The `Window` of `_window_state` (`depth`: the frame to use when it was not sent); a slot of
+    events is copied out and given back at once."""
     from evproc.sync import Window
     from evproc.types import Events, Obstacle, ObstacleSet
 
-    obs = s[15]
+    if s[3][0] == "slot":
+        if shared is None or shared.events is None:
+            raise RuntimeError("reader process: events in a shared slot, but no slots here")
+        bulk = shared.events.get(*s[3][1])
+        shared.events.free.release()
+    else:
+        bulk = [_unpacked(a) for a in s[3]]
+    obs = s[11]
     return Window(
-        index=s[0], t_start_ns=s[1], t_end_ns=s[2],
-        events=Events(_unpacked(s[3]), _unpacked(s[4]), _unpacked(s[5]), _unpacked(s[6])),
-        labels=_unpacked(s[7]), imu_t_ns=_unpacked(s[8]), omega_imu=_unpacked(s[9]), imu_frame_id=s[10],
-        imu_gap=s[11], depth=depth if s[12] is True else _depth_from_state(s[12], slots),
-        odometry=_odometry_from_state(s[13]), segment=s[14],
+        index=s[0], t_start_ns=s[1], t_end_ns=s[2], events=Events(*bulk[:4]),
+        labels=bulk[4] if len(bulk) > 4 else None, imu_t_ns=_unpacked(s[4]), omega_imu=_unpacked(s[5]),
+        imu_frame_id=s[6], imu_gap=s[7],
+        depth=depth if s[8] is True else _depth_from_state(s[8], shared.depth if shared is not None else None),
+        odometry=_odometry_from_state(s[9]), segment=s[10],
         obstacles=None if obs is None else ObstacleSet(
             obs[0], tuple(Obstacle(q[0], _unpacked(q[1]), q[2], _unpacked(q[3])) for q in obs[1])),
-        depth_odometry=_odometry_from_state(s[16]),
+        depth_odometry=_odometry_from_state(s[12]),
     )
 
 
@@ -321,7 +357,7 @@ class _SendHandler(logging.Handler):
 
 
 def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int,
-                 slots: DepthSlots | None = None) -> None:
+                 shared: Shared | None = None) -> None:
     """The reader process: the parent's opened log with a file handle of its own, synchronise, send
     windows, then its counters."""
     import signal
@@ -359,7 +395,7 @@ def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, r
             for w in sync.windows(L.iter_streams(kinds)):
                 same = w.depth is not None and w.depth.t_ns == last_depth_ns
                 last_depth_ns = w.depth.t_ns if w.depth is not None else None
-                put(("window", _window_state(w, same, slots)))
+                put(("window", _window_state(w, same, shared)))
             put(("end", L.stats, L.damage, sync.stats))
     except BaseException as exc:  # noqa: BLE001 - sent to the parent, raised there
         cls = type(exc)
@@ -395,8 +431,14 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         pass
     kinds = tuple(kinds)
     cam = L.depth_camera
-    slots = DepthSlots(ctx, DEPTH_SLOTS, 4 * cam.width * cam.height) if "depth" in kinds and cam is not None else None
-    proc = ctx.Process(target=_reader_main, args=(L, kinds, sync, wfd, rfd, slots),
+    if DEPTH_SLOTS < 3:  # two frames stay given out while the reader fills a third
+        raise ValueError(f"DEPTH_SLOTS must be at least 3, got {DEPTH_SLOTS}")
+    depth_slots = None
+    if "depth" in kinds and cam is not None:
+        depth_slots = SharedSlots(ctx, DEPTH_SLOTS, 4 * cam.width * cam.height, "depth frame")
+    shared = Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"), depth_slots)
+    slots = shared.depth
+    proc = ctx.Process(target=_reader_main, args=(L, kinds, sync, wfd, rfd, shared),
                        name="evproc-reader", daemon=True)  # fmt: skip
     try:
         proc.start()
@@ -425,7 +467,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
                 raise died() from None
             kind = msg[0]
             if kind == "window":
-                w = _window_from_state(msg[1], depth, slots)
+                w = _window_from_state(msg[1], depth, shared)
                 if isinstance(w.depth, _SharedDepthFrame) and w.depth is not depth:
                     given.append(weakref.ref(w.depth))
                     # give back the slots of all but the last two frames (the consumer's loop may

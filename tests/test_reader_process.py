@@ -113,14 +113,28 @@ def test_windows_travel_flat_and_come_back_equal():
                   rng.normal(size=(5, 3)), "imu", False, depth, odo, "forward", obs, odo)
     bare = Window(1, 10**7, 2 * 10**7, Events.empty(), None, np.empty(0, np.int64), np.empty((0, 3)), None, True,
                   None, None, None)
-    sent = [("window", rp._window_state(w, same)) for w, same in [(full, False), (full, True), (bare, False)]]
-    assert sent[1][1][12] is True  # not the frame again
-    got, depth_before = [], None
-    for msg in _through_pipe(sent):
-        w = rp._window_from_state(msg[1], depth_before)
-        depth_before = w.depth
-        got.append(w)
-    for a, b in zip(got, [full, full, bare], strict=True):
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    shared = rp.Shared(rp.SharedSlots(ctx, 4, 64 * 1024, "window"), rp.SharedSlots(ctx, 3, 4 * 240 * 180, "depth frame"))
+    cases = [(full, False), (full, True), (bare, False)]
+    for slots in (None, shared):
+        sent = [("window", rp._window_state(w, same, slots)) for w, same in cases]
+        assert sent[1][1][8] is True  # not the frame again
+        assert (sent[0][1][3][0] == "slot") == (slots is not None)  # the events in a slot
+        got, depth_before = [], None
+        for msg in _through_pipe(sent):
+            w = rp._window_from_state(msg[1], depth_before, slots)
+            depth_before = w.depth
+            got.append(w)
+        _windows_equal(got, [w for w, _ in cases])
+
+
+def _windows_equal(got, want):
+    from evproc.sync import Window
+    from evproc.types import ObstacleSet, Odometry
+
+    for a, b in zip(got, want, strict=True):
         for name in Window.__dataclass_fields__:
             u, v = getattr(a, name), getattr(b, name)
             if name == "events":
@@ -137,32 +151,31 @@ def test_windows_travel_flat_and_come_back_equal():
     assert got[1].depth is got[0].depth
 
 
-def test_depth_slots_round_trip_and_refuse_what_does_not_fit():
+def test_shared_slots_round_trip_and_refuse_what_does_not_fit():
     import multiprocessing
+    import pickle
 
     ctx = multiprocessing.get_context("fork")
-    slots = rp.DepthSlots(ctx, 3, 4 * 6 * 4)
+    slots = rp.SharedSlots(ctx, 3, 4 * 6 * 4 + 16, "depth frame")
     rng = np.random.default_rng(4)
     metres = rng.uniform(0.3, 9, (4, 6)).astype(">f4")  # any byte order travels as it is
     mm = rng.integers(0, 9000, (4, 6)).astype(np.uint16)
-    a, b = slots.put(metres), slots.put(mm)
-    assert a == (0, 0) and b == (1, 1)
-    got = slots.get(*a, metres.dtype.str, metres.shape)
+    a, b = slots.put([metres]), slots.put([mm, np.arange(3, dtype=np.int8)])
+    assert a[:2] == (0, 0) and b[:2] == (1, 1)
+    (got,) = slots.get(*a)
     assert got.dtype == metres.dtype and np.array_equal(got, metres)
-    assert np.array_equal(slots.get(*b, mm.dtype.str, mm.shape), mm)
-    assert slots.put(np.zeros((5, 6), np.float32)) is None  # larger than a slot: sent in the pipe
-    assert slots.put(np.zeros((4, 12), np.float32)[:, ::2]) is None  # not contiguous
+    got_mm, got_small = slots.get(*b)
+    assert np.array_equal(got_mm, mm) and np.array_equal(got_small, [0, 1, 2]) and got_small.dtype == np.int8
+    assert slots.put([np.zeros((5, 6), np.float32)]) is None  # larger than a slot: sent in the pipe
+    assert slots.put([np.zeros((4, 12), np.float32)[:, ::2]]) is None  # not contiguous
     slots.free.release()
     slots.free.release()  # (as read_ahead gives them back)
-    slots.put(mm)
-    slots.put(mm)  # frame 3 is in slot 0 now
+    slots.put([mm])
+    slots.put([mm])  # message 3 is in slot 0 now
     with pytest.raises(RuntimeError, match="overwritten"):
-        slots.get(*a, metres.dtype.str, metres.shape)
-    with pytest.raises(ValueError, match="at least 3"):
-        rp.DepthSlots(ctx, 2, 16)
-    frame = rp._depth_from_state(rp._depth_state(DepthFrame.from_millimetres(5, "d", mm), slots), slots)
+        slots.get(*a)
+    depth = rp.SharedSlots(ctx, 3, 4 * 6 * 4, "depth frame")
+    frame = rp._depth_from_state(rp._depth_state(DepthFrame.from_millimetres(5, "d", mm), depth), depth)
     assert isinstance(frame, rp._SharedDepthFrame) and frame.shape == (4, 6) and frame._image is None
-    import pickle
-
     again = pickle.loads(pickle.dumps(frame))  # copied out: an ordinary frame
     assert type(again) is DepthFrame and np.array_equal(again.depth_m, frame.depth_m)
