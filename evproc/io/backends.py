@@ -10,6 +10,7 @@ ROS 2 bag folders are opened from their `metadata.yaml`, whose `storage_identifi
 from __future__ import annotations
 
 import bisect
+import copy
 import heapq
 import logging
 import sqlite3
@@ -57,6 +58,11 @@ class Backend:
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         raise NotImplementedError
+
+    def reopened(self) -> Backend | None:
+        """The same container through handles of its own (a forked reader's), what was parsed at
+        opening kept; None where the container must be opened again (`open_backend`)."""
+        return None
 
     def close(self) -> None:  # pragma: no cover - overridden
         pass
@@ -278,6 +284,7 @@ class _IndexedMcap:
     def __init__(self, path: Path, handle: Any) -> None:
         from mcap.reader import make_reader
 
+        self.path = path
         self.handle = handle
         self.reader = make_reader(handle)
         summary = self.reader.get_summary()
@@ -450,6 +457,21 @@ class McapBackend(Backend):
         self.end_ns = int(max(ends)) if ends else 0
         self.damage = "; ".join(damage) or None
         self._display = display
+
+    def reopened(self) -> McapBackend:
+        """The same files through handles of their own, the summaries kept (not parsed again)."""
+        from mcap.reader import make_reader
+
+        twin = copy.copy(self)
+        twin._files, twin._sources = [], []
+        for source in self._sources:
+            if isinstance(source, _IndexedMcap):
+                handle = source.path.open("rb")
+                twin._files.append(handle)
+                source = copy.copy(source)
+                source.handle, source.reader = handle, make_reader(handle)
+            twin._sources.append(source)  # (a scanned file opens itself when read)
+        return twin
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         wanted = [t for t in topics if t in self.topics]

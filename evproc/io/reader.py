@@ -562,7 +562,8 @@ class Log:
         (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`: a third to a half of
         the time of one by one), everything yielded in log order; messages a batch decoder does
         not take (sizes or frame ids that vary, a bad one among them) are decoded one by one. A
-        group ends at `group` messages or `group_bytes` of them (memory stays bounded)."""
+        group ends at `group` messages or `group_bytes` of them (memory stays bounded); the first
+        groups are smaller (doubling from 16 messages, 64 kB), so that the first items come soon."""
         buffer: list[tuple[str, int, Any]] = []
         events_topic = self.streams.get("events") if self.streams.get("events") in batched else None
 
@@ -591,12 +592,14 @@ class Log:
             buffer.clear()
 
         size = 0
+        limit, limit_bytes = min(16, group), min(1 << 16, group_bytes)  # small first: the first items come soon
         for message in self._raw_messages(list(by_topic)):
             buffer.append(message)
             size += len(message[2])
-            if len(buffer) >= group or size >= group_bytes:
+            if len(buffer) >= limit or size >= limit_bytes:
                 yield from flush()
                 size = 0
+                limit, limit_bytes = min(2 * limit, group), min(2 * limit_bytes, group_bytes)
         yield from flush()
 
     def _event_batch(self, at: list[int], raws: list[Any]) -> Iterator[tuple[int, tuple[str, EventChunk]]]:
@@ -728,7 +731,7 @@ class Log:
         connection), keeping everything parsed at opening. The parent's handle is kept, never used
         or closed here (a SQLite connection must not be touched across a fork)."""
         self._parents_backend = self._backend
-        self._backend = open_backend(self.path)
+        self._backend = self._backend.reopened() or open_backend(self.path)
 
     def close(self) -> None:
         self._backend.close()

@@ -170,3 +170,24 @@ def test_generic_decodes_do_not_pin_the_decompressed_chunk(tmp_path):
                 base = base.base
             owner = base.obj if isinstance(base, memoryview) else base
             assert (len(owner) if isinstance(owner, (bytes, bytearray)) else owner.nbytes) < 1000
+
+
+def test_a_reopened_mcap_reads_through_its_own_handle_without_parsing_again(tmp_path):
+    """`McapBackend.reopened` (a forked reader's): its own file handles, the same summaries, the
+    same messages, the original's handles untouched."""
+    from evproc.io.backends import open_backend
+    from tests.synthetic_logs import make_content, write_with_evproc
+
+    path = write_with_evproc(tmp_path / "log.mcap", "mcap", make_content(seed=3))
+    backend = open_backend(path)
+    twin = backend.reopened()
+    assert twin is not None and twin._files[0] is not backend._files[0]
+    assert twin._sources[0].summary is backend._sources[0].summary  # not parsed again
+    topics = list(backend.topics)
+    first = next(iter(backend.messages(topics)))
+    assert [(t, n, bytes(d)) for t, n, d in twin.messages(topics)] == \
+        [(t, n, bytes(d)) for t, n, d in backend.messages(topics)]
+    assert first[0] in topics
+    twin.close()
+    assert not backend._files[0].closed
+    backend.close()
