@@ -649,8 +649,8 @@ class SqliteBackend(Backend):
     def close(self) -> None:
         for db in self._dbs:
             db.close()
-        for copy in self._copies:
-            copy.unlink(missing_ok=True)
+        for temp in self._copies:
+            temp.unlink(missing_ok=True)
 
 
 def _open_rosbag2(folder: Path) -> Backend:
