@@ -37,7 +37,7 @@ from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import plumb_bob, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
-from evproc.reader_process import can_fork, read_ahead
+from evproc.reader_process import EarlyReader, can_fork, read_ahead
 from evproc.sync import Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Located,
@@ -313,6 +313,9 @@ class CompensationPipeline:
         """Whether the last pass read the log in a second process (`reader_process.read_ahead`)."""
         self.source: Iterator[Window] | None = None
         """Windows read by someone else (`SharedPass`) instead of by this pipeline."""
+        self.early_reader: EarlyReader | None = None
+        """A reader process started before the log was opened (`reader_process.EarlyReader`), used
+        by the next pass when it reads what this pipeline reads (`read_ahead_process`)."""
 
     @property
     def read_key(self) -> tuple[int, frozenset[str], SyncParams, bool]:
@@ -323,6 +326,10 @@ class CompensationPipeline:
     def synchronised(self) -> Iterator[Window]:
         """The log's synchronised windows, read in a second process where that is possible."""
         L = self.log
+        early, self.early_reader = self.early_reader, None
+        if early is not None and self.cfg.read_ahead_process:
+            self.reader_process = True
+            return early.windows(L, self.setup.kinds, self.sync)
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
             return read_ahead(L, self.setup.kinds, self.sync)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import importlib
 import logging
 import os
@@ -45,6 +46,8 @@ if TYPE_CHECKING:
     from evproc.sync import Synchronizer, Window
     from evproc.types import Odometry
 
+logger = logging.getLogger(__name__)
+
 PIPE_BYTES = 1 << 20
 """Kernel buffer of the pipe (Linux `F_SETPIPE_SZ`; the default 64 kB when refused): the reader
 process may be this far ahead of the computing one, about four 10 ms windows with depth."""
@@ -52,6 +55,9 @@ DEPTH_SLOTS = 16
 """Depth images the reader may have put in shared memory ahead of this process (`SharedSlots`)."""
 EVENT_SLOTS = 16
 """Windows whose events and labels the reader may have put in shared memory ahead of this process."""
+EARLY_DEPTH_SLOT_BYTES = 1 << 21
+"""Bytes of a depth slot of an `EarlyReader`, sized before the log is open (640×480 float32 fits;
+larger frames go through the pipe); only the pages used take memory."""
 EVENT_SLOT_BYTES = 1 << 19
 """Bytes of events and labels in one slot (35 000 events with labels); larger windows go through the pipe."""
 OOB_MIN_BYTES = 4096
@@ -356,10 +362,28 @@ class _SendHandler(logging.Handler):
         self.send(("log", record))
 
 
-def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, rfd: int,
-                 shared: Shared | None = None) -> None:
-    """The reader process: the parent's opened log with a file handle of its own, synchronise, send
-    windows, then its counters."""
+def _reopened(L: Log, kinds: tuple[str, ...], sync: Synchronizer) -> tuple[Log, tuple[str, ...], Synchronizer]:
+    """(In the child of `read_ahead`.) The parent's opened log through a handle of its own."""
+    L.reopen_in_child()  # the parent's metadata (streams, calibration, types) as it is
+    return L, kinds, sync
+
+
+def _opened(path: Any, io_config: Any, make_pipeline: Callable[[Log], Any]) -> tuple[Log, tuple[str, ...], Synchronizer]:
+    """(In the child of `EarlyReader`.) The log opened here and the same pipeline built on it as
+    the parent builds: its streams and synchroniser (the parent checks they are its own)."""
+    from evproc.io.reader import open_log
+    from evproc.pipeline import _reading
+
+    L = open_log(path, io_config)
+    comp = _reading(make_pipeline(L))
+    return L, tuple(sorted(comp.setup.kinds)), comp.sync
+
+
+def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer]], wfd: int, rfd: int,
+                 shared: Shared | None = None, send_spec: bool = False) -> None:
+    """The reader process: `setup()` (the log with a handle of its own, the streams to read, the
+    synchroniser), then synchronise, send windows, then its counters (first what it reads, with
+    `send_spec`)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
@@ -387,9 +411,11 @@ def _reader_main(L: Log, kinds: tuple[str, ...], sync: Synchronizer, wfd: int, r
     try:
         handler.muted = True  # opening is deterministic: its warnings (damage) are the parent's too
         try:
-            L.reopen_in_child()  # the parent's metadata (streams, calibration, types) as it is
+            L, kinds, sync = setup()
         finally:
             handler.muted = False
+        if send_spec:
+            put(("spec", kinds, sync.p))
         with L:
             last_depth_ns = None
             for w in sync.windows(L.iter_streams(kinds)):
@@ -414,14 +440,7 @@ def _error(module: str, name: str, text: str, path: str | None) -> BaseException
     return RuntimeError(f"reader process: {name}: {text}")
 
 
-def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Window]:
-    """`sync.windows(L.iter_streams(kinds))`, produced by a forked process that reads the log
-    (`L.path`, `L.io_config`) on the other core. At the end, `L.stats`, `L.damage` and
-    `sync.stats` hold the reader's counters, as if it had run here; its errors are raised here."""
-    import multiprocessing
-    from multiprocessing.connection import wait
-
-    ctx = multiprocessing.get_context("fork")
+def _pipe() -> tuple[int, int]:
     rfd, wfd = os.pipe()
     try:
         import fcntl
@@ -429,17 +448,12 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         fcntl.fcntl(wfd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
     except OSError:  # above /proc/sys/fs/pipe-max-size: the default buffer
         pass
-    kinds = tuple(kinds)
-    cam = L.depth_camera
-    if DEPTH_SLOTS < 3:  # two frames stay given out while the reader fills a third
-        raise ValueError(f"DEPTH_SLOTS must be at least 3, got {DEPTH_SLOTS}")
-    depth_slots = None
-    if "depth" in kinds and cam is not None:
-        depth_slots = SharedSlots(ctx, DEPTH_SLOTS, 4 * cam.width * cam.height, "depth frame")
-    shared = Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"), depth_slots)
-    slots = shared.depth
-    proc = ctx.Process(target=_reader_main, args=(L, kinds, sync, wfd, rfd, shared),
-                       name="evproc-reader", daemon=True)  # fmt: skip
+    return rfd, wfd
+
+
+def _start(ctx: Any, args: tuple[Any, ...], rfd: int, wfd: int) -> Any:
+    """Fork the reader process (`_reader_main(*args)`), the write end then closed here."""
+    proc = ctx.Process(target=_reader_main, args=args, name="evproc-reader", daemon=True)
     try:
         proc.start()
     except BaseException:
@@ -447,9 +461,77 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
         raise
     finally:
         os.close(wfd)  # only the reader writes: its death is EOF here
+    return proc
+
+
+def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Window]:
+    """`sync.windows(L.iter_streams(kinds))`, produced by a forked process that reads the log
+    (`L.path`, `L.io_config`) on the other core. At the end, `L.stats`, `L.damage` and
+    `sync.stats` hold the reader's counters, as if it had run here; its errors are raised here."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    kinds = tuple(kinds)
+    cam = L.depth_camera
+    depth_slots = None
+    if "depth" in kinds and cam is not None:
+        depth_slots = SharedSlots(ctx, _depth_slot_count(), 4 * cam.width * cam.height, "depth frame")
+    shared = Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"), depth_slots)
+    rfd, wfd = _pipe()
+    proc = _start(ctx, (functools.partial(_reopened, L, kinds, sync), wfd, rfd, shared), rfd, wfd)
+    return _windows(proc, rfd, shared, L, sync, None)
+
+
+def _depth_slot_count() -> int:
+    if DEPTH_SLOTS < 3:  # two frames stay given out while the reader fills a third
+        raise ValueError(f"DEPTH_SLOTS must be at least 3, got {DEPTH_SLOTS}")
+    return DEPTH_SLOTS
+
+
+class EarlyReader:
+    """A reader process started before this process opens the log: it opens the log itself and
+    builds the same pipeline on it (`make_pipeline`), so that its first windows are ready when
+    this process has opened the log and built its pipeline (~0.1 s later). Give it to the
+    pipeline (`CompensationPipeline.early_reader`), which checks the streams and synchroniser
+    it reads with are its own (else reads as `read_ahead`); `close()` in any case."""
+
+    def __init__(self, path: Any, io_config: Any, make_pipeline: Callable[[Log], Any]) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("fork")
+        self.shared = Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"),
+                             SharedSlots(ctx, _depth_slot_count(), EARLY_DEPTH_SLOT_BYTES, "depth frame"))
+        self.rfd, wfd = _pipe()
+        self.proc = _start(ctx, (functools.partial(_opened, path, io_config, make_pipeline), wfd, self.rfd,
+                                 self.shared, True), self.rfd, wfd)
+        self.taken = False
+
+    def windows(self, L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Window]:
+        """As `read_ahead(L, kinds, sync)`, from this reader (once)."""
+        if self.taken:
+            raise RuntimeError("EarlyReader.windows: already taken")
+        self.taken = True
+        return _windows(self.proc, self.rfd, self.shared, L, sync, tuple(sorted(kinds)))
+
+    def close(self) -> None:
+        """End the reader if its windows were never taken (an error before reading)."""
+        if not self.taken:
+            self.taken = True
+            os.close(self.rfd)
+            if self.proc.is_alive():
+                self.proc.terminate()
+            self.proc.join()
+
+
+def _windows(proc: Any, rfd: int, shared: Shared, L: Log, sync: Synchronizer,
+             spec: tuple[str, ...] | None) -> Iterator[Window]:
+    """The windows the reader process `proc` sends on `rfd` (first its `spec`, which must be
+    `spec` and `sync`'s parameters, else it is ended and the log read as `read_ahead`)."""
+    from multiprocessing.connection import wait
 
     depth = None  # the last window's depth frame
     given: collections.deque[weakref.ref[_SharedDepthFrame]] = collections.deque()  # frames in slots, oldest first
+    slots = shared.depth
 
     def died() -> InputError:
         return InputError(f"the reader process ended unexpectedly (exit code {proc.exitcode})", L.path)
@@ -479,6 +561,12 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
                         slots.free.release()  # type: ignore[union-attr]
                 depth = w.depth
                 yield w
+            elif kind == "spec":
+                if (msg[1], msg[2]) != (spec, sync.p):  # not what this pipeline reads: read it alone
+                    logger.debug("early reader read %s with %s, not %s with %s", msg[1], msg[2], spec, sync.p)
+                    proc.terminate()
+                    yield from read_ahead(L, spec or (), sync)
+                    return
             elif kind == "log":
                 record = msg[1]
                 logging.getLogger(record.name).handle(record)

@@ -339,6 +339,46 @@ def test_depth_frames_held_past_their_shared_slot_are_copied_out(tmp_path, monke
 
 
 @FORK
+@pytest.mark.parametrize("same", [True, False])
+def test_an_early_reader_gives_the_windows_of_reading_here(tmp_path, same):
+    """`EarlyReader` (started before the log is opened, it builds its own pipeline): the windows
+    and counters of reading in this process; a reader whose pipeline reads other windows (here
+    20 ms ones) is ended and the log read by `read_ahead` instead."""
+    from evproc.reader_process import EarlyReader
+
+    path = write_spin_log(tmp_path / "spin.mcap", labels=True)
+    cfg = CompensationConfig(methods=("none", "nonlinear"))
+    other = cfg if same else dataclasses.replace(cfg, window_ms=20.0)
+    early = EarlyReader(path, None, lambda L: CompensationPipeline(L, other))
+    try:
+        with open_log(path) as log:
+            pipe = CompensationPipeline(log, cfg)
+            pipe.early_reader = early
+            ahead = list(pipe)
+            assert pipe.reader_process and early.taken and pipe.early_reader is None
+            sa = pipe.summary()
+    finally:
+        early.close()
+    assert not early.proc.is_alive()
+    here, pipe_h = run(path, methods=("none", "nonlinear"), read_ahead_process=False)
+    _same_windows([r for r in ahead if r.compensation], [r for r in here if r.compensation])
+    sh = pipe_h.summary()
+    assert (sa.pop("reader_process"), sh.pop("reader_process")) == (True, False)
+    assert sa == sh
+
+
+@FORK
+def test_an_early_reader_not_used_is_ended(tmp_path):
+    from evproc.reader_process import EarlyReader
+
+    early = EarlyReader(tmp_path / "missing.mcap", None, lambda L: None)  # its opening fails too
+    with pytest.raises(InputError, match="no such file"):
+        open_log(tmp_path / "missing.mcap")
+    early.close()
+    assert not early.proc.is_alive() and early.proc.exitcode is not None
+
+
+@FORK
 def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch, forked):
     import os
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TextIO
 
 import click
@@ -208,10 +209,14 @@ class StageRun:
     """One run of a stage (`run_one`, `run_shared`): the log is opened with `io_config`;
     `pipeline(L)` builds its pipeline on the opened log, `output(L, pipe)` opens its output folder
     (a `RunOutput` with `add(result)`, `finish(L, pipe, elapsed_s, shared_by)` → the summary, and
-    `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines))."""
+    `lines(pipe, summary, reader_lines)` → (stderr lines, stdout lines)). `read_ahead`: the
+    pipeline reads in a second process (`compensation.read_ahead_process`): `run_one` then starts
+    it before opening the log (`reader_process.EarlyReader`)."""
 
-    def __init__(self, io_config: IoConfig, pipeline: Callable[[Any], Any], output: Callable[[Any, Any], Any]) -> None:
+    def __init__(self, io_config: IoConfig, pipeline: Callable[[Any], Any], output: Callable[[Any, Any], Any],
+                 read_ahead: bool = False) -> None:
         self.io_config, self.pipeline, self.output = io_config, pipeline, output
+        self.read_ahead = read_ahead
 
 
 def run_one(log_path: Any, run: StageRun, label: str, t_end_ns: Callable[[Any], int],
@@ -219,22 +224,33 @@ def run_one(log_path: Any, run: StageRun, label: str, t_end_ns: Callable[[Any], 
     """`run` on the log, with a progress bar (`label`; `t_end_ns(result)` places a result in the
     log), its outputs moved into place, then its lines echoed (stdout's only with `stdout`);
     → its summary."""
+    from evproc.io.backends import is_mcap_file
     from evproc.io.reader import open_log
+    from evproc.pipeline import _reading
+    from evproc.reader_process import EarlyReader, can_fork
 
     start = time.perf_counter()
-    with open_log(log_path, run.io_config) as L:
-        pipe = run.pipeline(L)
-        output = run.output(L, pipe)
-        try:
-            with ProgressBar(label) as bar:
-                for res in pipe:
-                    bar.update(log_fraction(L, t_end_ns(res)))
-                    output.add(res)
-        except BaseException as exc:
-            output.abort(exc)
-            raise
-        summary = output.finish(L, pipe, time.perf_counter() - start)
-        err_lines, out_lines = output.lines(pipe, summary, read_report(L))
+    early = None  # an MCAP file only: opening others may leave a temporary copy (a damaged .db3) if ended
+    if run.read_ahead and can_fork() and is_mcap_file(Path(log_path)):
+        early = EarlyReader(log_path, run.io_config, run.pipeline)
+    try:
+        with open_log(log_path, run.io_config) as L:
+            pipe = run.pipeline(L)
+            _reading(pipe).early_reader = early
+            output = run.output(L, pipe)
+            try:
+                with ProgressBar(label) as bar:
+                    for res in pipe:
+                        bar.update(log_fraction(L, t_end_ns(res)))
+                        output.add(res)
+            except BaseException as exc:
+                output.abort(exc)
+                raise
+            summary = output.finish(L, pipe, time.perf_counter() - start)
+            err_lines, out_lines = output.lines(pipe, summary, read_report(L))
+    finally:
+        if early is not None:
+            early.close()  # (an error before reading: the reader is ended)
     for line in err_lines:  # after the move into place
         click.echo(line, err=True)
     if stdout:

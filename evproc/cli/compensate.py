@@ -223,7 +223,8 @@ def _stage_run(log_path: Path, cfg: Any, out: Path, n_images: int, force: bool) 
     from evproc.pipeline import CompensationPipeline
 
     return StageRun(cfg.io, pipeline=lambda L: CompensationPipeline(L, cfg.compensation),
-                    output=lambda L, pipe: _CompensateOutput(log_path, out, force, cfg, n_images, L, pipe))
+                    output=lambda L, pipe: _CompensateOutput(log_path, out, force, cfg, n_images, L, pipe),
+                    read_ahead=cfg.compensation.read_ahead_process)
 
 
 def run_compensate_shared(log_path: Path, runs: list[tuple[Any, Path, int]]) -> list[Outcome]:

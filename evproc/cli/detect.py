@@ -224,7 +224,8 @@ def _stage_run(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
     from evproc.pipeline import DetectionPipeline
 
     return StageRun(cfg.io, pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
-                    output=lambda L, pipe: _DetectOutput(log_path, out, force, cfg))
+                    output=lambda L, pipe: _DetectOutput(log_path, out, force, cfg),
+                    read_ahead=cfg.compensation.read_ahead_process)
 
 
 def run_detect_shared(log_path: Path, runs: list[tuple[Any, str, Path]]) -> list[Outcome]:

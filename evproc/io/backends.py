@@ -683,6 +683,15 @@ def _open_rosbag2(folder: Path) -> Backend:
     return backend
 
 
+def is_mcap_file(path: Path) -> bool:
+    """Does `path` name a file that starts as an MCAP file does (False for anything else)?"""
+    try:
+        with path.open("rb") as fh:
+            return fh.read(8) == b"\x89MCAP0\r\n"
+    except OSError:
+        return False
+
+
 def open_backend(path: Path) -> Backend:
     """Open the container at `path` by its kind: bag folder, `.bag`, `.mcap` (or by magic bytes)."""
     if not path.exists():

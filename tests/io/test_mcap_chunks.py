@@ -191,3 +191,13 @@ def test_a_reopened_mcap_reads_through_its_own_handle_without_parsing_again(tmp_
     twin.close()
     assert not backend._files[0].closed
     backend.close()
+
+
+def test_is_mcap_file_by_its_first_bytes(tmp_path):
+    from evproc.io.backends import is_mcap_file
+    from tests.synthetic_logs import make_content, write_with_evproc
+
+    content = make_content(seed=4, messages_n=2)
+    assert is_mcap_file(write_with_evproc(tmp_path / "a.mcap", "mcap", content))
+    assert not is_mcap_file(write_with_evproc(tmp_path / "a.bag", "rosbag1", content))
+    assert not is_mcap_file(tmp_path / "missing.mcap") and not is_mcap_file(tmp_path)
