@@ -1,21 +1,26 @@
 """Reading a log in a second process: the synchronised windows of `pipeline.CompensationPipeline`
 produced by a forked reader while this process computes (one core each).
 
-The reader reads the log through a file handle of its own (`Log.reopen_in_child`: the metadata
-parsed here is inherited, not parsed again) and sends, over a one-way pipe: `("window", state)`
-(`_window_state`: the window as a flat tuple; a depth frame already sent with the previous window
-is not sent again, the state says to reuse it; two of five 10 ms windows share their 60 Hz frame,
-173 kB each at 240×180), `("log",
-LogRecord)` (its log records, re-emitted here through this process's handlers, so captured or
-redirected logging sees them), and finally `("end", ReadStats, damage, SyncStats)` or `("error",
-...)`. It sends from its one thread: the pipe's buffer, enlarged to `PIPE_BYTES`, is the
-read-ahead (a few windows), so memory stays bounded. (Pickling in a sender thread fed by a
-queue cost 0.45 s more CPU per 10 s of log than pickling in line: GIL hand-overs.) A message is
-one frame (`_frame`): pickle protocol 5 with the arrays of `OOB_MIN_BYTES` or more out of band,
-written from their own memory with one `writev` and read with two reads into one buffer, which
-the arrays then live in (aligned), so the events and depth images are copied only by the kernel. Either
-side's death is seen by the other: here through the process sentinel and EOF on the pipe (an
-`InputError`, never a hang), there through a broken pipe (it exits).
+Two ways to start it: `read_ahead` forks when the pipeline starts reading, and the reader reads
+the parent's opened log through a handle of its own (`Log.reopen_in_child`: the metadata parsed
+here is inherited); `EarlyReader` forks before the log is opened here (`cli.common.run_one`, MCAP
+logs), and the reader opens the log and builds the same pipeline itself, ~0.1 s ahead of this
+process, and first says what it reads (`("spec", streams, SyncParams)`), which the pipeline checks.
+
+It sends over a one-way pipe `("window", state)` (`_window_state`: the window as a flat tuple of
+plain values and packed arrays), `("log", LogRecord)` (its log records, re-emitted here through
+this process's handlers, so captured or redirected logging sees them), and finally `("end",
+ReadStats, damage, SyncStats)` or `("error", ...)`. The bulk arrays travel through shared memory
+(`SharedSlots`, mapped before the fork): each window's events and labels (copied out and given
+back on receipt), and each depth image once (two of five 10 ms windows share their 60 Hz frame),
+copied out only when used (`_SharedDepthFrame`), which without the depth cue is a few frames in a
+hundred. The semaphores of the slots and the pipe's buffer (`PIPE_BYTES`) bound how far ahead the
+reader gets, so memory stays bounded. A message is one frame (`_frame`): pickle protocol 5, the
+buffers of `OOB_MIN_BYTES` or more out of band, written with one `writev` and read with two reads
+into one aligned buffer. (Pickling in a sender thread fed by a queue cost 0.45 s more CPU per 10 s
+of log than pickling in line: GIL hand-overs.) Either side's death is seen by the other: here
+through the process sentinel and EOF on the pipe (an `InputError`, never a hang), there through
+a broken pipe or, waiting for a slot, a new parent process id (it exits).
 Used only where forking is safe: Linux, a process without other threads, not a daemon (a Dask
 worker); elsewhere the caller reads in-process.
 """
@@ -39,12 +44,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from evproc.errors import EvprocError, InputError
-from evproc.types import DepthFrame
+from evproc.types import DepthFrame, Events, Obstacle, ObstacleSet, Odometry
 
 if TYPE_CHECKING:
     from evproc.io.reader import Log
     from evproc.sync import Synchronizer, Window
-    from evproc.types import Odometry
 
 logger = logging.getLogger(__name__)
 
@@ -164,8 +168,6 @@ def _odometry_state(o: Odometry | None) -> tuple[Any, ...] | None:
 
 
 def _odometry_from_state(s: tuple[Any, ...] | None) -> Odometry | None:
-    from evproc.types import Odometry
-
     return None if s is None else Odometry(s[0], *(_unpacked(a) for a in s[1:]))
 
 
@@ -267,8 +269,6 @@ def _depth_state(d: DepthFrame | None, slots: SharedSlots | None = None) -> tupl
 
 
 def _depth_from_state(s: tuple[Any, ...] | None, slots: SharedSlots | None = None) -> DepthFrame | None:
-    from evproc.types import DepthFrame
-
     if s is None:
         return None
     t_ns, frame_id, kind = s[0], s[1], s[2]
@@ -315,7 +315,6 @@ def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None, shared: Sha
     """The `Window` of `_window_state` (`depth`: the frame to use when it was not sent); a slot of
     events is copied out and given back at once."""
     from evproc.sync import Window
-    from evproc.types import Events, Obstacle, ObstacleSet
 
     if s[3][0] == "slot":
         if shared is None or shared.events is None:
