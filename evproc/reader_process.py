@@ -32,6 +32,7 @@ import contextlib
 import functools
 import importlib
 import logging
+import math
 import os
 import pickle
 import struct
@@ -223,9 +224,8 @@ class SharedSlots:
         base = slot * self.slot_bytes + self.HEAD
         out = []
         for dtype, shape, off in specs:
-            dt = np.dtype(dtype)
-            n = int(np.prod(shape))
-            out.append(np.frombuffer(self.mem, dt, n, base + off).reshape(shape).copy())
+            a = np.frombuffer(self.mem, dtype, math.prod(shape), base + off)
+            out.append((a if len(shape) == 1 else a.reshape(shape)).copy())
         if struct.unpack_from("<Q", self.mem, base - self.HEAD)[0] != seq:
             raise RuntimeError(f"{self.what} {seq} was overwritten in its shared slot before it was read")
         return out
@@ -526,8 +526,11 @@ def _windows(proc: Any, rfd: int, shared: Shared, L: Log, sync: Synchronizer,
              spec: tuple[str, ...] | None) -> Iterator[Window]:
     """The windows the reader process `proc` sends on `rfd` (first its `spec`, which must be
     `spec` and `sync`'s parameters, else it is ended and the log read as `read_ahead`)."""
-    from multiprocessing.connection import wait
+    import select
 
+    poller = select.poll()  # one poll per message: the pipe, or the reader's end
+    poller.register(rfd, select.POLLIN)
+    poller.register(proc.sentinel, select.POLLIN)
     depth = None  # the last window's depth frame
     given: collections.deque[weakref.ref[_SharedDepthFrame]] = collections.deque()  # frames in slots, oldest first
     slots = shared.depth
@@ -537,8 +540,8 @@ def _windows(proc: Any, rfd: int, shared: Shared, L: Log, sync: Synchronizer,
 
     try:
         while True:
-            wait([rfd, proc.sentinel])
-            if not wait([rfd], 0):  # the reader is gone and nothing is left to read (poll: any fd number)
+            ready = {fd for fd, _event in poller.poll()}
+            if rfd not in ready:  # the reader is gone and nothing is left to read
                 proc.join()
                 raise died()
             try:
