@@ -264,6 +264,13 @@ def encode_event_array(
 
 def decode_labels(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, np.ndarray]:
     """Decode `evproc_msgs/EventLabels`: (stamp_ns, frame_id, labels uint16)."""
+    endian, stamp_ns, frame_id, count, pos = _labels_head(raw, cdr)
+    labels = np.frombuffer(raw, dtype=np.dtype("u2").newbyteorder(endian), count=count, offset=pos)
+    return stamp_ns, frame_id, labels.astype(np.uint16)
+
+
+def _labels_head(raw: memoryview | bytes, cdr: bool) -> tuple[str, int, str, int, int]:
+    """(endian, stamp ns, frame id, label count, offset of the labels) of `evproc_msgs/EventLabels`."""
     if cdr:
         endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
         pos = _cdr_align(pos, 4)
@@ -274,8 +281,31 @@ def decode_labels(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, np.ndar
     (count,) = struct.unpack_from(endian + "I", raw, pos)
     pos += 4
     _check_size(raw, pos + 2 * count, cdr, f"{count} labels")
-    labels = np.frombuffer(raw, dtype=np.dtype("u2").newbyteorder(endian), count=count, offset=pos)
-    return stamp_ns, frame_id, labels.astype(np.uint16)
+    return endian, stamp_ns, frame_id, count, pos
+
+
+def decode_labels_many(raws: list[memoryview | bytes], cdr: bool) -> list[tuple[int, str, np.ndarray] | None]:
+    """`decode_labels` of many messages at once (the labels of all of them converted by one pass,
+    each message's a view of the joint array); None for a message whose head does not decode or
+    of another byte order than the first decodable one (decode it alone: it raises there)."""
+    heads: list[tuple[int, str, int, int] | None] = []  # stamp, frame id, count, first label in the joint array
+    parts: list[memoryview] = []
+    endian, total = None, 0
+    for raw in raws:
+        try:
+            e, stamp_ns, frame_id, count, pos = _labels_head(raw, cdr)
+        except DecodeError:
+            heads.append(None)
+            continue
+        endian = e if endian is None else endian
+        if e != endian:
+            heads.append(None)
+            continue
+        heads.append((stamp_ns, frame_id, count, total))
+        parts.append(memoryview(raw)[pos : pos + 2 * count])
+        total += count
+    joint = np.frombuffer(b"".join(parts), dtype=_U2[endian or "<"]).astype(np.uint16)
+    return [None if h is None else (h[0], h[1], joint[h[3] : h[3] + h[2]]) for h in heads]
 
 
 def encode_labels(stamp_ns: int, frame_id: str, labels: np.ndarray, cdr: bool, seq: int = 0) -> bytes:

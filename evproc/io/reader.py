@@ -549,6 +549,9 @@ class Log:
                    and self.topics[t].msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(self.topics[t].msgtype)}
         if events_topic and by_topic.get(events_topic) == ["events"] and self._event_fast.get(self.topics[events_topic].msgtype):
             batched.add(events_topic)
+        labels_topic = self.streams.get("event_labels")
+        if labels_topic and by_topic.get(labels_topic) == ["event_labels"]:
+            batched.add(labels_topic)
         if batched:
             yield from self._iter_batched(by_topic, batched)
             return
@@ -558,14 +561,15 @@ class Log:
     def _iter_batched(self, by_topic: dict[str, list[str]], batched: set[str], group: int = 256,
                       group_bytes: int = 1 << 20) -> Iterator[tuple[str, Any]]:  # fmt: skip
         """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second;
-        events arrays) decoded `group` messages at a time by one call each
-        (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`: a third to a half of
-        the time of one by one), everything yielded in log order; messages a batch decoder does
+        events arrays and their labels) decoded `group` messages at a time by one call each
+        (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`, `decode_labels_many`: a
+        third to a half of the time of one by one), everything yielded in log order; messages a batch decoder does
         not take (sizes or frame ids that vary, a bad one among them) are decoded one by one. A
         group ends at `group` messages or `group_bytes` of them (memory stays bounded); the first
         groups are smaller (doubling from 16 messages, 64 kB), so that the first items come soon."""
         buffer: list[tuple[str, int, Any]] = []
         events_topic = self.streams.get("events") if self.streams.get("events") in batched else None
+        labels_topic = self.streams.get("event_labels") if self.streams.get("event_labels") in batched else None
 
         def flush() -> Iterator[tuple[str, Any]]:
             decoded: dict[int, Any] = {}
@@ -575,6 +579,11 @@ class Log:
                     continue
                 if topic == events_topic:
                     decoded.update(self._event_batch(at, [buffer[i][2] for i in at]))
+                    continue
+                if topic == labels_topic:
+                    labels = event_codecs.decode_labels_many([buffer[i][2] for i in at], self.cdr)
+                    decoded.update((i, ("event_labels", EventLabels(d[0], d[2])))
+                                   for i, d in zip(at, labels, strict=True) if d is not None)
                     continue
                 try:
                     items = std_codecs.BATCH_DECODERS[self.topics[topic].msgtype]([buffer[i][2] for i in at], self.cdr)

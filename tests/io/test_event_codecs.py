@@ -181,3 +181,22 @@ def test_many_messages_of_two_byte_orders():
     decoded, joint = event_codecs.decode_event_arrays([little, bytes(other), little], True)
     assert decoded[1] is None and len(joint) == 4
     assert_events_equal(decoded[2][1], events)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2**31 * NS - 1), st.text(max_size=7),
+                          st.lists(st.integers(0, 65535), max_size=30)), min_size=1, max_size=6),
+       st.booleans(), st.integers(0, 6))
+def test_many_labels_messages_at_once_equal_one_by_one(msgs, cdr, bad_at):
+    raws = [event_codecs.encode_labels(s, f, np.array(lab, np.uint16), cdr) for s, f, lab in msgs]
+    if bad_at < len(raws):
+        raws[bad_at] = raws[bad_at][:5]  # truncated: None, decoded alone it raises
+    got = event_codecs.decode_labels_many([memoryview(r) for r in raws], cdr)
+    for raw, g in zip(raws, got, strict=True):
+        try:
+            stamp, frame_id, labels = event_codecs.decode_labels(raw, cdr)
+        except DecodeError:
+            assert g is None
+            continue
+        assert g is not None and (g[0], g[1]) == (stamp, frame_id)
+        assert g[2].dtype == np.uint16 and np.array_equal(g[2], labels)
