@@ -563,10 +563,11 @@ class Log:
         """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second;
         events arrays and their labels) decoded `group` messages at a time by one call each
         (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`, `decode_labels_many`: a
-        third to a half of the time of one by one), everything yielded in log order; messages a batch decoder does
-        not take (sizes or frame ids that vary, a bad one among them) are decoded one by one. A
-        group ends at `group` messages or `group_bytes` of them (memory stays bounded); the first
-        groups are smaller (doubling from 16 messages, 64 kB), so that the first items come soon."""
+        third to a half of the time of one by one), everything yielded in log order. Messages a
+        batch decoder does not take (sizes or frame ids that vary, a bad one among them) are
+        decoded one by one. A group ends at `group` messages or `group_bytes` of them (memory
+        stays bounded); the first groups are smaller (doubling from 16 messages, 64 kB), so that
+        the first items come soon."""
         buffer: list[tuple[str, int, Any]] = []
         events_topic = self.streams.get("events") if self.streams.get("events") in batched else None
         labels_topic = self.streams.get("event_labels") if self.streams.get("event_labels") in batched else None
