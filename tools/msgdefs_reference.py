@@ -1,18 +1,20 @@
 """Write `evproc/io/msgdefs/reference/ros{1,2}/`: the definitions (with their dependencies) of the
 standard types the fast codecs of `evproc.io.std_codecs` assume, generated from rosbags' ROS 1 Noetic
-and ROS 2 Humble stores. The reader compares a log's definitions with these instead of importing
-a whole store (55–65 ms). `tests/io/test_typestore.py` fails when they no longer equal the stores
-(after a rosbags update): then run `python tools/msgdefs_reference.py` again.
+and ROS 2 Humble stores, and `ros{1,2}.json`, their parse (what the reader loads). The reader
+compares a log's definitions with these instead of importing a whole store (55–65 ms).
+`tests/io/test_typestore.py` fails when they no longer equal the stores (after a rosbags update):
+then run `python tools/msgdefs_reference.py` again.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from rosbags.typesys import get_typestore
 
 from evproc.io.std_codecs import REFERENCE_TYPES
-from evproc.io.typestore import ROS1_STORE, ROS2_STORE
+from evproc.io.typestore import ROS1_STORE, ROS2_STORE, _parse_folder, fielddefs_to_json
 
 OUT = Path(__file__).resolve().parents[1] / "evproc" / "io" / "msgdefs" / "reference"
 
@@ -29,6 +31,9 @@ def main() -> None:
             pkg, _msg, name = msgtype.split("/")
             (folder / f"{pkg}__{name}.msg").write_text(text)
             print(f"wrote {folder / f'{pkg}__{name}.msg'}")
+        parsed = OUT / f"ros{version}.json"
+        parsed.write_text(json.dumps(fielddefs_to_json(_parse_folder(folder)), indent=1) + "\n")
+        print(f"wrote {parsed}")
 
 
 if __name__ == "__main__":

@@ -44,14 +44,49 @@ def bundled_types() -> Mapping[str, object]:
     return MappingProxyType(_parse_folder(resources.files("evproc.io").joinpath("msgdefs")))
 
 
+def reference_folder(ros_version: int) -> Any:
+    """`msgdefs/reference/ros{1,2}/`: the bundled copies of rosbags' definitions (`.msg`)."""
+    return resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}")
+
+
 @functools.cache
 def reference_types(ros_version: int) -> Mapping[str, object]:
     """Field definitions of rosbags' ROS 1 Noetic (1) or ROS 2 Humble (2) store for the types the
-    fast codecs assume, with their dependencies (`std_codecs.REFERENCE_TYPES`), from the bundled
-    copies of their definitions (`msgdefs/reference/`; `tools/msgdefs_reference.py` writes them,
-    a test checks they equal the stores): importing a store takes 55–65 ms, parsing these ~8 ms."""
-    folder = resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}")
-    return MappingProxyType(_parse_folder(folder))
+    fast codecs assume, with their dependencies (`std_codecs.REFERENCE_TYPES`), as parsed from the
+    bundled copies of their definitions (`msgdefs/reference/`): read from `ros{1,2}.json`, their
+    parse written beside them by `tools/msgdefs_reference.py` (tests check both equal the stores):
+    importing a store takes 55–65 ms, parsing the `.msg` files ~10 ms, reading the JSON ~1 ms."""
+    import json
+
+    text = resources.files("evproc.io").joinpath("msgdefs", "reference", f"ros{ros_version}.json").read_text()
+    return MappingProxyType(fielddefs_from_json(json.loads(text)))
+
+
+def _node_from_json(node: list[Any]) -> tuple[Any, Any]:
+    kind, detail = Nodetype(node[0]), node[1]
+    if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+        return kind, (_node_from_json(detail[0]), detail[1])
+    return kind, tuple(detail) if kind == Nodetype.BASE else detail
+
+
+def fielddefs_from_json(data: Mapping[str, Any]) -> dict[str, object]:
+    """Field definitions as rosbags holds them (`Typestore.fielddefs`: constants and fields as
+    lists of tuples, `Nodetype`s) from their JSON form (`fielddefs_to_json`)."""
+    return {name: ([tuple(c) for c in consts], [(f[0], _node_from_json(f[1])) for f in fields])
+            for name, (consts, fields) in data.items()}
+
+
+def fielddefs_to_json(defs: Mapping[str, Any]) -> dict[str, Any]:
+    """The JSON form of field definitions (`fielddefs_from_json` undoes it)."""
+
+    def node(n: tuple[Any, Any]) -> list[Any]:
+        kind, detail = n
+        if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+            return [int(kind), [node(detail[0]), detail[1]]]
+        return [int(kind), list(detail) if kind == Nodetype.BASE else detail]
+
+    return {name: [[list(c) for c in consts], [[f[0], node(f[1])] for f in fields]]
+            for name, (consts, fields) in sorted(defs.items())}
 
 
 _BUILTIN_TYPES = frozenset({"builtin_interfaces/msg/Time", "builtin_interfaces/msg/Duration"})

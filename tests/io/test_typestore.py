@@ -25,6 +25,19 @@ def test_reference_definitions_equal_rosbags_stores(version, store):
     assert set(LAYOUT_TYPES) <= set(ref)  # every fast type, with what it uses
 
 
+@pytest.mark.parametrize("version", [1, 2])
+def test_the_bundled_parse_is_the_parse_of_the_bundled_definitions(version):
+    """`ros{1,2}.json` (what the reader loads) is the parse of the `.msg` copies beside it, with
+    rosbags' types (lists, tuples, `Nodetype`); if this fails, run `python tools/msgdefs_reference.py`."""
+    from evproc.io.typestore import _parse_folder, fielddefs_from_json, fielddefs_to_json, reference_folder
+
+    parsed = _parse_folder(reference_folder(version))
+    loaded = dict(reference_types(version))
+    assert loaded == parsed
+    assert repr(sorted(loaded.items())) == repr(sorted(parsed.items()))  # the same types inside, not only equal values
+    assert fielddefs_from_json(fielddefs_to_json(parsed)) == parsed
+
+
 def test_defines_all_follows_fields_arrays_and_sequences():
     ref = reference_types(2)
     assert defines_all(ref, ["visualization_msgs/msg/MarkerArray"])  # a sequence of Marker, and so on
