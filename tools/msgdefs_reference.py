@@ -1,6 +1,6 @@
 """Write `evproc/io/msgdefs/reference/ros{1,2}/`: the definitions (with their dependencies) of the
 standard types the fast codecs of `evproc.io.std_codecs` assume, generated from rosbags' ROS 1 Noetic
-and ROS 2 Humble stores, and `ros{1,2}.json`, their parse (what the reader loads). The reader
+and ROS 2 Humble stores (with evproc's bundled types where a store lacks one: ROS 1 `TFMessage`), and `ros{1,2}.json`, their parse (what the reader loads). The reader
 compares a log's definitions with these instead of importing a whole store (55–65 ms).
 `tests/io/test_typestore.py` fails when they no longer equal the stores (after a rosbags update):
 then run `python tools/msgdefs_reference.py` again.
@@ -14,7 +14,7 @@ from pathlib import Path
 from rosbags.typesys import get_typestore
 
 from evproc.io.std_codecs import REFERENCE_TYPES
-from evproc.io.typestore import ROS1_STORE, ROS2_STORE, _parse_folder, fielddefs_to_json
+from evproc.io.typestore import ROS1_STORE, ROS2_STORE, _parse_folder, add_missing, bundled_types, fielddefs_to_json
 
 OUT = Path(__file__).resolve().parents[1] / "evproc" / "io" / "msgdefs" / "reference"
 
@@ -22,6 +22,7 @@ OUT = Path(__file__).resolve().parents[1] / "evproc" / "io" / "msgdefs" / "refer
 def main() -> None:
     for version, store in ((1, ROS1_STORE), (2, ROS2_STORE)):
         typestore = get_typestore(store)
+        add_missing(typestore, bundled_types())  # tf2_msgs/TFMessage, missing from the ROS 1 store
         folder = OUT / f"ros{version}"
         folder.mkdir(parents=True, exist_ok=True)
         for old in folder.glob("*.msg"):

@@ -107,15 +107,22 @@ def imu_from_msg(msg: Any) -> ImuSample:
 
 def camera_from_msg(msg: Any) -> CameraModel:
     """`sensor_msgs/CameraInfo` → `CameraModel`. Raises `DecodeError` on a size or K that cannot be used."""
-    K = np.asarray(_get(msg, "k"), dtype=np.float64).reshape(3, 3)
-    D = np.asarray(_get(msg, "d"), dtype=np.float64)
-    width, height = int(msg.width), int(msg.height)
+    return camera_model(int(msg.width), int(msg.height), _get(msg, "k"), _get(msg, "d"), msg.distortion_model,
+                        msg.header.frame_id)
+
+
+def camera_model(width: int, height: int, k: Any, d: Any, distortion_model: str, frame_id: str) -> CameraModel:
+    """The fields of a `sensor_msgs/CameraInfo` → `CameraModel` (`camera_from_msg`, and the struct
+    decoder of `std_codecs`). Raises `DecodeError` on a size or K that cannot be used."""
+    K = np.asarray(k, dtype=np.float64).reshape(3, 3)
+    D = np.asarray(d, dtype=np.float64)
+    msg_model = distortion_model
     if width <= 0 or height <= 0:
         raise DecodeError(f"CameraInfo has an invalid size {width}x{height}")
     if not (K[0, 0] > 0 and K[1, 1] > 0):
         raise DecodeError("CameraInfo has no focal length (K is zero)")
-    model = msg.distortion_model or ("plumb_bob" if D.size else "none")
-    return CameraModel(width=width, height=height, K=K, D=D, distortion_model=model, frame_id=msg.header.frame_id)
+    model = msg_model or ("plumb_bob" if D.size else "none")
+    return CameraModel(width=width, height=height, K=K, D=D, distortion_model=model, frame_id=frame_id)
 
 
 def depth_from_msg(msg: Any) -> DepthFrame:
@@ -148,16 +155,16 @@ def depth_from_image(t_ns: int, frame_id: str, encoding: str, is_bigendian: bool
 def transforms_from_msg(msg: Any) -> list[Transform]:
     out = []
     for tf in msg.transforms:
-        r = tf.transform.rotation
-        out.append(
-            Transform(
-                parent=tf.header.frame_id.lstrip("/"),
-                child=tf.child_frame_id.lstrip("/"),
-                R=quat_to_matrix(np.array([r.x, r.y, r.z, r.w])),
-                t=_vec3(tf.transform.translation),
-            )
-        )
+        r, v = tf.transform.rotation, tf.transform.translation
+        out.append(transform(tf.header.frame_id, tf.child_frame_id, (v.x, v.y, v.z), (r.x, r.y, r.z, r.w)))
     return out
+
+
+def transform(parent: str, child: str, translation: Any, rotation_xyzw: Any) -> Transform:
+    """One `geometry_msgs/TransformStamped`'s frames and transform → `Transform`
+    (`transforms_from_msg`, and the struct decoder of `std_codecs`); `InputError` on a bad quaternion."""
+    return Transform(parent=parent.lstrip("/"), child=child.lstrip("/"), R=quat_to_matrix(np.array(rotation_xyzw)),
+                     t=np.array(translation, dtype=np.float64))
 
 
 def odometry_from_msg(msg: Any) -> Odometry:

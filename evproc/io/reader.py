@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,9 @@ from evproc.io.typestore import (
     ROS1_STORE,
     ROS2_STORE,
     add_missing,
+    builtin_types,
     bundled_types,
+    defines_all,
     embedded_types,
     reference_types,
     same_definitions,
@@ -128,7 +130,8 @@ class Log:
         self.stats = ReadStats()
         """What the last pass of `iter_streams` dropped or repaired."""
         self._decoders: dict[str, PacketDecoder] = {}
-        self.typestore = self._build_typestore()
+        self._store: Any = None
+        self._fielddefs = self._definitions()
         self._event_fast = self._event_layout_is_known()
         self._std_fast = self._std_layout_is_known()
         self.streams: dict[str, str | None] = dict.fromkeys(STREAM_KINDS)
@@ -141,16 +144,30 @@ class Log:
         self._find_streams()
 
     # -- set-up ----------------------------------------------------------------------------------
-    def _build_typestore(self) -> Any:
-        """The log's own definitions, over rosbags' store of its ROS version where they leave a
-        type of one of its topics undefined (a ROS 2 bag before Iron records none)."""
-        embedded = {
+    def _definitions(self) -> Mapping[str, Any]:
+        """The field definitions the log is decoded with (`typestore`'s), for the layout checks of
+        the fast codecs. Where the log defines all its types (MCAP, ROS 1, ROS 2 Iron+), these are
+        its own and evproc's bundled ones, and the type store itself is built only when a message
+        needs a generic decode (registering ~30 types costs ~20 ms; a standard log needs none)."""
+        embedded = embedded_types({
             t.msgtype: (t.definition, t.definition_encoding) for t in self.topics.values() if t.definition
-        }
-        store = typestore_for_log(embedded_types(embedded), {t.msgtype for t in self.topics.values()},
-                                  ROS2_STORE if self.cdr else ROS1_STORE)
-        add_missing(store, bundled_types())
-        return store
+        })
+        self._embedded = embedded
+        if embedded and defines_all(embedded, {t.msgtype for t in self.topics.values()}):
+            return {**builtin_types(), **bundled_types(), **embedded}
+        return self.typestore.fielddefs
+
+    @property
+    def typestore(self) -> Any:
+        """The log's own definitions, over rosbags' store of its ROS version where they leave a
+        type of one of its topics undefined (a ROS 2 bag before Iron records none); built on
+        first use."""
+        if self._store is None:
+            store = typestore_for_log(self._embedded, {t.msgtype for t in self.topics.values()},
+                                      ROS2_STORE if self.cdr else ROS1_STORE)
+            add_missing(store, bundled_types())
+            self._store = store
+        return self._store
 
     def _event_layout_is_known(self) -> dict[str, bool]:
         """Per event type: does the log's definition equal the bundled one (numpy fast path)?"""
@@ -158,12 +175,12 @@ class Log:
         result = {}
         for msgtype in (*EVENT_TYPES, *PACKET_TYPES):
             names = [msgtype] if msgtype in PACKET_TYPES else [msgtype, f"{msgtype.split('/')[0]}/msg/Event"]
-            result[msgtype] = same_definitions(self.typestore.fielddefs, bundled, names)
+            result[msgtype] = same_definitions(self._fielddefs, bundled, names)
         return result
 
     def _std_layout_is_known(self) -> dict[str, bool]:
         """Per `std_codecs` type: does the log define it (and its parts) as rosbags' store does?"""
-        return std_codecs.layout_is_standard(self.typestore, reference_types(2 if self.cdr else 1))
+        return std_codecs.layout_is_standard(self._fielddefs, reference_types(2 if self.cdr else 1))
 
     def _topics_of(self, *msgtypes: str) -> list[str]:
         return [name for name, t in self.topics.items() if t.msgtype in msgtypes and t.count > 0]
@@ -231,9 +248,13 @@ class Log:
         s["segments"] = self._choose("segments", None, segs)
         for name in self._topics_of("tf2_msgs/msg/TFMessage"):
             if name.rstrip("/").endswith("tf_static"):
+                fast = self._std_fast.get(std_codecs.TF_TYPE)
                 for _topic, _t, raw in self._raw_messages([name]):
                     try:
-                        transforms = messages.transforms_from_msg(self.deserialize(name, raw))
+                        if fast:
+                            transforms = std_codecs.decode_tf(raw, self.cdr)
+                        else:
+                            transforms = messages.transforms_from_msg(self.deserialize(name, raw))
                     except InputError as exc:
                         raise DecodeError(f"unusable transform on {name}: {exc.message}", self.path) from None
                     except (AttributeError, TypeError, ValueError) as exc:  # the log's own definition
@@ -269,11 +290,11 @@ class Log:
     def _find_cameras(self, depth_frame: str | None) -> None:
         infos = {}
         for name in self._topics_of("sensor_msgs/msg/CameraInfo"):
-            msg = self._first(name)
+            msg = self._first(name, None, lambda raw: std_codecs.camera_info_fields(raw, self.cdr))
             if msg is None:
                 continue
-            try:
-                infos[name] = messages.camera_from_msg(msg)
+            try:  # the fields by the struct codec (a standard definition), else the message
+                infos[name] = messages.camera_model(*msg) if isinstance(msg, tuple) else messages.camera_from_msg(msg)
             except DecodeError as exc:
                 logger.warning("%s: ignoring CameraInfo on %s: %s", self.path, name, exc.message)
             except (AttributeError, TypeError, ValueError) as exc:  # the log's own definition lacks a field

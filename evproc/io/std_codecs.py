@@ -39,14 +39,17 @@ from evproc.io.event_codecs import (
     parse_header_cdr,
     parse_header_ros1,
 )
-from evproc.io.messages import depth_from_image, obstacle_set
+from evproc.io.messages import camera_model, depth_from_image, obstacle_set, transform
 from evproc.io.typestore import same_definitions
-from evproc.types import DepthFrame, ImuSample, ObstacleSet, Odometry
+from evproc.types import CameraModel, DepthFrame, ImuSample, ObstacleSet, Odometry, Segment, Transform
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
+CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+STRING_TYPE = "std_msgs/msg/String"
 # every type whose layout the codecs assume, per fast type
 LAYOUT_TYPES = {
     IMU_TYPE: (IMU_TYPE, "std_msgs/msg/Header", "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Vector3"),
@@ -60,6 +63,10 @@ LAYOUT_TYPES = {
                         "geometry_msgs/msg/Vector3", "std_msgs/msg/ColorRGBA", "builtin_interfaces/msg/Duration",
                         "sensor_msgs/msg/CompressedImage", "visualization_msgs/msg/UVCoordinate",
                         "visualization_msgs/msg/MeshFile"),
+    CAMERA_INFO_TYPE: (CAMERA_INFO_TYPE, "std_msgs/msg/Header", "sensor_msgs/msg/RegionOfInterest"),
+    TF_TYPE: (TF_TYPE, "geometry_msgs/msg/TransformStamped", "std_msgs/msg/Header", "geometry_msgs/msg/Transform",
+              "geometry_msgs/msg/Vector3", "geometry_msgs/msg/Quaternion"),
+    STRING_TYPE: (STRING_TYPE,),
 }  # fmt: skip
 """Types a fast decoder assumes. Those the reference lacks (ROS 1 has no MeshFile) are not
 compared: the compared type that would hold them is then defined without them."""
@@ -71,10 +78,11 @@ _ODOM = {e: struct.Struct(e + "85d") for e in "<>"}
 
 
 def layout_is_standard(store: Any, reference: Mapping[str, Any]) -> dict[str, bool]:
-    """Per fast type: are the definitions in `store` (the log's) those of `reference` (field
-    definitions of rosbags' store of the log's ROS version: `typestore.reference_types`)?"""
-    ref = reference
-    return {msgtype: same_definitions(store.fielddefs, ref, [n for n in names if n in ref])
+    """Per fast type: are the definitions in `store` (the log's: a type store or its field
+    definitions) those of `reference` (field definitions of rosbags' store of the log's ROS
+    version: `typestore.reference_types`)?"""
+    ref, defs = reference, getattr(store, "fielddefs", store)
+    return {msgtype: same_definitions(defs, ref, [n for n in names if n in ref])
             for msgtype, names in LAYOUT_TYPES.items()}
 
 
@@ -231,11 +239,13 @@ class _Cursor:
             self._at(size, per_element * n)
 
     def header(self) -> int:
+        return self.header_and_frame()[0]
+
+    def header_and_frame(self) -> tuple[int, str]:
         if not self.cdr:
             self._at(4, 1)  # seq
         sec, nsec = self.unpack(_I32_U32[self.endian], 4)
-        self.string()
-        return sec * 1_000_000_000 + nsec
+        return sec * 1_000_000_000 + nsec, self.string()
 
 
 _U32 = {e: struct.Struct(e + "I") for e in "<>"}
@@ -276,9 +286,61 @@ def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleS
     return obstacle_set(markers, t_ns)
 
 
+_F_N = {e: {n: struct.Struct(f"{e}{n}d") for n in (3, 4, 9, 12)} for e in "<>"}
+_U32_2 = {e: struct.Struct(e + "2I") for e in "<>"}
+_U32_4 = {e: struct.Struct(e + "4I") for e in "<>"}
+
+
+def camera_info_fields(raw: memoryview | bytes, cdr: bool) -> tuple[int, int, tuple[float, ...], tuple[float, ...], str, str]:
+    """A serialised `sensor_msgs/CameraInfo`, its size checked → (width, height, K (9), D, distortion
+    model, frame id), for `messages.camera_model` (which checks the values, as for a generic decode)."""
+    endian, _stamp, frame_id, pos = _header(raw, cdr)
+    c = _Cursor(raw, endian, cdr, pos)
+    height, width = c.unpack(_U32_2[endian], 4)
+    model = c.string()
+    (n,) = c.unpack(_U32[endian], 4)
+    d = c.unpack(struct.Struct(f"{endian}{n}d"), 8) if n else ()
+    k = c.unpack(_F_N[endian][9], 8)
+    c.unpack(_F_N[endian][9], 8)  # R
+    c.unpack(_F_N[endian][12], 8)  # P
+    c.unpack(_U32_2[endian], 4)  # binning
+    c.unpack(_U32_4[endian], 4)  # roi offsets and size
+    c._at(1, 1)  # roi.do_rectify
+    _check_size(raw, c.pos, cdr, "CameraInfo fields")
+    return width, height, k, d, model, frame_id
+
+
+def decode_camera_info(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> CameraModel:  # noqa: ARG001
+    """A serialised `sensor_msgs/CameraInfo` → `CameraModel` (as `messages.camera_from_msg`)."""
+    return camera_model(*camera_info_fields(raw, cdr))
+
+
+def decode_tf(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> list[Transform]:  # noqa: ARG001
+    """A serialised `tf2_msgs/TFMessage` → its transforms (as `messages.transforms_from_msg`)."""
+    endian = cdr_endian(raw) if cdr else "<"
+    c = _Cursor(raw, endian, cdr, 4 if cdr else 0)
+    (count,) = c.unpack(_U32[endian], 4)
+    out = []
+    for _ in range(count):
+        _stamp, parent = c.header_and_frame()
+        child = c.string()
+        f = c.unpack(_F_N[endian][3], 8) + c.unpack(_F_N[endian][4], 8)
+        out.append(transform(parent, child, f[0:3], f[3:7]))
+    _check_size(raw, c.pos, cdr, f"{count} transforms")
+    return out
+
+
+def decode_segment(raw: memoryview | bytes, cdr: bool, t_ns: int) -> Segment:
+    """A serialised `std_msgs/String` → `Segment` at log time `t_ns` (as `messages.segment_from_msg`)."""
+    endian = cdr_endian(raw) if cdr else "<"
+    text, pos = _string(raw, 4 if cdr else 0, endian, cdr)
+    _check_size(raw, pos, cdr, "String data")
+    return Segment(t_ns=t_ns, name=text)
+
+
 DECODERS: dict[str, Callable[[memoryview | bytes, bool, int], Any]] = {
     IMU_TYPE: decode_imu, ODOMETRY_TYPE: decode_odometry, IMAGE_TYPE: decode_depth_image,
-    MARKER_ARRAY_TYPE: decode_obstacles,
+    MARKER_ARRAY_TYPE: decode_obstacles, CAMERA_INFO_TYPE: decode_camera_info, STRING_TYPE: decode_segment,
 }
 """The fast decoder of each type, `(raw, cdr, log time ns) → item` (the log time is the stamp of
 an empty `MarkerArray`); used where `layout_is_standard` holds."""

@@ -93,6 +93,12 @@ _BUILTIN_TYPES = frozenset({"builtin_interfaces/msg/Time", "builtin_interfaces/m
 """Types every store has (`Stores.EMPTY`)."""
 
 
+@functools.cache
+def builtin_types() -> Mapping[str, object]:
+    """Field definitions of the types every store has (`Stores.EMPTY`: Time and Duration)."""
+    return MappingProxyType(dict(get_typestore(Stores.EMPTY).fielddefs))
+
+
 def defines_all(types: Mapping[str, Any], names: Iterable[str]) -> bool:
     """Do the field definitions `types` hold each of `names` and every type their fields use?"""
     todo, seen = list(names), set(_BUILTIN_TYPES)

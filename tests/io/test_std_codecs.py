@@ -99,9 +99,9 @@ def test_layout_check_refuses_a_changed_definition():
     store = get_typestore(Stores.EMPTY)  # a log that reuses the name with another layout
     store.register({n: ROS2.fielddefs[n] for n in std_codecs.LAYOUT_TYPES[std_codecs.ODOMETRY_TYPE]})
     store.register(get_types_from_msg("std_msgs/Header header\nfloat32[4] orientation", std_codecs.IMU_TYPE))
-    assert std_codecs.layout_is_standard(store, ROS2.fielddefs) == {std_codecs.IMU_TYPE: False, std_codecs.ODOMETRY_TYPE: True,
-                                                          std_codecs.IMAGE_TYPE: False,
-                                                          std_codecs.MARKER_ARRAY_TYPE: False}
+    assert std_codecs.layout_is_standard(store, ROS2.fielddefs) == {
+        **dict.fromkeys(std_codecs.LAYOUT_TYPES, False), std_codecs.ODOMETRY_TYPE: True}
+    assert std_codecs.layout_is_standard(store.fielddefs, ROS2.fielddefs) == std_codecs.layout_is_standard(store, ROS2.fielddefs)
 
 
 def _image(store, rng, k: int, encoding: str, big: bool, pad: int):
@@ -266,3 +266,51 @@ def test_batches_refuse_what_is_not_uniform():
     assert std_codecs.decode_odometry_batch(raws[1:], True) is None  # a bad first one too
     with pytest.raises(DecodeError, match="truncated"):
         std_codecs.decode_imu_batch([imu[0][:-8], imu[1]], True)
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+def test_camera_info_tf_and_string_equal_generic(name, cdr, little):
+    """The struct codecs read at opening (CameraInfo, TFMessage) and for the segments (String)
+    give what the generic decode does; ROS 1's TFMessage is evproc's bundled definition."""
+    from evproc.io.typestore import ros1_typestore, ros2_typestore
+
+    store = ros2_typestore() if cdr else ros1_typestore()
+    t = store.types
+    rng = np.random.default_rng(7)
+
+    def _header(_store, rng, k):  # (this store is not the module's ROS1 / ROS2 object)
+        stamp = t["builtin_interfaces/msg/Time"](int(rng.integers(0, 2**31 - 1)), int(rng.integers(0, 10**9)))
+        H = t["std_msgs/msg/Header"]
+        return H(0, stamp, "f" * k) if not cdr else H(stamp, "f" * k)
+
+    for k in range(6):
+        d = rng.normal(size=k)  # 0..5 coefficients (an empty sequence too)
+        K = np.array([200.0 + k, 0, 120.5, 0, 199.0, 90.25, 0, 0, 1])
+        roi = t["sensor_msgs/msg/RegionOfInterest"](1, 2, 3, 4, bool(k % 2))
+        fields = dict(header=_header(store, rng, k), height=180 + k, width=240, distortion_model="plumb_bob" * (k % 2),
+                      binning_x=0, binning_y=1, roi=roi)
+        names = ("D", "K", "R", "P") if not cdr else ("d", "k", "r", "p")
+        fields.update(dict(zip(names, (d, K, np.eye(3).ravel(), rng.normal(size=12)), strict=True)))
+        msg = t["sensor_msgs/msg/CameraInfo"](**fields)
+        raw = _serialise(store, msg, std_codecs.CAMERA_INFO_TYPE, cdr, little)
+        ours, ref = std_codecs.decode_camera_info(raw, cdr), messages.camera_from_msg(msg)
+        assert (ours.width, ours.height, ours.distortion_model, ours.frame_id) == \
+            (ref.width, ref.height, ref.distortion_model, ref.frame_id)
+        np.testing.assert_array_equal(ours.K, ref.K)
+        np.testing.assert_array_equal(ours.D, ref.D)
+        with pytest.raises(DecodeError):
+            std_codecs.decode_camera_info(raw[:-6], cdr)
+    TS, TF = t["geometry_msgs/msg/TransformStamped"], t["tf2_msgs/msg/TFMessage"]
+    V, Q, T = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"], t["geometry_msgs/msg/Transform"]
+    tfs = [TS(_header(store, rng, j), "/child" * j, T(V(*rng.normal(size=3)), Q(*rng.normal(size=4))))
+           for j in range(4)]
+    msg = TF(tfs)
+    raw = _serialise(store, msg, std_codecs.TF_TYPE, cdr, little)
+    ours, ref = std_codecs.decode_tf(raw, cdr), messages.transforms_from_msg(msg)
+    assert [(a.parent, a.child) for a in ours] == [(b.parent, b.child) for b in ref]
+    for a, b in zip(ours, ref, strict=True):
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+    for text in ("", "forward", "héllo"):
+        raw = _serialise(store, t["std_msgs/msg/String"](text), std_codecs.STRING_TYPE, cdr, little)
+        assert std_codecs.decode_segment(raw, cdr, 5) == messages.segment_from_msg(t["std_msgs/msg/String"](text), 5)

@@ -18,7 +18,11 @@ from tests.synthetic_logs import make_content, write_with_evproc, write_with_ros
 @pytest.mark.parametrize(("version", "store"), [(1, ROS1_STORE), (2, ROS2_STORE)])
 def test_reference_definitions_equal_rosbags_stores(version, store):
     """If this fails after a rosbags update, run `python tools/msgdefs_reference.py`."""
-    ref, full = reference_types(version), get_typestore(store).fielddefs
+    from evproc.io.typestore import add_missing, bundled_types
+
+    typestore = get_typestore(store)
+    add_missing(typestore, bundled_types())  # tf2_msgs/TFMessage, missing from the ROS 1 store
+    ref, full = reference_types(version), typestore.fielddefs
     assert defines_all(ref, REFERENCE_TYPES)
     for name, defs in ref.items():
         assert [tuple(f) for f in defs[1]] == [tuple(f) for f in full[name][1]], name
@@ -73,3 +77,18 @@ def test_a_log_defining_its_types_needs_no_rosbags_store(tmp_path, kind, monkeyp
         assert carried and all(log._std_fast[t] for t in carried)  # the fast codecs for all of them
     assert bool(imported) == kind.endswith("humble"), imported
     assert any(t.definition for t in log.topics.values()) != kind.endswith("humble")
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
+def test_a_standard_log_is_opened_and_read_without_building_a_type_store(tmp_path, fmt):
+    """Every message of evproc's streams has a struct codec where the log's definitions are the
+    standard ones: no generic decoder, so no type store (~20 ms to register its types)."""
+    from evproc.io.reader import STREAM_KINDS
+
+    path = write_with_evproc(tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag"), fmt, make_content(seed=5))
+    with open_log(path) as log:
+        assert log.camera is not None and log.depth_camera is not None and log.tf.frames
+        items = list(log.iter_streams(STREAM_KINDS))
+        assert {k for k, _ in items} >= {"events", "imu", "depth", "odometry", "obstacles", "segments", "event_labels"}
+        assert log._store is None and not log.stats.undecodable_messages
+        assert log.typestore.fielddefs  # built when asked for
