@@ -17,9 +17,10 @@ Precision: per-event arithmetic is float32 (error < 1e-4 px on a 240×180 sensor
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,7 +42,8 @@ class WarpModel:
     """The event camera for warping: size, pinhole `K` and the undistortion table.
 
     `lut_u`, `lut_v`: flat (H·W) float32 undistorted coordinates relative to the principal point
-    (`x_u − cx`, `y_u − cy`, pixels) of raw pixel `y·W + x`.
+    (`x_u − cx`, `y_u − cy`, pixels) of raw pixel `y·W + x`; computed on first use (12 ms at
+    240×180: a reader process that only reads never needs them).
     """
 
     width: int
@@ -50,22 +52,25 @@ class WarpModel:
     fy: float
     cx: float
     cy: float
-    lut_u: np.ndarray
-    lut_v: np.ndarray
+    camera: CameraModel = field(repr=False, compare=False)
 
     @staticmethod
     def from_camera(camera: CameraModel) -> WarpModel:
-        lut_x, lut_y = undistortion_lut(camera)
-        return WarpModel(
-            width=camera.width,
-            height=camera.height,
-            fx=camera.fx,
-            fy=camera.fy,
-            cx=camera.cx,
-            cy=camera.cy,
-            lut_u=(lut_x - np.float32(camera.cx)).ravel(),
-            lut_v=(lut_y - np.float32(camera.cy)).ravel(),
-        )
+        return WarpModel(width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx,
+                         cy=camera.cy, camera=camera)
+
+    @functools.cached_property
+    def _luts(self) -> tuple[np.ndarray, np.ndarray]:
+        lut_x, lut_y = undistortion_lut(self.camera)
+        return (lut_x - np.float32(self.cx)).ravel(), (lut_y - np.float32(self.cy)).ravel()
+
+    @property
+    def lut_u(self) -> np.ndarray:
+        return self._luts[0]
+
+    @property
+    def lut_v(self) -> np.ndarray:
+        return self._luts[1]
 
 
 @dataclass(frozen=True)
