@@ -205,14 +205,16 @@ def event_rotations(
     t_ref_ns: int,
     dt_s: np.ndarray,
     mean_samples: int = 10,
+    omega_mean: np.ndarray | None = None,
 ) -> EventRotations | None:
-    """Per-event rotations for `imu_mode` (`mean10` | `integrate`); None without IMU samples."""
+    """Per-event rotations for `imu_mode` (`mean10` | `integrate`); None without IMU samples.
+    `omega_mean`: `mean_rate` of these samples when the caller has it already."""
     if imu_mode not in IMU_MODES:
         raise UsageError(f"unknown IMU mode {imu_mode!r} (one of {', '.join(IMU_MODES)})")
     if np.asarray(imu_t_ns).shape[0] == 0:
         return None
     if imu_mode == "mean10":
-        w = mean_rate(imu_t_ns, omega_cam, t_ref_ns, mean_samples)
+        w = omega_mean if omega_mean is not None else mean_rate(imu_t_ns, omega_cam, t_ref_ns, mean_samples)
         assert w is not None
         return rotations_constant_rate(w, dt_s)
     return rotations_integrated(imu_t_ns, omega_cam, t_ns, t_ref_ns, dt_s)
@@ -687,7 +689,7 @@ class Compensator:
         if omega_cam_all is not None:
             omega_mean = mean_rate(window.imu_t_ns, omega_cam_all, t_ref, cfg.imu_mean_samples)
             rot = event_rotations(cfg.imu_mode, window.imu_t_ns, omega_cam_all, window.events.t_ns,
-                                  t_ref, prep.dt_s, cfg.imu_mean_samples)
+                                  t_ref, prep.dt_s, cfg.imu_mean_samples, omega_mean)
         else:
             notes.append("no IMU samples: methods other than none are not compensated")
         depth_flat = self.registered_depth(window)
