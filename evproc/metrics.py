@@ -64,8 +64,8 @@ def present_obstacles(labels: np.ndarray, min_events: int) -> dict[int, int]:
     obstacle = (labels != LABEL_NOISE) & (labels != LABEL_STATIC) & (labels != LABEL_MISSING)
     if not obstacle.any():
         return {}
-    ids, counts = np.unique(labels[obstacle], return_counts=True)
-    return {int(i): int(c) for i, c in zip(ids, counts, strict=True) if c >= min_events}
+    counts = np.bincount(labels[obstacle])  # obstacle ids are small integers (uint16 labels)
+    return {int(i): int(counts[i]) for i in np.flatnonzero(counts >= max(min_events, 1))}
 
 
 def match_detections(
@@ -219,7 +219,7 @@ class GroundTruthScorer:
         self._fp += fp
         self._fn += fn
         matches = match_detections(x, y, labels, detections, cfg.majority_fraction)
-        present = present_obstacles(labels, cfg.presence_min_events)
+        present = present_obstacles(labels, cfg.presence_min_events) if tp + fn else {}  # no obstacle event: none
         detected = {m for m in matches if m is not None}
         n_matched = sum(m is not None for m in matches)
 
