@@ -9,9 +9,10 @@ rosbags' generic deserialiser. Iteration is a stream: memory does not grow with 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from collections import deque
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -566,54 +567,49 @@ class Log:
         if by_topic.get(events_topic or "") == ["events"] and self.topics[events_topic].msgtype in PACKET_TYPES:
             yield from self._iter_with_packets(by_topic, events_topic)
             return
-        batched = {t for t, k in by_topic.items() if k in (["imu"], ["odometry"])
-                   and self.topics[t].msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(self.topics[t].msgtype)}
-        if events_topic and by_topic.get(events_topic) == ["events"] and self._event_fast.get(self.topics[events_topic].msgtype):
-            batched.add(events_topic)
-        labels_topic = self.streams.get("event_labels")
-        if labels_topic and by_topic.get(labels_topic) == ["event_labels"]:
-            batched.add(labels_topic)
+        batched = self._group_decoders(by_topic)
         if batched:
             yield from self._iter_batched(by_topic, batched)
             return
         for topic, t_ns, raw in self._raw_messages(list(by_topic)):
             yield from self._items(by_topic[topic], topic, t_ns, raw)
 
-    def _iter_batched(self, by_topic: dict[str, list[str]], batched: set[str], group: int = 256,
+    GroupDecoder = Callable[[list[Any]], list[Any]]
+    """Raw messages of one topic → per message its `(kind, item)`, or None to decode it alone."""
+
+    def _group_decoders(self, by_topic: dict[str, list[str]]) -> dict[str, GroupDecoder]:
+        """The topics of `by_topic` read with a group decoder (`_iter_batched`): events arrays and
+        their labels, IMU and odometry where their definitions are the standard ones."""
+        out: dict[str, Log.GroupDecoder] = {}
+        for topic, kinds in by_topic.items():
+            msgtype = self.topics[topic].msgtype
+            if kinds == ["events"] and self._event_fast.get(msgtype):
+                out[topic] = self._event_group
+            elif kinds == ["event_labels"]:
+                out[topic] = self._labels_group
+            elif kinds in (["imu"], ["odometry"]) and msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(msgtype):
+                out[topic] = functools.partial(self._std_group, kinds[0], std_codecs.BATCH_DECODERS[msgtype])
+        return out
+
+    def _iter_batched(self, by_topic: dict[str, list[str]], batched: dict[str, GroupDecoder], group: int = 256,
                       group_bytes: int = 1 << 20) -> Iterator[tuple[str, Any]]:  # fmt: skip
         """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second;
         events arrays and their labels) decoded `group` messages at a time by one call each
         (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`, `decode_labels_many`: a
         third to a half of the time of one by one), everything yielded in log order. Messages a
-        batch decoder does not take (sizes or frame ids that vary, a bad one among them) are
+        group decoder does not take (sizes or frame ids that vary, a bad one among them) are
         decoded one by one. A group ends at `group` messages or `group_bytes` of them (memory
         stays bounded); the first groups are smaller (doubling from 16 messages, 64 kB), so that
         the first items come soon."""
         buffer: list[tuple[str, int, Any]] = []
-        events_topic = self.streams.get("events") if self.streams.get("events") in batched else None
-        labels_topic = self.streams.get("event_labels") if self.streams.get("event_labels") in batched else None
 
         def flush() -> Iterator[tuple[str, Any]]:
             decoded: dict[int, Any] = {}
-            for topic in batched:
+            for topic, decode in batched.items():
                 at = [i for i, m in enumerate(buffer) if m[0] == topic]
-                if not at:
-                    continue
-                if topic == events_topic:
-                    decoded.update(self._event_batch(at, [buffer[i][2] for i in at]))
-                    continue
-                if topic == labels_topic:
-                    labels = event_codecs.decode_labels_many([buffer[i][2] for i in at], self.cdr)
-                    decoded.update((i, ("event_labels", EventLabels(d[0], d[2])))
-                                   for i, d in zip(at, labels, strict=True) if d is not None)
-                    continue
-                try:
-                    items = std_codecs.BATCH_DECODERS[self.topics[topic].msgtype]([buffer[i][2] for i in at], self.cdr)
-                except InputError:  # the first message is bad: one by one says which
-                    items = None
-                if items is not None:
-                    kind = by_topic[topic][0]
-                    decoded.update((i, (kind, item)) for i, item in zip(at, items, strict=True))
+                if at:
+                    items = decode([buffer[i][2] for i in at])
+                    decoded.update((i, item) for i, item in zip(at, items, strict=True) if item is not None)
             for i, (topic, t_ns, raw) in enumerate(buffer):
                 item = decoded.get(i)
                 if item is not None:
@@ -633,11 +629,24 @@ class Log:
                 limit, limit_bytes = min(2 * limit, group), min(2 * limit_bytes, group_bytes)
         yield from flush()
 
-    def _event_batch(self, at: list[int], raws: list[Any]) -> Iterator[tuple[int, tuple[str, EventChunk]]]:
-        """(position, ("events", chunk)) of the events messages `raws` (at `at` in a group) that
-        decode together (`_iter_batched`); the others are left to be decoded one by one. The
-        sensor and order checks of `_clean_events` are made once on all of them when that gives
-        each message's answer (a known sensor size; boundaries between messages not compared)."""
+    def _std_group(self, kind: str, decode: Callable[[list[Any], bool], list[Any] | None],
+                   raws: list[Any]) -> list[Any]:  # fmt: skip
+        """A `std_codecs.BATCH_DECODERS` decoder as a group decoder (all or none of the group)."""
+        try:
+            items = decode(raws, self.cdr)
+        except InputError:  # the first message is bad: one by one says which
+            items = None
+        return [None] * len(raws) if items is None else [(kind, item) for item in items]
+
+    def _labels_group(self, raws: list[Any]) -> list[Any]:
+        return [None if d is None else ("event_labels", EventLabels(d[0], d[2]))
+                for d in event_codecs.decode_labels_many(raws, self.cdr)]
+
+    def _event_group(self, raws: list[Any]) -> list[Any]:
+        """The events messages `raws` that decode together, as `("events", chunk)`; the others None
+        (decoded one by one). The sensor and order checks of `_clean_events` are made once on all
+        of them when that gives each message's answer (a known sensor size; boundaries between
+        messages not compared)."""
         decoded, joint = event_codecs.decode_event_arrays(raws, self.cdr)
         checked = False
         if self.camera is not None and len(joint):
@@ -647,11 +656,15 @@ class Log:
             backwards[ends[(ends >= 0) & (ends < backwards.shape[0])]] = False  # (empty messages at either end)
             checked = (int(joint.x.max()) < self.camera.width and int(joint.y.max()) < self.camera.height
                        and not backwards.any())
-        for i, d in zip(at, decoded, strict=True):
-            if d is not None:
-                head, events = d
-                chunk = EventChunk(head.stamp_ns, head.frame_id, head.width, head.height, events)
-                yield i, ("events", self._clean_events(chunk, checked))
+        out: list[Any] = []
+        for d in decoded:
+            if d is None:
+                out.append(None)
+                continue
+            head, events = d
+            chunk = EventChunk(head.stamp_ns, head.frame_id, head.width, head.height, events)
+            out.append(("events", self._clean_events(chunk, checked)))
+        return out
 
     def _items(self, kinds: list[str], topic: str, t_ns: int, raw: bytes | memoryview) -> list[tuple[str, Any]]:
         """`(kind, item)` of one raw message for each kind read from its topic (a list: a generator

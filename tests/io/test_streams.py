@@ -187,7 +187,7 @@ def test_imu_and_odometry_read_in_batches_equal_one_by_one(tmp_path, monkeypatch
 @pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
 @pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted")])
 def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
-    """Events messages decoded together (`Log._event_batch`): the chunks and the read counters are
+    """Events messages decoded together (`Log._event_group`): the chunks and the read counters are
     those of one by one, with events outside the sensor or out of order in one message of a group."""
     path = tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag")
     rng = np.random.default_rng(9)
