@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import functools
 import importlib
 import logging
@@ -286,12 +287,21 @@ def _depth_from_state(s: tuple[Any, ...] | None, slots: SharedSlots | None = Non
     return DepthFrame._from_image(t_ns, frame_id, array, array.dtype.kind)
 
 
+@dataclasses.dataclass(frozen=True)
 class Shared:
     """The shared slots of one reader process: `events` for each window's events and labels, `depth`
     for the depth images (None where not used)."""
 
-    def __init__(self, events: SharedSlots | None, depth: SharedSlots | None) -> None:
-        self.events, self.depth = events, depth
+    events: SharedSlots | None
+    depth: SharedSlots | None
+
+    @staticmethod
+    def create(ctx: Any, depth_image_bytes: int | None) -> Shared:
+        """Mapped here, before the fork; depth slots of `depth_image_bytes` each (None: no depth)."""
+        if DEPTH_SLOTS < 3:  # two frames stay given out (`_windows`) while the reader fills a third
+            raise ValueError(f"DEPTH_SLOTS must be at least 3, got {DEPTH_SLOTS}")
+        depth = None if depth_image_bytes is None else SharedSlots(ctx, DEPTH_SLOTS, depth_image_bytes, "depth frame")
+        return Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"), depth)
 
 
 def _window_state(w: Window, same_depth: bool, shared: Shared | None = None) -> tuple[Any, ...]:
@@ -472,19 +482,10 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
     ctx = multiprocessing.get_context("fork")
     kinds = tuple(kinds)
     cam = L.depth_camera
-    depth_slots = None
-    if "depth" in kinds and cam is not None:
-        depth_slots = SharedSlots(ctx, _depth_slot_count(), 4 * cam.width * cam.height, "depth frame")
-    shared = Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"), depth_slots)
+    shared = Shared.create(ctx, 4 * cam.width * cam.height if "depth" in kinds and cam is not None else None)
     rfd, wfd = _pipe()
     proc = _start(ctx, (functools.partial(_reopened, L, kinds, sync), wfd, rfd, shared), rfd, wfd)
     return _windows(proc, rfd, shared, L, sync, None)
-
-
-def _depth_slot_count() -> int:
-    if DEPTH_SLOTS < 3:  # two frames stay given out while the reader fills a third
-        raise ValueError(f"DEPTH_SLOTS must be at least 3, got {DEPTH_SLOTS}")
-    return DEPTH_SLOTS
 
 
 class EarlyReader:
@@ -498,8 +499,7 @@ class EarlyReader:
         import multiprocessing
 
         ctx = multiprocessing.get_context("fork")
-        self.shared = Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"),
-                             SharedSlots(ctx, _depth_slot_count(), EARLY_DEPTH_SLOT_BYTES, "depth frame"))
+        self.shared = Shared.create(ctx, EARLY_DEPTH_SLOT_BYTES)  # (the log's depth size is not known yet)
         self.rfd, wfd = _pipe()
         self.proc = _start(ctx, (functools.partial(_opened, path, io_config, make_pipeline), wfd, self.rfd,
                                  self.shared, True), self.rfd, wfd)

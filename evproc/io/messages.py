@@ -116,12 +116,11 @@ def camera_model(width: int, height: int, k: Any, d: Any, distortion_model: str,
     decoder of `std_codecs`). Raises `DecodeError` on a size or K that cannot be used."""
     K = np.asarray(k, dtype=np.float64).reshape(3, 3)
     D = np.asarray(d, dtype=np.float64)
-    msg_model = distortion_model
     if width <= 0 or height <= 0:
         raise DecodeError(f"CameraInfo has an invalid size {width}x{height}")
     if not (K[0, 0] > 0 and K[1, 1] > 0):
         raise DecodeError("CameraInfo has no focal length (K is zero)")
-    model = msg_model or ("plumb_bob" if D.size else "none")
+    model = distortion_model or ("plumb_bob" if D.size else "none")
     return CameraModel(width=width, height=height, K=K, D=D, distortion_model=model, frame_id=frame_id)
 
 
