@@ -1,0 +1,57 @@
+"""Interleaved A/B timing of `evproc detect` between two checkouts (this machine's speed drifts by
+±20 % within minutes: compare in pairs, not run against run).
+
+    git worktree add /tmp/old REV
+    python tools/ab_detect.py /tmp/old datasets/ball_s101.mcap --pairs 8
+
+Each run is `python -c 'from evproc.cli.main import main; main()' detect LOG` started in the
+checkout's folder, so that its own `evproc` is imported (the folder comes first on `sys.path`;
+`PYTHONPATH` from elsewhere would import this checkout's). Reports `elapsed_s` of `summary.json`:
+medians, and the paired differences (new − old). Remove the worktree afterwards
+(`git worktree remove /tmp/old`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parents[1]
+
+
+def elapsed(checkout: Path, log: Path, out: Path, extra: list[str]) -> float:
+    code = "from evproc.cli.main import main; main()"
+    subprocess.run([sys.executable, "-c", code, "detect", str(log), "--out", str(out), "--force", *extra],
+                   cwd=checkout, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return float(json.loads((out / "summary.json").read_text())["elapsed_s"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("old", type=Path, help="the other checkout (e.g. a git worktree)")
+    ap.add_argument("log", type=Path)
+    ap.add_argument("--pairs", type=int, default=8)
+    ap.add_argument("extra", nargs="*", help="more options for evproc detect (after --)")
+    a = ap.parse_args()
+    log = a.log.resolve()
+    times: dict[str, list[float]] = {"old": [], "new": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(a.pairs):
+            order = ["old", "new"] if k % 2 == 0 else ["new", "old"]
+            for name in order:
+                checkout = a.old.resolve() if name == "old" else HERE
+                times[name].append(elapsed(checkout, log, Path(tmp) / name, a.extra))
+    for name, t in times.items():
+        print(f"{name}: median {statistics.median(t):.3f} s, min {min(t):.3f} s  ({' '.join(f'{x:.3f}' for x in t)})")
+    diff = [n - o for o, n in zip(times["old"], times["new"], strict=True)]
+    faster = sum(d < 0 for d in diff)
+    print(f"new - old: paired median {statistics.median(diff):+.3f} s, {faster} of {len(diff)} pairs faster")
+
+
+if __name__ == "__main__":
+    main()
