@@ -39,13 +39,19 @@ def main() -> None:
     ap.add_argument("extra", nargs="*", help="more options for evproc detect (after --)")
     a = ap.parse_args()
     log = a.log.resolve()
+    for path, what in ((a.old / "evproc", "a checkout (no evproc/ in it)"), (log, "a log")):
+        if not path.exists():
+            sys.exit(f"ab_detect: {path.parent if what.startswith('a checkout') else path}: not {what}")
     times: dict[str, list[float]] = {"old": [], "new": []}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(a.pairs):
             order = ["old", "new"] if k % 2 == 0 else ["new", "old"]
             for name in order:
                 checkout = a.old.resolve() if name == "old" else HERE
-                times[name].append(elapsed(checkout, log, Path(tmp) / name, a.extra))
+                try:
+                    times[name].append(elapsed(checkout, log, Path(tmp) / name, a.extra))
+                except subprocess.CalledProcessError as exc:
+                    sys.exit(f"ab_detect: evproc detect failed in {checkout} (exit {exc.returncode}); run it there by hand")
     for name, t in times.items():
         print(f"{name}: median {statistics.median(t):.3f} s, min {min(t):.3f} s  ({' '.join(f'{x:.3f}' for x in t)})")
     diff = [n - o for o, n in zip(times["old"], times["new"], strict=True)]
