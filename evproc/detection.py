@@ -9,6 +9,7 @@ image ρ, the dynamic mask, the component labels and one oriented rectangle per 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -94,20 +95,42 @@ def pixel_index(
     return yi * width + xi, inside
 
 
-def _binned_index(x: np.ndarray, y: np.ndarray, width: int, height: int) -> np.ndarray:
+def _binned_index(
+    x: np.ndarray, y: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray | None]:
     """`pixel_index`'s linear index, with `width·height` (one bin past the image) for the events
-    outside it: they go to a bin that is dropped, which costs less than selecting the others."""
+    outside it: they go to a bin that is dropped, which costs less than selecting the others.
+    → (index, in-image mask; None when every event is inside)."""
     n_pix = width * height
-    if np.issubdtype(np.asarray(x).dtype, np.integer):
+    if np.asarray(x).dtype.kind in "iu":
         idx, inside = pixel_index(x, y, width, height)
-        return idx if inside.all() else np.where(inside, idx, n_pix)
+        if inside.all():
+            return idx, None
+        np.putmask(idx, ~inside, n_pix)
+        return idx, inside
     xf, yf = np.rint(x), np.rint(y)
-    inside = (xf >= 0) & (xf < width) & (yf >= 0) & (yf < height)  # False for NaN
+    inside = xf >= 0  # all four False for NaN
+    inside &= xf < width
+    inside &= yf >= 0
+    inside &= yf < height
     flat = yf * width
     flat += xf  # exact: integers below 2**24 even in float32
-    if not inside.all():
-        flat = np.where(inside, flat, n_pix)
-    return flat.astype(np.intp)
+    if inside.all():
+        return flat.astype(np.intp), None
+    np.putmask(flat, ~inside, n_pix)  # before the cast: NaN does not cast
+    return flat.astype(np.intp), inside
+
+
+@dataclass(frozen=True, slots=True)
+class _PixelEvents:
+    """Per event of one window: its pixel (`idx`, `n_pix` outside the image), `inside`
+    (None: all inside), and `weight` = 1 / (events at its pixel), 0 outside, so that a weighted
+    sum over the events is a sum over the pixels with events (`n_active` of them)."""
+
+    idx: np.ndarray
+    inside: np.ndarray | None
+    weight: np.ndarray
+    n_active: int
 
 
 def mean_timestamp_image(
@@ -138,17 +161,17 @@ def _mean_timestamp(
     t_end_ns: int,
     width: int,
     height: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`mean_timestamp_image` plus the flat indices of the active pixels.
+) -> tuple[np.ndarray, np.ndarray, _PixelEvents]:
+    """`mean_timestamp_image` plus each event's pixel and weight (`_PixelEvents`).
 
-    Full-image float temporaries and boolean indexing are avoided: on this kind of machine fresh
-    pages of large temporaries and scattered boolean masks cost more than the arithmetic.
+    Computed per event, not per pixel: a window has a few thousand events on a 43 200-pixel image,
+    and finding its active pixels (`flatnonzero` of the image) cost more than all the rest.
     """
     dt_ns = int(t_end_ns) - int(t_start_ns)
     if dt_ns < 0:
         raise UsageError(f"window must not end before it starts, got {dt_ns} ns")
     n_pix = width * height
-    idx = _binned_index(x, y, width, height)
+    idx, inside = _binned_index(x, y, width, height)
     # a window of no duration (a batch of events at one time) has no temporal information: ρ = 0
     rel = (np.asarray(t_ns, dtype=np.int64) - int(t_start_ns)) * (1.0 / dt_ns if dt_ns else 0.0)
     np.clip(rel, 0.0, 1.0, out=rel)  # events outside the window count at its bounds
@@ -156,17 +179,23 @@ def _mean_timestamp(
     # holds _PACK·count + Σrel with Σrel ≤ count < _PACK: floor(·/_PACK) is the count, and T̄ is
     # accurate to ~1e-7 Δt for any realistic count (float64).
     rel += _PACK
-    packed = np.bincount(idx, weights=rel, minlength=n_pix + 1)[:n_pix]  # bin n_pix: outside
-    active_idx = np.flatnonzero(packed > 0)  # nonzero of a bool array is much faster
-    sums = packed[active_idx]
-    counts_active = np.floor(sums * (1.0 / _PACK))
-    tbar = (sums - counts_active * _PACK) / counts_active
-    rho = np.zeros(n_pix, dtype=np.float32)
-    counts = np.zeros(n_pix, dtype=np.int32)
-    if active_idx.size:
-        rho[active_idx] = tbar - tbar.mean()
-        counts[active_idx] = counts_active
-    return rho.reshape(height, width), counts.reshape(height, width), active_idx
+    packed = np.bincount(idx, weights=rel, minlength=n_pix + 1)  # bin n_pix: outside
+    at_event = packed.take(idx)  # each event's pixel's sum
+    counts_ev = np.floor(at_event * (1.0 / _PACK))
+    tbar = at_event - counts_ev * _PACK
+    tbar /= counts_ev  # T̄ of each event's pixel (/Δt)
+    weight = np.reciprocal(counts_ev)
+    if inside is not None:
+        weight *= inside
+    n_active = round(float(np.add.reduce(weight)))  # Σ over a pixel's events of 1/count is 1
+    rho = np.zeros(n_pix + 1, dtype=np.float32)
+    counts = np.zeros(n_pix + 1, dtype=np.int32)
+    if n_active:
+        tbar -= float(np.dot(weight, tbar)) / n_active
+        rho[idx] = tbar  # the events of one pixel write the same value
+        counts[idx] = counts_ev
+    ev = _PixelEvents(idx, inside, weight, n_active)
+    return rho[:n_pix].reshape(height, width), counts[:n_pix].reshape(height, width), ev
 
 
 def smooth_rho(rho: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -197,6 +226,13 @@ def _mean_std(a: np.ndarray) -> tuple[float, float]:
     return float(mean), float(np.sqrt(np.add.reduce(dev, dtype=np.float64) / n))
 
 
+def _adaptive_tau(mu: float, sigma: float, omega_norm_rad_s: float, v_norm_m_s: float,
+                  cfg: ThresholdConfig) -> float:
+    tau = (mu + cfg.k_sigma * sigma + cfg.k_omega_s_rad * omega_norm_rad_s
+           + cfg.k_v_s_m * v_norm_m_s + cfg.bias)
+    return float(min(max(tau, cfg.tau_min), cfg.tau_max))  # as np.clip, NaN included
+
+
 def threshold_adaptive(
     rho_active: np.ndarray,
     omega_norm_rad_s: float,
@@ -208,13 +244,8 @@ def threshold_adaptive(
     τ = μ_ρ + k_σ·σ_ρ + k_ω·‖ω‖ + k_v·‖v‖ + b, clipped to [τ_min, τ_max]; μ_ρ, σ_ρ are the mean and
     standard deviation of `rho_active`, the values of ρ at the pixels with events.
     """
-    if rho_active.size:
-        mu, sigma = _mean_std(rho_active)
-    else:
-        mu = sigma = 0.0
-    tau = (mu + cfg.k_sigma * sigma + cfg.k_omega_s_rad * omega_norm_rad_s
-           + cfg.k_v_s_m * v_norm_m_s + cfg.bias)
-    return float(np.clip(tau, cfg.tau_min, cfg.tau_max))
+    mu, sigma = _mean_std(rho_active) if rho_active.size else (0.0, 0.0)
+    return _adaptive_tau(mu, sigma, omega_norm_rad_s, v_norm_m_s, cfg)
 
 
 def compute_threshold(
@@ -226,6 +257,11 @@ def compute_threshold(
     """τ by `cfg.method` (adaptive | fixed | falanga); `rho_active`: ρ at the pixels with events."""
     if cfg.method == "adaptive":
         return threshold_adaptive(rho_active, omega_norm_rad_s, v_norm_m_s, cfg)
+    return _motion_threshold(omega_norm_rad_s, cfg)
+
+
+def _motion_threshold(omega_norm_rad_s: float, cfg: ThresholdConfig) -> float:
+    """τ of the methods that do not look at ρ (fixed | falanga)."""
     if cfg.method == "fixed":
         return threshold_fixed(cfg.fixed_b)
     if cfg.method == "falanga":
@@ -233,6 +269,29 @@ def compute_threshold(
     raise UsageError(
         f"unknown threshold method {cfg.method!r} (choose from {', '.join(THRESHOLD_METHODS)})"
     )
+
+
+def _threshold_at_events(
+    rho_ev: np.ndarray, ev: _PixelEvents, omega_norm_rad_s: float, v_norm_m_s: float, cfg: ThresholdConfig
+) -> tuple[float, float]:
+    """(τ, max of ρ over the pixels with events; −inf without any) from ρ at each event's pixel
+    (`rho_ev`): μ_ρ and σ_ρ over the pixels are the event sums weighted by `ev.weight`."""
+    if ev.n_active == 0:
+        top = -np.inf
+    elif ev.inside is None:
+        top = float(rho_ev.max())
+    else:
+        top = float(np.max(rho_ev, where=ev.inside, initial=-np.inf))
+    if cfg.method != "adaptive":
+        return _motion_threshold(omega_norm_rad_s, cfg), top
+    if ev.n_active == 0:
+        return _adaptive_tau(0.0, 0.0, omega_norm_rad_s, v_norm_m_s, cfg), top
+    values = rho_ev.astype(np.float64)
+    mu = float(np.dot(ev.weight, values)) / ev.n_active
+    values -= mu
+    np.square(values, out=values)
+    sigma = math.sqrt(max(float(np.dot(ev.weight, values)) / ev.n_active, 0.0))
+    return _adaptive_tau(mu, sigma, omega_norm_rad_s, v_norm_m_s, cfg), top
 
 
 def _kernel(side_px: int) -> np.ndarray | None:
@@ -319,11 +378,11 @@ def detect(
     ρ → optional smoothing → τ (cfg.threshold) → mask ρ > τ on pixels with events → opening,
     closing → 8-connected components ≥ min area → oriented rectangles.
     """
-    rho, counts, active_idx = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
+    rho, counts, ev = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
     rho = smooth_rho(rho, cfg.smoothing_sigma_px)
-    rho_active = rho.ravel().take(active_idx)
-    tau = compute_threshold(rho_active, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
-    if not (rho_active.size and rho_active.max() > tau):  # no pixel with events above τ (most windows)
+    rho_ev = rho.ravel().take(ev.idx, mode="clip")  # (outside events: weight 0, not in the max)
+    tau, top = _threshold_at_events(rho_ev, ev, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
+    if not top > tau:  # no pixel with events above τ (most windows)
         log.debug("window %d: tau=%.3f, nothing above it", t_end_ns, tau)
         return DetectionResult(rho, counts, np.zeros(rho.shape, bool), np.zeros(rho.shape, np.int32), tau, [])
     mask = ((rho > tau) & (counts > 0)).view(np.uint8)

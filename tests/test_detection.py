@@ -282,3 +282,43 @@ def test_threshold_statistics_equal_numpys_to_the_bit():
     for n in [1, 2, 7, 8, 9, 127, 128, 129, 3000, 5001]:
         a = (rng.normal(size=n) * 0.3 + 0.1).astype(np.float32)
         assert _mean_std(a) == (float(a.mean(dtype=np.float64)), float(a.std(dtype=np.float64)))
+
+
+@pytest.mark.parametrize("method", ["adaptive", "fixed", "falanga"])
+def test_threshold_from_the_events_equals_the_per_pixel_one(method):
+    """`detect` takes τ's statistics over the events, each weighted by 1 / (events at its pixel):
+    they must equal the per-pixel ones of SPEC §5 (ρ at the pixels with events), with events
+    outside the image, NaN ones, and many events on one pixel."""
+    rng = np.random.default_rng(21)
+    n = 6000
+    x = rng.uniform(-15, 255, n)
+    y = rng.uniform(-15, 195, n)
+    x[:1500] = rng.normal(120, 3, 1500)  # a dense blob: pixels with up to dozens of events
+    y[:1500] = rng.normal(90, 3, 1500)
+    x[::101] = np.nan
+    t = np.sort(rng.integers(0, 10 * MS, n))
+    cfg = DetectionConfig(threshold=ThresholdConfig(method=method, k_sigma=1.5, tau_min=0.0, tau_max=10.0))
+    got = detect(x, y, t, 0, 10 * MS, 240, 180, 1.3, 2.1, cfg)
+    rho_active = got.rho[got.counts > 0]
+    assert got.counts.max() >= 10 and rho_active.size < n
+    expect = compute_threshold(rho_active, 1.3, 2.1, cfg.threshold)
+    assert got.threshold == pytest.approx(expect, rel=1e-12, abs=1e-12)
+    if method == "adaptive":  # the statistics matter: τ is neither clipped nor the motion terms
+        assert got.threshold > float(rho_active.mean()) + 0.5 * float(rho_active.std())
+
+
+def test_highest_rho_is_over_the_pixels_with_events_only():
+    """The events outside the image read ρ at a clipped index: neither τ nor the highest ρ that
+    decides the early exit may see that value."""
+    from evproc.detection import _mean_timestamp, _threshold_at_events
+
+    x = np.array([1.0, 1.0, 2.0, -4.0, np.nan])
+    y = np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+    t = np.array([0, 4, 10, 10, 10]) * MS
+    _, counts, ev = _mean_timestamp(x, y, t, 0, 10 * MS, 3, 2)
+    assert ev.n_active == 2 and counts.sum() == 3 and list(ev.weight) == [0.5, 0.5, 1.0, 0.0, 0.0]
+    rho_ev = np.array([-0.4, -0.4, 0.4, 9.0, 9.0], dtype=np.float32)  # 9: not a pixel with events
+    cfg = ThresholdConfig(method="adaptive", k_sigma=1.0, k_omega_s_rad=0.0, k_v_s_m=0.0, bias=0.0,
+                          tau_min=-1.0, tau_max=1.0)
+    tau, top = _threshold_at_events(rho_ev, ev, 0.0, 0.0, cfg)
+    assert top == pytest.approx(0.4) and tau == pytest.approx(0.4)  # μ 0, σ 0.4 over two pixels
