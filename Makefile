@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: test demo bench clean
+.PHONY: test demo bench clean bytecode
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -12,14 +12,21 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-test: $(STAMP)
+# evproc's own bytecode, as a regular (non-editable) install has it: with PYTHONDONTWRITEBYTECODE
+# set, an editable install would compile its ~17 000 lines again in every run (0.08 s of each
+# `evproc detect`)
+bytecode: $(STAMP)
+	$(PY) -m compileall -q evproc
+
+test: bytecode
 	$(PY) -m pytest
 
-bench: $(STAMP)
+bench: bytecode
 	$(VENV)/bin/evproc bench
 
-demo: $(STAMP)
+demo: bytecode
 	$(VENV)/bin/evproc demo --force
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+	find evproc tests -name __pycache__ -prune -exec rm -rf {} +
