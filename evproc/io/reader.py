@@ -579,7 +579,7 @@ class Log:
 
     def _group_decoders(self, by_topic: dict[str, list[str]]) -> dict[str, GroupDecoder]:
         """The topics of `by_topic` read with a group decoder (`_iter_batched`): events arrays and
-        their labels, IMU and odometry where their definitions are the standard ones."""
+        their labels, IMU, odometry and ground-truth markers where their definitions are the standard ones."""
         out: dict[str, Log.GroupDecoder] = {}
         for topic, kinds in by_topic.items():
             msgtype = self.topics[topic].msgtype
@@ -587,7 +587,7 @@ class Log:
                 out[topic] = self._event_group
             elif kinds == ["event_labels"]:
                 out[topic] = self._labels_group
-            elif kinds in (["imu"], ["odometry"]) and msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(msgtype):
+            elif kinds in (["imu"], ["odometry"], ["obstacles"]) and msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(msgtype):
                 out[topic] = functools.partial(self._std_group, kinds[0], std_codecs.BATCH_DECODERS[msgtype])
         return out
 

@@ -210,17 +210,27 @@ def imu_frame_id(raw: memoryview | bytes, cdr: bool) -> str:
 
 class _Cursor:
     """Sequential reads of a serialised message: CDR (each primitive aligned to its size relative
-    to the payload, after the 4-byte encapsulation header) or packed ROS 1."""
+    to the payload, after the 4-byte encapsulation header) or packed ROS 1. `vary`, if a list,
+    collects the byte ranges of the numeric fields read with `numbers` (all but counts, lengths
+    and strings)."""
 
-    __slots__ = ("cdr", "endian", "pos", "raw")
+    __slots__ = ("cdr", "endian", "pos", "raw", "vary")
 
-    def __init__(self, raw: memoryview | bytes, endian: str, cdr: bool, pos: int) -> None:
-        self.raw, self.endian, self.cdr, self.pos = raw, endian, cdr, pos
+    def __init__(self, raw: memoryview | bytes, endian: str, cdr: bool, pos: int,
+                 vary: list[tuple[int, int]] | None = None) -> None:
+        self.raw, self.endian, self.cdr, self.pos, self.vary = raw, endian, cdr, pos, vary
 
     def _at(self, size: int, n: int) -> int:
         pos = _cdr_align(self.pos, size) if self.cdr and size > 1 else self.pos
         _need(self.raw, pos + size * n, "Marker field")
         self.pos = pos + size * n
+        return pos
+
+    def numbers(self, size: int, n: int) -> int:
+        """Skip `n` numeric primitives of `size` bytes → their offset."""
+        pos = self._at(size, n)
+        if self.vary is not None:
+            self.vary.append((pos, pos + size * n))
         return pos
 
     def unpack(self, fmt: struct.Struct, size: int) -> tuple[Any, ...]:
@@ -236,10 +246,15 @@ class _Cursor:
         """Skip a sequence of elements of `per_element` primitives of `size` bytes."""
         (n,) = self.unpack(_U32[self.endian], 4)
         if n:
-            self._at(size, per_element * n)
+            self.numbers(size, per_element * n)
 
-    def header(self) -> int:
-        return self.header_and_frame()[0]
+    def header_at(self) -> int:
+        """Skip a `std_msgs/Header` → the offset of its stamp (sec i32, nsec u32)."""
+        if not self.cdr:
+            self.numbers(4, 1)  # seq
+        pos = self.numbers(4, 2)
+        self.string()  # frame_id
+        return pos
 
     def header_and_frame(self) -> tuple[int, str]:
         if not self.cdr:
@@ -254,24 +269,27 @@ _ID_TYPE_ACTION = {e: struct.Struct(e + "3i") for e in "<>"}
 _POSE_SCALE = {e: struct.Struct(e + "10d") for e in "<>"}
 
 
-def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleSet:
-    """A serialised `visualization_msgs/MarkerArray` → `ObstacleSet` (as `messages.obstacles_from_msg`)."""
+def _walk_markers(raw: memoryview | bytes, cdr: bool,
+                  vary: list[tuple[int, int]] | None = None) -> tuple[str, list[tuple[int, str, int, int]]]:
+    """A serialised `visualization_msgs/MarkerArray`, walked and its size checked → (endian, per
+    marker (offset of its stamp, ns, offset of id/type/action, offset of pose and scale)); `vary`
+    as `_Cursor`'s."""
     endian = cdr_endian(raw) if cdr else "<"
-    c = _Cursor(raw, endian, cdr, 4 if cdr else 0)
+    c = _Cursor(raw, endian, cdr, 4 if cdr else 0, vary)
     (count,) = c.unpack(_U32[endian], 4)
     markers = []
     for _ in range(count):
-        stamp = c.header()
+        stamp_at = c.header_at()
         ns = c.string()
-        marker_id, marker_type, action = c.unpack(_ID_TYPE_ACTION[endian], 4)
-        f = c.unpack(_POSE_SCALE[endian], 8)  # position, orientation, scale
-        c._at(4, 4 + 2)  # color (4 f4), lifetime (i32, u32)
-        c._at(1, 1)  # frame_locked
+        id_type_action_at = c.numbers(4, 3)
+        pose_at = c.numbers(8, 10)  # position, orientation, scale
+        c.numbers(4, 4 + 2)  # color (4 f4), lifetime (i32, u32)
+        c.numbers(1, 1)  # frame_locked
         c.sequence(8, 3)  # points
         c.sequence(4, 4)  # colors
         if cdr:
             c.string()  # texture_resource
-            c.header()  # texture: CompressedImage
+            c.header_at()  # texture: CompressedImage
             c.string()
             c.sequence(1, 1)
             c.sequence(4, 2)  # uv_coordinates
@@ -280,10 +298,53 @@ def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleS
         if cdr:
             c.string()  # mesh_file
             c.sequence(1, 1)
-        c._at(1, 1)  # mesh_use_embedded_materials
-        markers.append((stamp, ns, marker_id, marker_type, action, f[0:3], f[7]))
+        c.numbers(1, 1)  # mesh_use_embedded_materials
+        markers.append((stamp_at, ns, id_type_action_at, pose_at))
     _check_size(raw, c.pos, cdr, f"{count} markers")
+    return endian, markers
+
+
+def decode_obstacles(raw: memoryview | bytes, cdr: bool, t_ns: int) -> ObstacleSet:
+    """A serialised `visualization_msgs/MarkerArray` → `ObstacleSet` (as `messages.obstacles_from_msg`)."""
+    endian, walked = _walk_markers(raw, cdr)
+    markers = []
+    for stamp_at, ns, id_type_action_at, pose_at in walked:
+        sec, nsec = _I32_U32[endian].unpack_from(raw, stamp_at)
+        marker_id, marker_type, action = _ID_TYPE_ACTION[endian].unpack_from(raw, id_type_action_at)
+        f = _POSE_SCALE[endian].unpack_from(raw, pose_at)
+        markers.append((sec * NS + nsec, ns, marker_id, marker_type, action, f[0:3], f[7]))
     return obstacle_set(markers, t_ns)
+
+
+def decode_obstacles_batch(raws: list[memoryview | bytes], cdr: bool) -> list[ObstacleSet] | None:
+    """`decode_obstacles` of each message at once where all are laid out as the first: one size,
+    the same bytes but in the numeric fields (so the same counts, lengths and strings, and the
+    first's offsets hold for all). None otherwise, and for an empty first array (its stamp is the
+    log time, which this call does not get): then one by one. Raises as `decode_obstacles` on the
+    first message."""
+    vary: list[tuple[int, int]] = []
+    endian, walked = _walk_markers(raws[0], cdr, vary)
+    size = len(raws[0])
+    if not walked or any(len(r) != size for r in raws):
+        return None
+    rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+    fixed = np.ones(size, dtype=bool)
+    for a, b in vary:
+        fixed[a:b] = False
+    kept = rows[:, fixed]
+    if not (kept == kept[0]).all():
+        return None
+
+    def column(at: int, n: int, code: str) -> np.ndarray:  # (messages, n) of `code` at `at`
+        return rows[:, at : at + n * int(code[1])].copy().view(endian + code)
+
+    columns = []
+    for stamp_at, ns, id_type_action_at, pose_at in walked:
+        stamps = column(stamp_at, 1, "i4").ravel().astype(np.int64) * NS + column(stamp_at + 4, 1, "u4").ravel()
+        f = column(pose_at, 10, "f8").astype(np.float64).tolist()
+        columns.append((stamps.tolist(), ns, column(id_type_action_at, 3, "i4").tolist(), f))
+    return [obstacle_set([(stamps[i], ns, *ita[i], tuple(f[i][0:3]), f[i][7]) for stamps, ns, ita, f in columns], 0)
+            for i in range(len(raws))]
 
 
 _F_N = {e: {n: struct.Struct(f"{e}{n}d") for n in (3, 4, 9, 12)} for e in "<>"}
@@ -345,7 +406,7 @@ DECODERS: dict[str, Callable[[memoryview | bytes, bool, int], Any]] = {
 """The fast decoder of each type, `(raw, cdr, log time ns) → item` (the log time is the stamp of
 an empty `MarkerArray`); used where `layout_is_standard` holds."""
 BATCH_DECODERS: dict[str, Callable[[list[memoryview | bytes], bool], list[Any] | None]] = {
-    IMU_TYPE: decode_imu_batch, ODOMETRY_TYPE: decode_odometry_batch,
+    IMU_TYPE: decode_imu_batch, ODOMETRY_TYPE: decode_odometry_batch, MARKER_ARRAY_TYPE: decode_obstacles_batch,
 }
 """Many messages of one topic at once, `(raws, cdr) → items`, or None where they are not uniform;
 the same items as `DECODERS` one by one (tests/io/test_std_codecs.py)."""

@@ -314,3 +314,38 @@ def test_camera_info_tf_and_string_equal_generic(name, cdr, little):
     for text in ("", "forward", "héllo"):
         raw = _serialise(store, t["std_msgs/msg/String"](text), std_codecs.STRING_TYPE, cdr, little)
         assert std_codecs.decode_segment(raw, cdr, 5) == messages.segment_from_msg(t["std_msgs/msg/String"](text), 5)
+
+
+@pytest.mark.parametrize(("name", "cdr", "little"), SERIALISATIONS)
+def test_marker_batches_equal_one_by_one_and_refuse_other_layouts(name, cdr, little):
+    """The ground-truth markers of one layout decode at once to the bits of one by one; a message
+    laid out otherwise (another string of the same length, another text length, no marker) makes
+    the group go one by one."""
+    from evproc.io.messages import MARKER_ADD, MARKER_SPHERE, OBSTACLE_NS
+
+    store = ROS2 if cdr else ROS1
+    rng = np.random.default_rng(8)
+
+    def array(k: int, ns: str = OBSTACLE_NS, n: int = 2):
+        return store.types[std_codecs.MARKER_ARRAY_TYPE](
+            [_marker(store, rng, k, ns, MARKER_SPHERE, MARKER_ADD, extras=True) for _ in range(n)])
+
+    raws = [_serialise(store, array(5), std_codecs.MARKER_ARRAY_TYPE, cdr, little) for _ in range(30)]
+    if not cdr:  # ROS 1: the header's seq (after the count) differs per message
+        raws = [r[:4] + bytes([k]) + r[5:] for k, r in enumerate(raws)]
+    got = std_codecs.decode_obstacles_batch([memoryview(r) for r in raws], cdr)
+    assert got is not None and len(got) == 30
+    for raw, item in zip(raws, got, strict=True):
+        one = std_codecs.decode_obstacles(raw, cdr, 0)
+        assert item.t_ns == one.t_ns and len(item.obstacles) == len(one.obstacles) == 2
+        for a, b in zip(item.obstacles, one.obstacles, strict=True):
+            _bits_equal(a, b)
+    assert len({o.t_ns for o in got}) > 1 and len({o.obstacles[0].id for o in got}) > 1  # not one value for all
+    others = [_serialise(store, array(5, ns="obstaclf"), std_codecs.MARKER_ARRAY_TYPE, cdr, little),
+              _serialise(store, array(6), std_codecs.MARKER_ARRAY_TYPE, cdr, little)]
+    for other in others:
+        assert std_codecs.decode_obstacles_batch([*raws[:3], other], cdr) is None
+    empty = _serialise(store, array(5, n=0), std_codecs.MARKER_ARRAY_TYPE, cdr, little)
+    assert std_codecs.decode_obstacles_batch([empty, empty], cdr) is None  # its stamp is the log time
+    with pytest.raises(DecodeError, match="truncated"):
+        std_codecs.decode_obstacles_batch([raws[0][:-3], raws[1]], cdr)
