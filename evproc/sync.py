@@ -352,8 +352,8 @@ class Synchronizer:
             assert w.t_end_ns is not None
             j = int(np.searchsorted(t, w.t_end_ns, side="left"))
             if j > i:
-                late = int(np.count_nonzero(t[i:j] < w.t_start_ns))
-                self.stats.late_events += late
+                if int(t[i]) < w.t_start_ns:  # (sorted: none is before the window when the first is not)
+                    self.stats.late_events += int(np.count_nonzero(t[i:j] < w.t_start_ns))
                 self._put(w, ev.select(slice(i, j)), None if labels is None else labels[i:j])
                 i = j
             if i < n:  # the next event is at or beyond this window's end: close it, open the next
@@ -462,16 +462,15 @@ class Synchronizer:
         if not self._imu:
             return np.empty(0, np.int64), np.empty((0, 3)), True
         t = np.fromiter((s[0] for s in self._imu), dtype=np.int64, count=len(self._imu))
-        lo = int(np.searchsorted(t, t_start, side="left"))
-        hi = int(np.searchsorted(t, t_end, side="right"))
+        lo, last = t.searchsorted((t_start, t_end), side="left").tolist()
+        first, hi = t.searchsorted((t_start, t_end), side="right").tolist()
+        first -= 1
         a = max(0, lo - self.p.imu_history)
         b = min(t.shape[0], hi + 1)
         omega = np.array([self._imu[k][1] for k in range(a, b)], dtype=np.float64).reshape(-1, 3)
-        # covered: samples from the last one <= t_start to the first one >= t_end, spaced <= the
-        # gap limit, with the first/last within the gap limit of t_start/t_end
+        # covered: samples from the last one <= t_start (first) to the first one >= t_end (last),
+        # spaced <= the gap limit, with the first/last within the gap limit of t_start/t_end
         gap_ns = self.p.imu_max_gap_ns
-        first = int(np.searchsorted(t, t_start, side="right")) - 1
-        last = int(np.searchsorted(t, t_end, side="left"))
         seg = t[max(first, 0) : min(last, t.shape[0] - 1) + 1]
         gap = (
             seg.shape[0] == 0
