@@ -107,6 +107,18 @@ def pinhole_rays(camera: CameraModel, x: np.ndarray, y: np.ndarray) -> np.ndarra
 # ---------------------------------------------------------------- SO(3)
 
 
+def norm(v: np.ndarray) -> float:
+    """Euclidean norm of a vector: √(v·v), the bits of `float(np.linalg.norm(v))` (which computes
+    the same) without its wrapper, a few µs per call in the per-window scoring."""
+    sq = v.dot(v)
+    return math.sqrt(sq) if type(sq) is np.float64 else float(np.sqrt(sq))  # float32: its own sqrt
+
+
+def row_norms(a: np.ndarray) -> np.ndarray:
+    """Norms of the rows of a float64 (n, k) array: √Σ a², the bits of `np.linalg.norm(a, axis=1)`."""
+    return np.sqrt(np.add.reduce(a * a, axis=1))
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """The cross-product matrix `[v]×` (so that `skew(a) @ b == cross(a, b)`)."""
     x, y, z = (float(c) for c in np.asarray(v, dtype=np.float64).ravel()[:3])

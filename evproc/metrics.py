@@ -30,6 +30,7 @@ import numpy as np
 
 from evproc.config import ScoringConfig
 from evproc.detection import Detection, pixel_index
+from evproc.geometry import norm
 from evproc.tracking import CollisionPrediction, Located, TrackState
 from evproc.types import LABEL_MISSING, LABEL_NOISE, LABEL_STATIC, Obstacle
 
@@ -227,7 +228,7 @@ class GroundTruthScorer:
         ranges: dict[int, float] = {}
         if p_world_cam is not None:
             pc = np.asarray(p_world_cam, dtype=np.float64)
-            ranges = {k: float(np.linalg.norm(c - pc)) for k, c in centres.items()}
+            ranges = {k: norm(c - pc) for k, c in centres.items()}
 
         groups = [self._all]
         near_ids = {k for k, r in ranges.items() if r <= cfg.range_m}
@@ -259,7 +260,7 @@ class GroundTruthScorer:
         if located is not None:
             for m, loc in zip(matches, located, strict=True):
                 if m is not None and loc is not None and m in centres:
-                    self._det_err.append(float(np.linalg.norm(loc.p_world_m - centres[m])))
+                    self._det_err.append(norm(loc.p_world_m - centres[m]))
 
         if tracks:
             if tracker_inputs is None:
@@ -274,12 +275,11 @@ class GroundTruthScorer:
                 k = self._track_obstacle(tr.track_id)
                 if k is None or k not in centres:
                     continue
-                self._pos_err.append(float(np.linalg.norm(tr.position_m - centres[k])))
+                self._pos_err.append(norm(tr.position_m - centres[k]))
                 h = self._obstacles[k]
                 if h.velocity is not None:
-                    self._speed_err.append(abs(float(np.linalg.norm(tr.velocity_m_s))
-                                               - float(np.linalg.norm(h.velocity))))
-                    self._vel_err.append(float(np.linalg.norm(tr.velocity_m_s - h.velocity)))
+                    self._speed_err.append(abs(norm(tr.velocity_m_s) - norm(h.velocity)))
+                    self._vel_err.append(norm(tr.velocity_m_s - h.velocity))
                 if h.first_track_t_ns is None:
                     h.first_track_t_ns = int(t_end_ns)
                     h.first_track_range_m = ranges.get(k)

@@ -35,7 +35,7 @@ from evproc.config import CompensationConfig, DetectionConfig
 from evproc.depth_cue import ApproachRegion, DepthMotionCue, DepthPose, to_detection
 from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
-from evproc.geometry import plumb_bob, so3_exp
+from evproc.geometry import norm, plumb_bob, row_norms, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
 from evproc.reader_process import EarlyReader, can_fork, read_ahead
 from evproc.sync import Synchronizer, SyncParams, Window
@@ -98,7 +98,7 @@ def mean_gyro_norm(window: Window) -> float:
         return math.nan
     inside = (t >= window.t_start_ns) & (t <= window.t_end_ns)
     w = window.omega_imu[inside] if inside.any() else window.omega_imu
-    return float(np.linalg.norm(w, axis=1).mean())
+    return float(row_norms(w).mean())
 
 
 # ---------------------------------------------------------------- set-up from the log
@@ -409,7 +409,7 @@ def _speed(w: Window) -> float:
     o = w.odometry
     if o is None or o.v_world_m_s is None:
         return math.nan
-    return float(np.linalg.norm(o.v_world_m_s))
+    return norm(np.asarray(o.v_world_m_s, dtype=np.float64))
 
 
 def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[str]:

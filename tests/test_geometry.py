@@ -129,3 +129,17 @@ def test_pinhole_rays():
     cam = paper_camera()
     r = g.pinhole_rays(cam, np.array([cam.cx, cam.cx + cam.fx]), np.array([cam.cy, cam.cy - cam.fy]))
     np.testing.assert_allclose(r, [[0, 0, 1], [1, -1, 1]])
+
+
+def test_norms_have_numpys_bits():
+    from evproc.geometry import norm, row_norms
+
+    rng = np.random.default_rng(3)
+    for dtype in (np.float64, np.float32):
+        for _ in range(200):
+            v = (rng.normal(size=3) * 10.0 ** rng.integers(-3, 4)).astype(dtype)
+            assert norm(v) == float(np.linalg.norm(v)) and type(norm(v)) is float
+        a = rng.normal(size=(37, 3)).astype(dtype)
+        got = row_norms(a)
+        assert got.dtype == dtype and got.tobytes() == np.linalg.norm(a, axis=1).tobytes()
+    assert norm(np.array([3.0, 4.0, 12.0])) == 13.0
