@@ -594,7 +594,7 @@ class Log:
     def _iter_batched(self, by_topic: dict[str, list[str]], batched: dict[str, GroupDecoder], group: int = 256,
                       group_bytes: int = 1 << 20) -> Iterator[tuple[str, Any]]:  # fmt: skip
         """`iter_streams` with the messages of the `batched` topics (IMU, odometry: 2 000 a second;
-        events arrays and their labels) decoded `group` messages at a time by one call each
+        ground-truth markers; events arrays and their labels) decoded `group` messages at a time by one call each
         (`std_codecs.BATCH_DECODERS`, `event_codecs.decode_event_arrays`, `decode_labels_many`: a
         third to a half of the time of one by one), everything yielded in log order. Messages a
         group decoder does not take (sizes or frame ids that vary, a bad one among them) are
