@@ -409,7 +409,7 @@ def _speed(w: Window) -> float:
     o = w.odometry
     if o is None or o.v_world_m_s is None:
         return math.nan
-    return norm(np.asarray(o.v_world_m_s, dtype=np.float64))
+    return norm(o.v_world_m_s)
 
 
 def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[str]:

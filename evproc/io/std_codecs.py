@@ -121,21 +121,37 @@ def decode_odometry(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> Odomet
     return Odometry(stamp_ns, np.array(f[0:3]), np.array(R), np.array(v_world), np.array(f[46:49]))
 
 
-def _stacked(raws: list[memoryview | bytes], cdr: bool, floats_at: int, n_floats: int) -> tuple[list[int], np.ndarray] | None:
-    """Messages of one size, identical but for their stamp (and ROS 1 seq) up to `floats_at` (the
-    first's layout then holds for all), as (stamps ns, their `n_floats` float64s, native, (k, n));
-    None when they differ."""
+def _uniform_rows(raws: list[memoryview | bytes], fixed: np.ndarray) -> np.ndarray | None:
+    """The messages as the rows of one (messages, size) uint8 array when all have the first's size
+    and its bytes where `fixed` (a bool mask over a message's bytes): the first's layout then holds
+    for all. None when they differ."""
     size = len(raws[0])
     if any(len(r) != size for r in raws):
         return None
     rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
-    fixed = rows[:, 12:floats_at]  # frame ids (their lengths, padding)
-    if not (fixed == fixed[0]).all() or (cdr and not (rows[:, :4] == rows[0, :4]).all()):
+    kept = rows[:, fixed]
+    return rows if (kept == kept[0]).all() else None
+
+
+def _column(rows: np.ndarray, at: int, n: int, code: str, endian: str) -> np.ndarray:
+    """(messages, n) primitives of numpy type `code` ('i4', 'u4', 'f8') from byte `at` of each row."""
+    return rows[:, at : at + n * np.dtype(code).itemsize].copy().view(endian + code)
+
+
+def _stacked(raws: list[memoryview | bytes], cdr: bool, floats_at: int, n_floats: int) -> tuple[list[int], np.ndarray] | None:
+    """Messages of one size, identical but for their stamp (and ROS 1 seq) up to `floats_at` (the
+    first's layout then holds for all), as (stamps ns, their `n_floats` float64s, native, (k, n));
+    None when they differ."""
+    fixed = np.zeros(len(raws[0]), dtype=bool)
+    fixed[12:floats_at] = True  # frame ids (their lengths, padding)
+    fixed[:4] = cdr  # the encapsulation header (ROS 1: the seq)
+    rows = _uniform_rows(raws, fixed)
+    if rows is None:
         return None
     endian = cdr_endian(raws[0]) if cdr else "<"
-    sec = rows[:, 4:8].copy().view(endian + "i4").ravel().astype(np.int64)
-    nsec = rows[:, 8:12].copy().view(endian + "u4").ravel()
-    floats = rows[:, floats_at : floats_at + 8 * n_floats].copy().view(endian + "f8").astype(np.float64)
+    sec = _column(rows, 4, 1, "i4", endian).ravel().astype(np.int64)
+    nsec = _column(rows, 8, 1, "u4", endian).ravel()
+    floats = _column(rows, floats_at, n_floats, "f8", endian).astype(np.float64)
     return (sec * NS + nsec).tolist(), floats
 
 
@@ -248,19 +264,12 @@ class _Cursor:
         if n:
             self.numbers(size, per_element * n)
 
-    def header_at(self) -> int:
-        """Skip a `std_msgs/Header` → the offset of its stamp (sec i32, nsec u32)."""
+    def header(self) -> tuple[int, str]:
+        """Skip a `std_msgs/Header` → (offset of its stamp (sec i32, nsec u32), frame id)."""
         if not self.cdr:
             self.numbers(4, 1)  # seq
         pos = self.numbers(4, 2)
-        self.string()  # frame_id
-        return pos
-
-    def header_and_frame(self) -> tuple[int, str]:
-        if not self.cdr:
-            self._at(4, 1)  # seq
-        sec, nsec = self.unpack(_I32_U32[self.endian], 4)
-        return sec * 1_000_000_000 + nsec, self.string()
+        return pos, self.string()
 
 
 _U32 = {e: struct.Struct(e + "I") for e in "<>"}
@@ -279,7 +288,7 @@ def _walk_markers(raw: memoryview | bytes, cdr: bool,
     (count,) = c.unpack(_U32[endian], 4)
     markers = []
     for _ in range(count):
-        stamp_at = c.header_at()
+        stamp_at, _frame = c.header()
         ns = c.string()
         id_type_action_at = c.numbers(4, 3)
         pose_at = c.numbers(8, 10)  # position, orientation, scale
@@ -289,7 +298,7 @@ def _walk_markers(raw: memoryview | bytes, cdr: bool,
         c.sequence(4, 4)  # colors
         if cdr:
             c.string()  # texture_resource
-            c.header_at()  # texture: CompressedImage
+            c.header()  # texture: CompressedImage
             c.string()
             c.sequence(1, 1)
             c.sequence(4, 2)  # uv_coordinates
@@ -324,25 +333,20 @@ def decode_obstacles_batch(raws: list[memoryview | bytes], cdr: bool) -> list[Ob
     first message."""
     vary: list[tuple[int, int]] = []
     endian, walked = _walk_markers(raws[0], cdr, vary)
-    size = len(raws[0])
-    if not walked or any(len(r) != size for r in raws):
+    if not walked:
         return None
-    rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
-    fixed = np.ones(size, dtype=bool)
+    fixed = np.ones(len(raws[0]), dtype=bool)
     for a, b in vary:
         fixed[a:b] = False
-    kept = rows[:, fixed]
-    if not (kept == kept[0]).all():
+    rows = _uniform_rows(raws, fixed)
+    if rows is None:
         return None
-
-    def column(at: int, n: int, code: str) -> np.ndarray:  # (messages, n) of `code` at `at`
-        return rows[:, at : at + n * int(code[1])].copy().view(endian + code)
-
     columns = []
     for stamp_at, ns, id_type_action_at, pose_at in walked:
-        stamps = column(stamp_at, 1, "i4").ravel().astype(np.int64) * NS + column(stamp_at + 4, 1, "u4").ravel()
-        f = column(pose_at, 10, "f8").astype(np.float64).tolist()
-        columns.append((stamps.tolist(), ns, column(id_type_action_at, 3, "i4").tolist(), f))
+        stamps = (_column(rows, stamp_at, 1, "i4", endian).ravel().astype(np.int64) * NS
+                  + _column(rows, stamp_at + 4, 1, "u4", endian).ravel())
+        f = _column(rows, pose_at, 10, "f8", endian).astype(np.float64).tolist()
+        columns.append((stamps.tolist(), ns, _column(rows, id_type_action_at, 3, "i4", endian).tolist(), f))
     return [obstacle_set([(stamps[i], ns, *ita[i], tuple(f[i][0:3]), f[i][7]) for stamps, ns, ita, f in columns], 0)
             for i in range(len(raws))]
 
@@ -383,7 +387,7 @@ def decode_tf(raw: memoryview | bytes, cdr: bool, t_ns: int = 0) -> list[Transfo
     (count,) = c.unpack(_U32[endian], 4)
     out = []
     for _ in range(count):
-        _stamp, parent = c.header_and_frame()
+        _stamp_at, parent = c.header()
         child = c.string()
         f = c.unpack(_F_N[endian][3], 8) + c.unpack(_F_N[endian][4], 8)
         out.append(transform(parent, child, f[0:3], f[3:7]))
