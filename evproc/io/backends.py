@@ -387,11 +387,12 @@ class _ScannedMcap:
         self.channels = [(c, self.schemas.get(c.schema_id), counts.get(cid, 0)) for cid, c in self.channels_by_id.items()]
         self.span = (start, end) if start is not None else None
         lost = max(size - good, 0)
+        self.intact_bytes, self.size = good, size
+        """Bytes read before the first damaged record (0: not even one), and the file's size."""
         self.damage = (
             f"{reason}; read {sum(counts.values())} messages from the intact first {good / 2**20:.2f} MiB, "
             f"{lost / 2**20:.2f} MiB ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
         )
-        logger.warning("%s: %s", path, self.damage)
 
     def _records(self) -> Iterator[tuple[Any, int]]:
         from mcap.stream_reader import StreamReader
@@ -415,6 +416,19 @@ class _ScannedMcap:
                 yield self.channels_by_id[record.channel_id].topic, int(record.log_time), record.data
 
 
+def _unreadable(source: _ScannedMcap) -> str:
+    """Why an MCAP file without a usable summary gave no channel: nothing after its magic, no
+    record, or no channel before the damage. (The library's exception says little here: it reads
+    a footer from whatever bytes end the file.)"""
+    magic = len(b"\x89MCAP0\r\n")
+    if source.size <= magic:
+        return "nothing after the magic bytes (a recording cut off at its start)"
+    if source.intact_bytes <= magic:
+        return f"no readable record after the magic bytes ({source.size - magic} bytes of damage)"
+    return (f"no summary at its end, and no channel in the records before byte {source.intact_bytes} of "
+            f"{source.size} (damaged or cut off from there)")
+
+
 class McapBackend(Backend):
     """One or more MCAP files with ROS 2 CDR messages (several files are merged by log time)."""
 
@@ -435,7 +449,8 @@ class McapBackend(Backend):
             except Exception as exc:  # the mcap library raises many classes on damaged files
                 source = _ScannedMcap(path, f"damaged MCAP file ({type(exc).__name__})")
                 if not source.channels:
-                    raise LogFormatError(f"not a readable MCAP file: {exc}", path) from None
+                    raise LogFormatError(f"not a readable MCAP file: {_unreadable(source)}", path) from None
+                logger.warning("%s: %s", path, source.damage)  # (only when something can be read: else the error alone)
             self._sources.append(source)
             if source.damage:
                 damage.append(f"{path.name}: {source.damage}")

@@ -149,6 +149,37 @@ def test_console_script_exit_code(tmp_path):
     assert proc.returncode == 3 and proc.stderr.startswith("evproc: error:") and "Traceback" not in proc.stderr
 
 
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (b"\x89MCAP0\r\n", "nothing after the magic bytes"),
+        (b"\x89MCAP0\r\n" + b"\x00" * 64, "no readable record after the magic bytes (64 bytes of damage)"),
+        (None, "no summary at its end, and no channel in the records before byte"),  # the log cut in its first chunk
+    ],
+    ids=["magic-only", "zeros-after-magic", "cut-in-first-chunk"],
+)
+def test_unreadable_mcap_is_one_line_in_a_real_process(tmp_path, logs, data, message):
+    """In a real process the log's warnings reach stderr too (`run` cannot see them): a file with
+    nothing readable gives the error line alone, no warning of damage before it."""
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(data if data is not None else logs["mcap"].read_bytes()[:200])
+    proc = subprocess.run([sys.executable, "-m", "evproc.cli.main", "info", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 3 and proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith(f"evproc: error: {path}: not a readable MCAP file: ")
+    assert message in proc.stderr
+
+
+def test_cut_mcap_warns_once_in_a_real_process(tmp_path, logs):
+    """A log cut after its first messages is read up to the damage, with one warning line."""
+    data = logs["mcap"].read_bytes()
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: int(len(data) * 0.8)])
+    proc = subprocess.run([sys.executable, "-m", "evproc.cli.main", "info", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("evproc: WARNING:")]
+    assert len(warnings) == 1 and "damaged MCAP file" in warnings[0] and "could not be read" in warnings[0]
+
+
 SHARED = __import__("pathlib").Path(__file__).resolve().parents[2].parent / "shared" / "data" / "event_camera_py"
 
 
