@@ -333,7 +333,7 @@ class CompensationPipeline:
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
             return read_ahead(L, self.setup.kinds, self.sync)
-        return self.sync.windows(L.iter_streams(self.setup.kinds))
+        return self.sync.windows(L.iter_streams(self.setup.kinds, batches=True))
 
     def windows(self) -> Iterator[tuple[Window, str]]:
         """Synchronised windows (static events only with `static_only`) and their segment."""

@@ -427,7 +427,7 @@ def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer]],
             put(("spec", kinds, sync.p))
         with L:
             last_depth_ns = None
-            for w in sync.windows(L.iter_streams(kinds)):
+            for w in sync.windows(L.iter_streams(kinds, batches=True)):
                 same = w.depth is not None and w.depth.t_ns == last_depth_ns
                 last_depth_ns = w.depth.t_ns if w.depth is not None else None
                 put(("window", _window_state(w, same, shared)))

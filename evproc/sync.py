@@ -3,8 +3,10 @@ IMU samples that cover it, the nearest depth frame, the pose at the window end a
 
 Streaming: input is an iterator of `(kind, item)` in log-time order as produced by
 `log.iter_streams(...)` (kinds `events`, `imu`, `depth`, `odometry`, `segments`, `obstacles`,
-`event_labels`; others are ignored). Memory is bounded by the event rate times
-(window length + lookahead), not by the log length.
+`event_labels`, and `imu_batch` / `odometry_batch` from `iter_streams(..., batches=True)`: a
+batch counts as its first sample's time, its later samples are buffered early; others are
+ignored). Memory is bounded by the event rate times (window length + lookahead), not by the log
+length.
 
 Windows: by `Δt` (`window_ns`), tiling time from the first event, `[t0 + kΔt, t0 + (k+1)Δt)`,
 `t_end_ns = t0 + (k+1)Δt`; empty windows inside the stream are emitted too (zero events). Or by `N`
@@ -212,11 +214,12 @@ class Synchronizer:
         since_prune = 0
         for kind, item in stream:
             self._accept(kind, item)
+            since_prune += 1
             if self._due():  # checked here: a generator call per item costs more than the test
                 yield from self._release(final=False)
-            since_prune += 1
-            # buffers change shape with events; other items only append (pruned every 64 of them)
-            if kind == "events" or since_prune >= 64:
+                since_prune = 64  # what the windows left need has moved on
+            # pruned after each release and every 64 items (a stretch of the log without windows)
+            if since_prune >= 64:
                 self._prune()
                 self._track_buffer()
                 since_prune = 0
@@ -275,6 +278,14 @@ class Synchronizer:
             self._now = max(self._now, int(item.t_ns))
             self._imu_frame = item.frame_id
             self._imu.append((int(item.t_ns), np.asarray(item.omega_imu, dtype=np.float64).reshape(3)))
+        elif kind == "imu_batch":  # at its first sample's place in the log: that is how far it has come
+            self._now = max(self._now, int(item.t_ns[0]))
+            self._imu_frame = item.frame_id
+            self._imu.extend(zip(item.t_ns.tolist(), item.omega_imu, strict=True))
+        elif kind == "odometry_batch":
+            self._now = max(self._now, int(item.t_ns[0]))
+            self._seen_odometry = True
+            self._odom.extend(item.samples())
         elif kind == "depth":
             self._now = max(self._now, int(item.t_ns))
             self._depth.append(item)

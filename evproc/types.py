@@ -105,6 +105,22 @@ class ImuSample:
     accel_imu: np.ndarray
 
 
+@dataclass(frozen=True, slots=True)
+class ImuBatch:
+    """Consecutive IMU samples of one topic and frame, as arrays: `t_ns` int64 (n,), `omega_imu`
+    rad/s and `accel_imu` m/s² float64 (n, 3), IMU frame (`Log.iter_streams(..., batches=True)`)."""
+
+    t_ns: np.ndarray
+    frame_id: str
+    omega_imu: np.ndarray
+    accel_imu: np.ndarray
+
+    def samples(self) -> list[ImuSample]:
+        """One `ImuSample` per row (rows are views)."""
+        f, w, a = self.frame_id, self.omega_imu, self.accel_imu
+        return [ImuSample(t, f, w[i], a[i]) for i, t in enumerate(self.t_ns.tolist())]
+
+
 class DepthFrame:
     """A depth image in metres (float32, NaN where invalid), in the depth camera's optical frame.
     Read-only, like the other types here.
@@ -226,6 +242,24 @@ class Odometry:
     R_world_body: np.ndarray
     v_world_m_s: np.ndarray | None = None
     omega_body: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryBatch:
+    """Consecutive `Odometry` samples of one topic as arrays: `t_ns` int64 (n,), `p_world_m`,
+    `v_world_m_s` (W) and `omega_body` (B) float64 (n, 3), `R_world_body` (n, 3, 3)
+    (`Log.iter_streams(..., batches=True)`)."""
+
+    t_ns: np.ndarray
+    p_world_m: np.ndarray
+    R_world_body: np.ndarray
+    v_world_m_s: np.ndarray
+    omega_body: np.ndarray
+
+    def samples(self) -> list[Odometry]:
+        """One `Odometry` per row (rows are views)."""
+        p, R, v, w = self.p_world_m, self.R_world_body, self.v_world_m_s, self.omega_body
+        return [Odometry(t, p[i], R[i], v[i], w[i]) for i, t in enumerate(self.t_ns.tolist())]
 
 
 @dataclass(frozen=True, slots=True)

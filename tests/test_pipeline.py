@@ -385,7 +385,7 @@ def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch, forked
     from evproc.io.errors import DecodeError
     from evproc.io.reader import Log
 
-    def broken(self, kinds):
+    def broken(self, kinds, batches=False):
         yield from ()
         raise DecodeError("bad bytes in message 3", self.path)
 
@@ -394,7 +394,7 @@ def test_read_ahead_process_errors_are_raised_here(spin_log, monkeypatch, forked
         run(spin_log, read_ahead_process=True)
     assert err.value.path == str(spin_log)
 
-    def dies(self, kinds):
+    def dies(self, kinds, batches=False):
         yield from ()
         os._exit(7)
 
@@ -433,9 +433,9 @@ def test_read_ahead_process_log_records_reach_this_process(spin_log, monkeypatch
 
     real = Log.iter_streams
 
-    def chatty(self, kinds):
+    def chatty(self, kinds, batches=False):
         logging.getLogger("evproc.io.reader").warning("reader says %d", 42)
-        yield from real(self, kinds)
+        yield from real(self, kinds, batches)
 
     monkeypatch.setattr(Log, "iter_streams", chatty)
     with caplog.at_level(logging.WARNING):

@@ -288,3 +288,68 @@ def test_obstacles_are_interpolated_at_the_window_end():
     for w in wins[1:-1]:
         c = {o.id: o for o in w.obstacles.obstacles}[3]
         np.testing.assert_allclose(c.centre_world_m, centre(w.t_end_ns), atol=1e-12)
+
+
+def _batched(stream, group: int):
+    """The stream as `Log.iter_streams(..., batches=True)` gives it: among each `group` items in a
+    row, the IMU samples (one frame) and the odometry samples as one batch item each, at the
+    place of the first of them."""
+    from evproc.types import ImuBatch, OdometryBatch
+
+    items = list(stream)
+    out = []
+    for k in range(0, len(items), group):
+        part = items[k : k + group]
+        imu = [s for kind, s in part if kind == "imu"]
+        odo = [s for kind, s in part if kind == "odometry"]
+        placed = set()
+        for kind, item in part:
+            if kind == "imu" and len({s.frame_id for s in imu}) == 1:
+                if "imu" not in placed:
+                    placed.add("imu")
+                    out.append(("imu_batch", ImuBatch(np.array([s.t_ns for s in imu], np.int64), imu[0].frame_id,
+                                                      np.array([s.omega_imu for s in imu]), np.array([s.accel_imu for s in imu]))))
+            elif kind == "odometry":
+                if "odometry" not in placed:
+                    placed.add("odometry")
+                    out.append(("odometry_batch", OdometryBatch(
+                        np.array([s.t_ns for s in odo], np.int64), np.array([s.p_world_m for s in odo]),
+                        np.array([s.R_world_body for s in odo]), np.array([s.v_world_m_s for s in odo]),
+                        np.array([s.omega_body for s in odo]))))
+            else:
+                out.append((kind, item))
+    return out
+
+
+def _same_value(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape \
+            and a.tobytes() == b.tobytes()
+    if isinstance(a, Odometry) and isinstance(b, Odometry):
+        return all(_same_value(getattr(a, n), getattr(b, n)) for n in a.__slots__)
+    if isinstance(a, DepthFrame) and isinstance(b, DepthFrame):
+        return a.t_ns == b.t_ns
+    if hasattr(a, "t_ns") and hasattr(a, "x"):  # Events
+        return all(_same_value(getattr(a, n), getattr(b, n)) for n in ("t_ns", "x", "y", "p"))
+    return a == b
+
+
+@pytest.mark.parametrize("kw", [
+    {"window_ns": 10 * MS},
+    {"window_ns": 5 * MS, "depth_pose": True, "imu_history": 3},
+    {"window_ns": None, "batch_events": 700},
+], ids=["10ms", "5ms-depth-pose", "700-events"])
+@pytest.mark.parametrize("group", [1, 7, 64, 256])
+def test_windows_from_batches_equal_windows_from_samples(kw, group):
+    """IMU and odometry as batch items (`imu_batch`, `odometry_batch`, their later samples early)
+    give the windows of one sample per item, to the bit, with an IMU gap inside."""
+    def stream():
+        return sensor_stream(400 * MS, np.random.default_rng(11), odom_ns=MS, imu_gap=(120 * MS, 150 * MS),
+                             segments=((0, "hover"), (200 * MS, "yaw")))
+
+    want, st_want = run(stream(), **kw)
+    got, st_got = run(_batched(stream(), group), **kw)
+    assert len(got) == len(want) > 30 and st_got.windows_with_imu_gap == st_want.windows_with_imu_gap > 0
+    for a, b in zip(got, want, strict=True):
+        for name in a.__dataclass_fields__:
+            assert _same_value(getattr(a, name), getattr(b, name)), (a.index, name)

@@ -94,9 +94,42 @@ def parse_header_ros1(raw: memoryview | bytes) -> tuple[int, str, int]:
     return sec * NS + nsec, frame_id, pos
 
 
-def event_array_header(raw: memoryview | bytes, cdr: bool) -> tuple[str, EventArrayHeader]:
-    """Parse the fixed part of a `dvs_msgs/EventArray` and check the buffer holds all events."""
-    if cdr:
+class Headers:
+    """`parse_header_cdr` / `parse_header_ros1` for the messages of one topic in a row: a message
+    whose encapsulation and frame id bytes are those of the last one parsed in full is read at
+    its offsets (the stamp alone: a third of the time), the others in full. The same answers."""
+
+    __slots__ = ("cdr", "endian", "frame_end", "frame_id", "key", "stamp")
+
+    def __init__(self, cdr: bool) -> None:
+        self.cdr = cdr
+        self.key: tuple[bytes, bytes] | None = None
+        self.endian, self.frame_id, self.frame_end, self.stamp = "<", "", 0, struct.Struct("<iI")
+
+    def parse(self, raw: memoryview | bytes) -> tuple[str, int, str, int]:
+        """(endian, stamp ns, frame id, position after the header); raises as the parsers."""
+        key = self.key
+        if key is not None and raw[12 : self.frame_end] == key[1] and raw[: len(key[0])] == key[0]:
+            sec, nsec = self.stamp.unpack_from(raw, 4)
+            return self.endian, sec * NS + nsec, self.frame_id, self.frame_end
+        if self.cdr:
+            endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
+        else:
+            endian, (stamp_ns, frame_id, pos) = "<", parse_header_ros1(raw)
+        self.endian, self.frame_id, self.frame_end = endian, frame_id, pos
+        self.stamp = struct.Struct(endian + "iI")  # sec as int32, like rosbags
+        self.key = (bytes(raw[:4]) if self.cdr else b"", bytes(raw[12:pos]))  # (ROS 1: bytes 0-4 are the seq)
+        return endian, stamp_ns, frame_id, pos
+
+
+def event_array_header(raw: memoryview | bytes, cdr: bool, headers: Headers | None = None) -> tuple[str, EventArrayHeader]:
+    """Parse the fixed part of a `dvs_msgs/EventArray` and check the buffer holds all events
+    (the header through `headers` when given)."""
+    if headers is not None:
+        endian, stamp_ns, frame_id, pos = headers.parse(raw)
+        if cdr:
+            pos = _cdr_align(pos, 4)
+    elif cdr:
         endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
         pos = _cdr_align(pos, 4)
     else:
@@ -174,9 +207,10 @@ def decode_event_arrays(raws: list[memoryview | bytes], cdr: bool
     endian = None
     parts: list[memoryview | bytes] = []
     total = 0
+    headers = Headers(cdr)
     for raw in raws:
         try:
-            e, head = event_array_header(raw, cdr)
+            e, head = event_array_header(raw, cdr, headers)
         except DecodeError:
             heads.append(None)
             continue
@@ -269,14 +303,12 @@ def decode_labels(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, np.ndar
     return stamp_ns, frame_id, labels.astype(np.uint16)
 
 
-def _labels_head(raw: memoryview | bytes, cdr: bool) -> tuple[str, int, str, int, int]:
-    """(endian, stamp ns, frame id, label count, offset of the labels) of `evproc_msgs/EventLabels`."""
+def _labels_head(raw: memoryview | bytes, cdr: bool, headers: Headers | None = None) -> tuple[str, int, str, int, int]:
+    """(endian, stamp ns, frame id, label count, offset of the labels) of `evproc_msgs/EventLabels`
+    (the header through `headers` when given)."""
+    endian, stamp_ns, frame_id, pos = (headers or Headers(cdr)).parse(raw)
     if cdr:
-        endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
         pos = _cdr_align(pos, 4)
-    else:
-        endian = "<"
-        stamp_ns, frame_id, pos = parse_header_ros1(raw)
     _need(raw, pos + 4, "label count")
     (count,) = struct.unpack_from(endian + "I", raw, pos)
     pos += 4
@@ -291,9 +323,10 @@ def decode_labels_many(raws: list[memoryview | bytes], cdr: bool) -> list[tuple[
     heads: list[tuple[int, str, int, int] | None] = []  # stamp, frame id, count, first label in the joint array
     parts: list[memoryview] = []
     endian, total = None, 0
+    headers = Headers(cdr)
     for raw in raws:
         try:
-            e, stamp_ns, frame_id, count, pos = _labels_head(raw, cdr)
+            e, stamp_ns, frame_id, count, pos = _labels_head(raw, cdr, headers)
         except DecodeError:
             heads.append(None)
             continue

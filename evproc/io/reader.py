@@ -114,6 +114,10 @@ class ReadStats:
         return dataclasses.asdict(self)
 
 
+_IN_BATCH = ("in_batch", None)
+"""A group decoder's answer for a message whose item is in the batch item at the group's first."""
+
+
 class Log:
     """An opened log. Use `open_log`; close it (or use it as a context manager)."""
 
@@ -545,12 +549,16 @@ class Log:
             return chunk.width, chunk.height
         return self.events_size or (0, 0)
 
-    def iter_streams(self, kinds: Iterable[str]) -> Iterator[tuple[str, Any]]:
+    def iter_streams(self, kinds: Iterable[str], batches: bool = False) -> Iterator[tuple[str, Any]]:
         """Yield `(kind, item)` for the requested streams present in the log, in log-time order.
 
         Items: events → `EventChunk` (time-sorted), imu → `ImuSample`, depth → `DepthFrame`,
         odometry → `Odometry`, obstacles → `ObstacleSet`, event_labels → `EventLabels`,
         segments → `Segment`, camera_info / depth_camera_info → `CameraModel`.
+        With `batches`, a group of IMU or odometry messages decoded at once (`_iter_batched`) may
+        come as one `("imu_batch", ImuBatch)` or `("odometry_batch", OdometryBatch)` at its first
+        message's place: its later samples come before items of other streams logged before them
+        (the synchroniser takes that; 20 000 items fewer per 10 s of log).
         """
         by_topic: dict[str, list[str]] = {}
         for kind in kinds:
@@ -567,7 +575,7 @@ class Log:
         if by_topic.get(events_topic or "") == ["events"] and self.topics[events_topic].msgtype in PACKET_TYPES:
             yield from self._iter_with_packets(by_topic, events_topic)
             return
-        batched = self._group_decoders(by_topic)
+        batched = self._group_decoders(by_topic, batches)
         if batched:
             yield from self._iter_batched(by_topic, batched)
             return
@@ -577,9 +585,10 @@ class Log:
     GroupDecoder = Callable[[list[Any]], list[Any]]
     """Raw messages of one topic → per message its `(kind, item)`, or None to decode it alone."""
 
-    def _group_decoders(self, by_topic: dict[str, list[str]]) -> dict[str, GroupDecoder]:
+    def _group_decoders(self, by_topic: dict[str, list[str]], batches: bool = False) -> dict[str, GroupDecoder]:
         """The topics of `by_topic` read with a group decoder (`_iter_batched`): events arrays and
-        their labels, IMU, odometry and ground-truth markers where their definitions are the standard ones."""
+        their labels, IMU, odometry and ground-truth markers where their definitions are the
+        standard ones (IMU and odometry as one batch item a group with `batches`)."""
         out: dict[str, Log.GroupDecoder] = {}
         for topic, kinds in by_topic.items():
             msgtype = self.topics[topic].msgtype
@@ -588,7 +597,10 @@ class Log:
             elif kinds == ["event_labels"]:
                 out[topic] = self._labels_group
             elif kinds in (["imu"], ["odometry"], ["obstacles"]) and msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(msgtype):
-                out[topic] = functools.partial(self._std_group, kinds[0], std_codecs.BATCH_DECODERS[msgtype])
+                if batches and msgtype in std_codecs.ARRAY_DECODERS:
+                    out[topic] = functools.partial(self._array_group, f"{kinds[0]}_batch", std_codecs.ARRAY_DECODERS[msgtype])
+                else:
+                    out[topic] = functools.partial(self._std_group, kinds[0], std_codecs.BATCH_DECODERS[msgtype])
         return out
 
     def _iter_batched(self, by_topic: dict[str, list[str]], batched: dict[str, GroupDecoder], group: int = 256,
@@ -612,10 +624,10 @@ class Log:
                     decoded.update((i, item) for i, item in zip(at, items, strict=True) if item is not None)
             for i, (topic, t_ns, raw) in enumerate(buffer):
                 item = decoded.get(i)
-                if item is not None:
-                    yield item
-                else:
+                if item is None:
                     yield from self._items(by_topic[topic], topic, t_ns, raw)
+                elif item is not _IN_BATCH:
+                    yield item
             buffer.clear()
 
         size = 0
@@ -637,6 +649,16 @@ class Log:
         except InputError:  # the first message is bad: one by one says which
             items = None
         return [None] * len(raws) if items is None else [(kind, item) for item in items]
+
+    def _array_group(self, kind: str, decode: Callable[[list[Any], bool], Any],
+                     raws: list[Any]) -> list[Any]:  # fmt: skip
+        """A `std_codecs.ARRAY_DECODERS` decoder as a group decoder: `(kind, batch)` at the first
+        message, the others taken by it (`_IN_BATCH`); all None where it does not take the group."""
+        try:
+            batch = decode(raws, self.cdr)
+        except InputError:  # the first message is bad: one by one says which
+            batch = None
+        return [None] * len(raws) if batch is None else [(kind, batch), *[_IN_BATCH] * (len(raws) - 1)]
 
     def _labels_group(self, raws: list[Any]) -> list[Any]:
         return [None if d is None else ("event_labels", EventLabels(d[0], d[2]))

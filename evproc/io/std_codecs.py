@@ -41,7 +41,7 @@ from evproc.io.event_codecs import (
 )
 from evproc.io.messages import camera_model, depth_from_image, obstacle_set, transform
 from evproc.io.typestore import same_definitions
-from evproc.types import CameraModel, DepthFrame, ImuSample, ObstacleSet, Odometry, Segment, Transform
+from evproc.types import CameraModel, DepthFrame, ImuBatch, ImuSample, ObstacleSet, Odometry, OdometryBatch, Segment, Transform
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
@@ -138,10 +138,10 @@ def _column(rows: np.ndarray, at: int, n: int, code: str, endian: str) -> np.nda
     return rows[:, at : at + n * np.dtype(code).itemsize].copy().view(endian + code)
 
 
-def _stacked(raws: list[memoryview | bytes], cdr: bool, floats_at: int, n_floats: int) -> tuple[list[int], np.ndarray] | None:
+def _stacked(raws: list[memoryview | bytes], cdr: bool, floats_at: int, n_floats: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Messages of one size, identical but for their stamp (and ROS 1 seq) up to `floats_at` (the
-    first's layout then holds for all), as (stamps ns, their `n_floats` float64s, native, (k, n));
-    None when they differ."""
+    first's layout then holds for all), as (stamps ns int64 (k,), their `n_floats` float64s,
+    native, (k, n)); None when they differ."""
     fixed = np.zeros(len(raws[0]), dtype=bool)
     fixed[12:floats_at] = True  # frame ids (their lengths, padding)
     fixed[:4] = cdr  # the encapsulation header (ROS 1: the seq)
@@ -152,27 +152,39 @@ def _stacked(raws: list[memoryview | bytes], cdr: bool, floats_at: int, n_floats
     sec = _column(rows, 4, 1, "i4", endian).ravel().astype(np.int64)
     nsec = _column(rows, 8, 1, "u4", endian).ravel()
     floats = _column(rows, floats_at, n_floats, "f8", endian).astype(np.float64)
-    return (sec * NS + nsec).tolist(), floats
+    return sec * NS + nsec, floats
 
 
-def decode_imu_batch(raws: list[memoryview | bytes], cdr: bool) -> list[ImuSample] | None:
-    """`decode_imu` of each message at once, for the usual case of a topic's messages: one size and
-    frame id (None otherwise: decode them one by one). Raises as `decode_imu` on the first message."""
+def imu_arrays(raws: list[memoryview | bytes], cdr: bool) -> ImuBatch | None:
+    """`decode_imu` of each message at once, as one `ImuBatch`, for the usual case of a topic's
+    messages: one size and frame id (None otherwise: decode them one by one). Raises as
+    `decode_imu` on the first message."""
     endian, _stamp, frame_id, pos = _header(raws[0], cdr)
     _floats(raws[0], pos, endian, cdr, _IMU, "Imu fields")  # the first one's size is right
     got = _stacked(raws, cdr, _cdr_align(pos, 8) if cdr else pos, 37)
     if got is None:
         return None
     stamps, f = got
-    omega, accel = f[:, 13:16].copy(), f[:, 25:28].copy()
-    return [ImuSample(t, frame_id, omega[i], accel[i]) for i, t in enumerate(stamps)]
+    return ImuBatch(stamps, frame_id, f[:, 13:16].copy(), f[:, 25:28].copy())
+
+
+def decode_imu_batch(raws: list[memoryview | bytes], cdr: bool) -> list[ImuSample] | None:
+    """`imu_arrays` as one `ImuSample` per message."""
+    batch = imu_arrays(raws, cdr)
+    return None if batch is None else batch.samples()
 
 
 def decode_odometry_batch(raws: list[memoryview | bytes], cdr: bool) -> list[Odometry] | None:
-    """`decode_odometry` of each message at once (one size, frame ids and valid quaternions; None
-    otherwise: decode them one by one, which skips a bad one; a bad layout of the first raises as
-    `decode_odometry`). The same arithmetic as `quat_rows` and `decode_odometry`, in the same
-    order: the same bits."""
+    """`odometry_arrays` as one `Odometry` per message."""
+    batch = odometry_arrays(raws, cdr)
+    return None if batch is None else batch.samples()
+
+
+def odometry_arrays(raws: list[memoryview | bytes], cdr: bool) -> OdometryBatch | None:
+    """`decode_odometry` of each message at once, as one `OdometryBatch` (one size, frame ids and
+    valid quaternions; None otherwise: decode them one by one, which skips a bad one; a bad layout
+    of the first raises as `decode_odometry`). The same arithmetic as `quat_rows` and
+    `decode_odometry`, in the same order: the same bits."""
     endian, _stamp, _frame_id, pos = _header(raws[0], cdr)
     _child, pos = _string(raws[0], _cdr_align(pos, 4) if cdr else pos, endian, cdr)
     _floats(raws[0], pos, endian, cdr, _ODOM, "Odometry fields")
@@ -190,8 +202,7 @@ def decode_odometry_batch(raws: list[memoryview | bytes], cdr: bool) -> list[Odo
                   2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
     vx, vy, vz = f[:, 43], f[:, 44], f[:, 45]
     v_world = np.stack([R[:, k, 0] * vx + R[:, k, 1] * vy + R[:, k, 2] * vz for k in range(3)], axis=1)
-    p, omega = f[:, 0:3].copy(), f[:, 46:49].copy()
-    return [Odometry(t, p[i], R[i], v_world[i], omega[i]) for i, t in enumerate(stamps)]
+    return OdometryBatch(stamps, f[:, 0:3].copy(), R, v_world, f[:, 46:49].copy())
 
 
 def image_fields(raw: memoryview | bytes, cdr: bool) -> tuple[int, str, str, bool, int, int, int, np.ndarray]:
@@ -414,3 +425,8 @@ BATCH_DECODERS: dict[str, Callable[[list[memoryview | bytes], bool], list[Any] |
 }
 """Many messages of one topic at once, `(raws, cdr) → items`, or None where they are not uniform;
 the same items as `DECODERS` one by one (tests/io/test_std_codecs.py)."""
+ARRAY_DECODERS: dict[str, Callable[[list[memoryview | bytes], bool], ImuBatch | OdometryBatch | None]] = {
+    IMU_TYPE: imu_arrays, ODOMETRY_TYPE: odometry_arrays,
+}
+"""`BATCH_DECODERS` whose items are one batch of arrays for the whole group (`ImuBatch`,
+`OdometryBatch`: `Log.iter_streams(..., batches=True)`)."""

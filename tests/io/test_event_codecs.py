@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -200,3 +202,34 @@ def test_many_labels_messages_at_once_equal_one_by_one(msgs, cdr, bad_at):
             continue
         assert g is not None and (g[0], g[1]) == (stamp, frame_id)
         assert g[2].dtype == np.uint16 and np.array_equal(g[2], labels)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2**31 * NS - 1), st.sampled_from(["cam", "cam", "cam", "", "dvs_optical_frame", "é"]),
+                          st.integers(0, 5), st.integers(0, 2**32 - 1)), min_size=1, max_size=12),
+       st.booleans())
+def test_headers_of_a_topic_equal_parsing_each(msgs, cdr):
+    """`Headers.parse` (a message with the frame id bytes of the last one parsed in full is read
+    at its offsets) gives what `parse_header_cdr` / `parse_header_ros1` give on each message, with
+    cut, garbled and big-endian messages and (ROS 1) changing seqs among them."""
+    raws = []
+    for stamp, frame_id, damage, seq in msgs:
+        raw = bytearray(event_codecs.encode_labels(stamp, frame_id, np.arange(3, dtype=np.uint16), cdr, seq=seq))
+        if damage == 1:
+            raw = raw[: 12 + len(frame_id.encode()) // 2]  # cut in the frame id
+        elif damage == 2 and cdr:
+            raw[1] = 0  # big endian: the stamp reads otherwise, the frame id length too
+        elif damage == 3 and len(frame_id):
+            raw[16] ^= 0x20  # another frame id of the same length
+        elif damage == 4 and cdr:
+            raw[16 + len(frame_id.encode())] = 0x41  # no terminating NUL
+        raws.append(memoryview(bytes(raw)))
+    headers = event_codecs.Headers(cdr)
+    for raw in raws:
+        try:
+            want = event_codecs.parse_header_cdr(raw) if cdr else ("<", *event_codecs.parse_header_ros1(raw))
+        except DecodeError as exc:
+            with pytest.raises(DecodeError, match=re.escape(str(exc))):
+                headers.parse(raw)
+            continue
+        assert headers.parse(raw) == want

@@ -173,15 +173,40 @@ def test_imu_and_odometry_read_in_batches_equal_one_by_one(tmp_path, monkeypatch
         by_topic = {log.streams[k]: [k] for k in kinds}
         for topic, t_ns, raw in log._raw_messages(list(by_topic)):
             expected += log._items(by_topic[topic], topic, t_ns, raw)
+        with_batches = list(log.iter_streams(kinds, batches=True))
+        assert log.stats.undecodable_messages == {"/odom": 1}
     assert std_codecs.BATCH_DECODERS and len(got) == len(expected) == 700 + 699 + 140
     assert [k for k, _ in got] == [k for k, _ in expected]
     for (kind, a), (_, b) in zip(got, expected, strict=True):
-        if kind == "events":
-            np.testing.assert_array_equal(a.events.t_ns, b.events.t_ns)
-            continue
-        for name in a.__slots__:
-            u, v = getattr(a, name), getattr(b, name)
-            assert (u.tobytes() == v.tobytes()) if isinstance(u, np.ndarray) else (u == v), name
+        _assert_items_equal(kind, a, b)
+    # batches=True: each batch at its first sample's place, its samples those of one by one
+    kinds_of = [k for k, _ in with_batches]
+    assert "imu_batch" in kinds_of and "odometry_batch" in kinds_of and len(with_batches) < len(expected) / 2
+    flat, first_at = [], []
+    for kind, item in with_batches:
+        samples = item.samples() if kind.endswith("_batch") else [item]
+        first_at.append(len(flat))
+        flat += [(kind.removesuffix("_batch"), s) for s in samples]
+    for k in kinds:
+        mine, theirs = [a for c, a in flat if c == k], [b for c, b in expected if c == k]
+        assert len(mine) == len(theirs)
+        for a, b in zip(mine, theirs, strict=True):
+            _assert_items_equal(k, a, b)
+    others = [k for k, _ in expected if k == "events"]
+    assert [k for k, _ in flat if k == "events"] == others
+    for (kind, item), at in zip(with_batches, first_at, strict=True):  # nothing logged after its first sample comes before it
+        if kind.endswith("_batch"):
+            place = next(i for i, (c, b) in enumerate(expected) if c == kind.removesuffix("_batch") and b.t_ns == int(item.t_ns[0]))
+            assert sum(c == "events" for c, _ in flat[:at]) == sum(c == "events" for c, _ in expected[:place])
+
+
+def _assert_items_equal(kind, a, b):
+    if kind == "events":
+        np.testing.assert_array_equal(a.events.t_ns, b.events.t_ns)
+        return
+    for name in a.__slots__:
+        u, v = getattr(a, name), getattr(b, name)
+        assert (u.tobytes() == v.tobytes()) if isinstance(u, np.ndarray) else (u == v), name
 
 
 @pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
