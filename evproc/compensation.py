@@ -126,7 +126,7 @@ def mean_rate(imu_t_ns: np.ndarray, omega: np.ndarray, t_ref_ns: int, n: int = 1
     w = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
     k = int(np.searchsorted(t, t_ref_ns, side="right"))
     sel = w[max(0, k - n) : k] if k > 0 else w[:n]
-    return sel.mean(axis=0)
+    return np.add.reduce(sel, axis=0) / sel.shape[0]  # `sel.mean(axis=0)`'s bits without its wrapper
 
 
 def rotations_constant_rate(omega_cam: np.ndarray, dt_s: np.ndarray) -> EventRotations:

@@ -8,6 +8,7 @@ image ρ, the dynamic mask, the component labels and one oriented rectangle per 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -77,8 +78,19 @@ class DetectionResult:
 
     @property
     def dynamic(self) -> np.ndarray:
-        """H×W bool: pixels of the kept components."""
+        """H×W bool: pixels of the kept components (read-only where there is none)."""
+        if not self.detections and self.labels is _nothing(self.labels.shape)[1]:
+            return _nothing(self.labels.shape)[0]
         return self.labels > 0
+
+
+@functools.cache
+def _nothing(shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(mask, labels) of a window without components: zeros, shared and read-only (most windows:
+    allocating and zeroing two images each cost more than detecting nothing)."""
+    mask, labels = np.zeros(shape, bool), np.zeros(shape, np.int32)
+    mask.flags.writeable = labels.flags.writeable = False
+    return mask, labels
 
 
 def pixel_index(
@@ -192,8 +204,8 @@ def _mean_timestamp(
     counts = np.zeros(n_pix + 1, dtype=np.int32)
     if n_active:
         tbar -= float(np.dot(weight, tbar)) / n_active
-        rho[idx] = tbar  # the events of one pixel write the same value
-        counts[idx] = counts_ev
+        rho[idx] = tbar.astype(np.float32)  # the events of one pixel write the same value
+        counts[idx] = counts_ev.astype(np.int32)  # (cast first: a third faster than in the scatter)
     ev = _PixelEvents(idx, inside, weight, n_active)
     return rho[:n_pix].reshape(height, width), counts[:n_pix].reshape(height, width), ev
 
@@ -281,7 +293,7 @@ def _threshold_at_events(
     elif ev.inside is None:
         top = float(rho_ev.max())
     else:
-        top = float(np.max(rho_ev, where=ev.inside, initial=-np.inf))
+        top = float(rho_ev[ev.inside].max())  # (n_active > 0: one inside at least; `where=` is 5x slower)
     if cfg.method != "adaptive":
         return _motion_threshold(omega_norm_rad_s, cfg), top
     if ev.n_active == 0:
@@ -384,7 +396,8 @@ def detect(
     tau, top = _threshold_at_events(rho_ev, ev, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
     if not top > tau:  # no pixel with events above τ (most windows)
         log.debug("window %d: tau=%.3f, nothing above it", t_end_ns, tau)
-        return DetectionResult(rho, counts, np.zeros(rho.shape, bool), np.zeros(rho.shape, np.int32), tau, [])
+        mask, labels = _nothing(rho.shape)
+        return DetectionResult(rho, counts, mask, labels, tau, [])
     mask = ((rho > tau) & (counts > 0)).view(np.uint8)
     mask = morphology(mask, cfg.open_px, cfg.close_px)
     labels, detections = components(mask, cfg.min_area_px, cfg.max_detections)

@@ -98,7 +98,7 @@ def mean_gyro_norm(window: Window) -> float:
         return math.nan
     inside = (t >= window.t_start_ns) & (t <= window.t_end_ns)
     w = window.omega_imu[inside] if inside.any() else window.omega_imu
-    return float(row_norms(w).mean())
+    return float(np.add.reduce(row_norms(w))) / w.shape[0]  # `.mean()`'s bits without its wrapper
 
 
 # ---------------------------------------------------------------- set-up from the log

@@ -221,6 +221,21 @@ def test_detect_on_no_events():
     assert r.detections == [] and r.labels.shape == (18, 24) and not r.dynamic.any()
 
 
+def test_windows_without_components_share_read_only_zeros():
+    """A window with nothing above τ gets the shared zero mask and labels (read-only: a consumer
+    that writes into them fails instead of changing the next window's); `dynamic` is all False,
+    also with detections added to the result afterwards (the depth cue)."""
+    a = detect(np.empty(0), np.empty(0), np.empty(0, np.int64), 0, 10 * MS, 24, 18, 0.0, 0.0, DetectionConfig())
+    b = detect(np.array([3.0]), np.array([4.0]), np.array([MS]), 0, 10 * MS, 24, 18, 0.0, 0.0, DetectionConfig())
+    assert a.labels is b.labels and a.mask is b.mask and a.dynamic is b.dynamic
+    for img in (a.labels, a.mask, a.dynamic):
+        assert not img.any() and img.shape == (18, 24)
+        with pytest.raises(ValueError, match="read-only"):
+            img[0, 0] = 1
+    extra = dataclasses.replace(a, detections=[Detection(3.0, 4.0, 2.0, 2.0, 0.0, 4, 0, (2, 3, 2, 2))])
+    assert extra.dynamic is not a.dynamic and not extra.dynamic.any() and extra.dynamic.flags.writeable
+
+
 def test_bench_rows():
     rows = bench_run(quick=True)
     assert len(rows) == 8 and all(isinstance(r, BenchRow) and r.value > 0 for r in rows)
