@@ -157,6 +157,48 @@ class _Open:
     last_t_ns: int = 0
 
 
+class _GyroBuffer:
+    """Time-ordered gyro samples (ns, rad/s in the IMU frame) as two arrays, appended a sample or a
+    batch at a time (single samples are gathered in lists and joined when the arrays are read)."""
+
+    __slots__ = ("_pending_t", "_pending_w", "_t", "_w")
+
+    def __init__(self) -> None:
+        self._t = np.empty(0, np.int64)
+        self._w = np.empty((0, 3), np.float64)
+        self._pending_t: list[int] = []
+        self._pending_w: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return self._t.shape[0] + len(self._pending_t)
+
+    def append(self, t_ns: int, omega: np.ndarray) -> None:
+        self._pending_t.append(t_ns)
+        self._pending_w.append(omega)
+
+    def extend(self, t_ns: np.ndarray, omega: np.ndarray) -> None:
+        self._join()
+        self._t = np.concatenate((self._t, t_ns))
+        self._w = np.concatenate((self._w, omega))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t_ns int64 (n,), omega float64 (n, 3)); read-only use (they are the buffer's)."""
+        self._join()
+        return self._t, self._w
+
+    def drop_first(self, n: int) -> None:
+        if n:
+            self._join()
+            self._t, self._w = self._t[n:], self._w[n:]
+
+    def _join(self) -> None:
+        if self._pending_t:
+            self._t = np.concatenate((self._t, np.array(self._pending_t, np.int64)))
+            self._w = np.concatenate((self._w, np.array(self._pending_w, np.float64).reshape(-1, 3)))
+            self._pending_t.clear()
+            self._pending_w.clear()
+
+
 def _around(items: Iterable[Any], t: int) -> tuple[Any, Any]:
     """(last item at or before `t`, first after it) of time-ordered items with `t_ns`; None where
     there is none."""
@@ -236,7 +278,7 @@ class Synchronizer:
         self._next_index = 0
         self._open: _Open | None = None
         self._pending: deque[_Open] = deque()
-        self._imu: deque[tuple[int, np.ndarray]] = deque()
+        self._imu = _GyroBuffer()
         self._imu_frame: str | None = None
         self._depth: deque[DepthFrame] = deque()
         self._odom: deque[Odometry] = deque()
@@ -277,11 +319,11 @@ class Synchronizer:
         elif kind == "imu":
             self._now = max(self._now, int(item.t_ns))
             self._imu_frame = item.frame_id
-            self._imu.append((int(item.t_ns), np.asarray(item.omega_imu, dtype=np.float64).reshape(3)))
+            self._imu.append(int(item.t_ns), np.asarray(item.omega_imu, dtype=np.float64).reshape(3))
         elif kind == "imu_batch":  # at its first sample's place in the log: that is how far it has come
             self._now = max(self._now, int(item.t_ns[0]))
             self._imu_frame = item.frame_id
-            self._imu.extend(zip(item.t_ns.tolist(), item.omega_imu, strict=True))
+            self._imu.extend(item.t_ns, item.omega_imu)
         elif kind == "odometry_batch":
             self._now = max(self._now, int(item.t_ns[0]))
             self._seen_odometry = True
@@ -470,15 +512,15 @@ class Synchronizer:
         return ObstacleSet(t_ns=t, obstacles=tuple(out))
 
     def _imu_for(self, t_start: int, t_end: int) -> tuple[np.ndarray, np.ndarray, bool]:
-        if not self._imu:
+        if not len(self._imu):
             return np.empty(0, np.int64), np.empty((0, 3)), True
-        t = np.fromiter((s[0] for s in self._imu), dtype=np.int64, count=len(self._imu))
+        t, omega_all = self._imu.arrays()
         lo, last = t.searchsorted((t_start, t_end), side="left").tolist()
         first, hi = t.searchsorted((t_start, t_end), side="right").tolist()
         first -= 1
         a = max(0, lo - self.p.imu_history)
         b = min(t.shape[0], hi + 1)
-        omega = np.array([self._imu[k][1] for k in range(a, b)], dtype=np.float64).reshape(-1, 3)
+        omega = omega_all[a:b].copy()
         # covered: samples from the last one <= t_start (first) to the first one >= t_end (last),
         # spaced <= the gap limit, with the first/last within the gap limit of t_start/t_end
         gap_ns = self.p.imu_max_gap_ns
@@ -489,7 +531,7 @@ class Synchronizer:
             or abs(t_end - int(seg[-1])) > gap_ns
             or (seg.shape[0] > 1 and int(np.diff(seg).max()) > gap_ns)
         )
-        return t[a:b], omega, bool(gap)
+        return t[a:b].copy(), omega, bool(gap)
 
     def _depth_for(self, t_end: int) -> DepthFrame | None:
         best = None
@@ -538,8 +580,9 @@ class Synchronizer:
         else:
             start, end = need
         h = self.p.imu_history
-        while len(self._imu) > h and self._imu[h][0] < start:
-            self._imu.popleft()
+        t_imu, _ = self._imu.arrays()
+        later = t_imu[h:] >= start  # drop from the front while the sample h on is before `start`
+        self._imu.drop_first(int(later.argmax()) if later.any() else later.shape[0])
         while self._depth and self._depth[0].t_ns < end - self.p.depth_max_dt_ns:
             self._depth.popleft()
         # odometry: with `depth_pose` also back to the oldest depth frame a window may take
