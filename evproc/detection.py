@@ -285,25 +285,34 @@ def _motion_threshold(omega_norm_rad_s: float, cfg: ThresholdConfig) -> float:
 
 def _threshold_at_events(
     rho_ev: np.ndarray, ev: _PixelEvents, omega_norm_rad_s: float, v_norm_m_s: float, cfg: ThresholdConfig
-) -> tuple[float, float]:
-    """(τ, max of ρ over the pixels with events; −inf without any) from ρ at each event's pixel
-    (`rho_ev`): μ_ρ and σ_ρ over the pixels are the event sums weighted by `ev.weight`."""
+) -> tuple[float, bool]:
+    """(τ, whether ρ > τ at a pixel with events) from ρ at each event's pixel (`rho_ev`): μ_ρ and
+    σ_ρ over the pixels are the event sums weighted by `ev.weight`. The comparison is in float64:
+    where it finds nothing, neither does the float32 `ρ > τ` of the mask (rounding τ to float32
+    cannot move it below a float32 ρ that is not above it)."""
+    tau = _tau_at_events(rho_ev, ev, omega_norm_rad_s, v_norm_m_s, cfg)
     if ev.n_active == 0:
-        top = -np.inf
-    elif ev.inside is None:
-        top = float(rho_ev.max())
-    else:
-        top = float(rho_ev[ev.inside].max())  # (n_active > 0: one inside at least; `where=` is 5x slower)
+        return tau, False
+    over = rho_ev > np.float64(tau)
+    if ev.inside is not None:  # (the events outside read a clipped index's ρ)
+        over &= ev.inside
+    return tau, bool(over.any())
+
+
+def _tau_at_events(
+    rho_ev: np.ndarray, ev: _PixelEvents, omega_norm_rad_s: float, v_norm_m_s: float, cfg: ThresholdConfig
+) -> float:
+    """τ of `_threshold_at_events`."""
     if cfg.method != "adaptive":
-        return _motion_threshold(omega_norm_rad_s, cfg), top
+        return _motion_threshold(omega_norm_rad_s, cfg)
     if ev.n_active == 0:
-        return _adaptive_tau(0.0, 0.0, omega_norm_rad_s, v_norm_m_s, cfg), top
+        return _adaptive_tau(0.0, 0.0, omega_norm_rad_s, v_norm_m_s, cfg)
     values = rho_ev.astype(np.float64)
     mu = float(np.dot(ev.weight, values)) / ev.n_active
     values -= mu
     np.square(values, out=values)
     sigma = math.sqrt(max(float(np.dot(ev.weight, values)) / ev.n_active, 0.0))
-    return _adaptive_tau(mu, sigma, omega_norm_rad_s, v_norm_m_s, cfg), top
+    return _adaptive_tau(mu, sigma, omega_norm_rad_s, v_norm_m_s, cfg)
 
 
 def _kernel(side_px: int) -> np.ndarray | None:
@@ -393,8 +402,8 @@ def detect(
     rho, counts, ev = _mean_timestamp(x, y, t_ns, t_start_ns, t_end_ns, width, height)
     rho = smooth_rho(rho, cfg.smoothing_sigma_px)
     rho_ev = rho.ravel().take(ev.idx, mode="clip")  # (outside events: weight 0, not in the max)
-    tau, top = _threshold_at_events(rho_ev, ev, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
-    if not top > tau:  # no pixel with events above τ (most windows)
+    tau, above = _threshold_at_events(rho_ev, ev, omega_norm_rad_s, v_norm_m_s, cfg.threshold)
+    if not above:  # no pixel with events above τ (most windows)
         log.debug("window %d: tau=%.3f, nothing above it", t_end_ns, tau)
         mask, labels = _nothing(rho.shape)
         return DetectionResult(rho, counts, mask, labels, tau, [])

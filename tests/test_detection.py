@@ -335,5 +335,10 @@ def test_highest_rho_is_over_the_pixels_with_events_only():
     rho_ev = np.array([-0.4, -0.4, 0.4, 9.0, 9.0], dtype=np.float32)  # 9: not a pixel with events
     cfg = ThresholdConfig(method="adaptive", k_sigma=1.0, k_omega_s_rad=0.0, k_v_s_m=0.0, bias=0.0,
                           tau_min=-1.0, tau_max=1.0)
-    tau, top = _threshold_at_events(rho_ev, ev, 0.0, 0.0, cfg)
-    assert top == pytest.approx(0.4) and tau == pytest.approx(0.4)  # μ 0, σ 0.4 over two pixels
+    tau, above = _threshold_at_events(rho_ev, ev, 0.0, 0.0, cfg)
+    assert tau == pytest.approx(0.4) and not above  # μ 0, σ 0.4 over two pixels; the highest is τ itself
+    tau, above = _threshold_at_events(rho_ev, ev, 0.0, 0.0, dataclasses.replace(cfg, k_sigma=0.5))
+    assert tau == pytest.approx(0.2) and above
+    rho_ev[2] = np.float32(-0.4)  # every pixel with events at -0.4 = τ: only the outside 9s are above it
+    tau, above = _threshold_at_events(rho_ev, ev, 0.0, 0.0, cfg)
+    assert tau == pytest.approx(-0.4) and not above
