@@ -97,7 +97,7 @@ def parse_header_ros1(raw: memoryview | bytes) -> tuple[int, str, int]:
 class Headers:
     """`parse_header_cdr` / `parse_header_ros1` for the messages of one topic in a row: a message
     whose encapsulation and frame id bytes are those of the last one parsed in full is read at
-    its offsets (the stamp alone: a third of the time), the others in full. The same answers."""
+    its offsets (only its stamp is read), the others in full. The same answers."""
 
     __slots__ = ("cdr", "endian", "frame_end", "frame_id", "key", "stamp")
 
