@@ -284,7 +284,9 @@ def warp_nonlinear(
 
     `Δl_x = f (tan(β − Θy) − tan β)`, `Δl_y = f (tan(α + Θx) − tan α)` with `tan β = (x − cx)/f`,
     `tan α = (y − cy)/f`, evaluated without atan by the tangent subtraction formula
-    `f tan(β − Θ) = (u − f tanΘ)/(1 + u tanΘ / f)`; `X' = c0 + R2(−Θz)(X − c0) + η Δl`.
+    `f tan(β − Θ) = (u − f tanΘ)/(1 + u tanΘ / f) = (u cosΘ − f sinΘ)/(cosΘ + u sinΘ / f)` (the
+    last form: numpy's float32 sin and cos are vectorised, its tan is not: 4 % of the main loop's
+    instructions); `X' = c0 + R2(−Θz)(X − c0) + η Δl`.
     `scale` = per-event `S(D)` (see `depth_scale`): `X'' = X + S (X' − X)`; None means S = 1.
     Exact for a rotation about y on the principal row and about x on the principal column.
     """
@@ -292,18 +294,18 @@ def warp_nonlinear(
     fy = np.float32(model.fy)
     xr, yr = _in_plane(prep, rot)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ty = np.tan(rot.y)
-        den = ty * prep.u
+        sy, cy = np.sin(rot.y), np.cos(rot.y)
+        den = sy * prep.u
         den /= fx
-        den += np.float32(1.0)
-        dlx = prep.u - fx * ty
+        den += cy
+        dlx = prep.u * cy - fx * sy
         dlx /= den
         dlx -= prep.u
-        tx = np.tan(rot.x)
-        den = tx * prep.v
+        sx, cx = np.sin(rot.x), np.cos(rot.x)
+        den = sx * prep.v
         den /= fy
-        np.subtract(np.float32(1.0), den, out=den)
-        dly = prep.v + fy * tx
+        np.subtract(cx, den, out=den)
+        dly = prep.v * cx + fy * sx
         dly /= den
         dly -= prep.v
     if eta != 1.0:
