@@ -125,16 +125,9 @@ class Headers:
 def event_array_header(raw: memoryview | bytes, cdr: bool, headers: Headers | None = None) -> tuple[str, EventArrayHeader]:
     """Parse the fixed part of a `dvs_msgs/EventArray` and check the buffer holds all events
     (the header through `headers` when given)."""
-    if headers is not None:
-        endian, stamp_ns, frame_id, pos = headers.parse(raw)
-        if cdr:
-            pos = _cdr_align(pos, 4)
-    elif cdr:
-        endian, stamp_ns, frame_id, pos = parse_header_cdr(raw)
+    endian, stamp_ns, frame_id, pos = (headers or Headers(cdr)).parse(raw)
+    if cdr:
         pos = _cdr_align(pos, 4)
-    else:
-        endian = "<"
-        stamp_ns, frame_id, pos = parse_header_ros1(raw)
     _need(raw, pos + 12, "height, width and event count")
     height, width, count = struct.unpack_from(endian + "III", raw, pos)
     pos += 12

@@ -598,7 +598,7 @@ class Log:
                 out[topic] = self._labels_group
             elif kinds in (["imu"], ["odometry"], ["obstacles"]) and msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(msgtype):
                 if batches and msgtype in std_codecs.ARRAY_DECODERS:
-                    out[topic] = functools.partial(self._array_group, f"{kinds[0]}_batch", std_codecs.ARRAY_DECODERS[msgtype])
+                    out[topic] = functools.partial(self._std_group, f"{kinds[0]}_batch", std_codecs.ARRAY_DECODERS[msgtype])
                 else:
                     out[topic] = functools.partial(self._std_group, kinds[0], std_codecs.BATCH_DECODERS[msgtype])
         return out
@@ -641,24 +641,19 @@ class Log:
                 limit, limit_bytes = min(2 * limit, group), min(2 * limit_bytes, group_bytes)
         yield from flush()
 
-    def _std_group(self, kind: str, decode: Callable[[list[Any], bool], list[Any] | None],
-                   raws: list[Any]) -> list[Any]:  # fmt: skip
-        """A `std_codecs.BATCH_DECODERS` decoder as a group decoder (all or none of the group)."""
+    def _std_group(self, kind: str, decode: Callable[[list[Any], bool], Any], raws: list[Any]) -> list[Any]:
+        """A `std_codecs.BATCH_DECODERS` decoder as a group decoder (all or none of the group): its
+        items each as `(kind, item)`; an `ARRAY_DECODERS` one's batch as `(kind, batch)` at the first
+        message, the others taken by it (`_IN_BATCH`)."""
         try:
-            items = decode(raws, self.cdr)
+            got = decode(raws, self.cdr)
         except InputError:  # the first message is bad: one by one says which
-            items = None
-        return [None] * len(raws) if items is None else [(kind, item) for item in items]
-
-    def _array_group(self, kind: str, decode: Callable[[list[Any], bool], Any],
-                     raws: list[Any]) -> list[Any]:  # fmt: skip
-        """A `std_codecs.ARRAY_DECODERS` decoder as a group decoder: `(kind, batch)` at the first
-        message, the others taken by it (`_IN_BATCH`); all None where it does not take the group."""
-        try:
-            batch = decode(raws, self.cdr)
-        except InputError:  # the first message is bad: one by one says which
-            batch = None
-        return [None] * len(raws) if batch is None else [(kind, batch), *[_IN_BATCH] * (len(raws) - 1)]
+            got = None
+        if got is None:
+            return [None] * len(raws)
+        if isinstance(got, list):
+            return [(kind, item) for item in got]
+        return [(kind, got), *[_IN_BATCH] * (len(raws) - 1)]
 
     def _labels_group(self, raws: list[Any]) -> list[Any]:
         return [None if d is None else ("event_labels", EventLabels(d[0], d[2]))
