@@ -28,6 +28,7 @@ import numpy as np
 
 from evproc.config import SimConfig
 from evproc.errors import EvprocError, UsageError
+from evproc.reader_process import can_fork
 from evproc.sim.camera import (
     DEPTH_CAM_T_BASE_M,
     EVENT_CAM_T_BASE_M,
@@ -284,8 +285,11 @@ def simulate(scenario: str, writer: Writer, duration_s: float | None = None, see
     """Generate `scenario` for `duration_s` (default: the scenario's) and write it to `writer`.
 
     `workers`: 0 renders and simulates the event camera in this process, else one process per band
-    of rows (default `default_workers()`). The output does not depend on it: the bands and the
-    render schedule are fixed and each band has its own seeded state.
+    of rows (default `default_workers()`), forked only where that is safe (`reader_process.can_fork`:
+    Linux, no other threads in this process; else everything here: a band forked beside another
+    thread can deadlock on a lock that thread held, as OpenCV's did in a test run). The output does
+    not depend on it: the bands and the render schedule are fixed and each band has its own seeded
+    state.
     """
     cfg = cfg or SimConfig()
     spec = get_scenario(scenario)
@@ -325,12 +329,9 @@ def simulate(scenario: str, writer: Writer, duration_s: float | None = None, see
     blocks = _blocks(_schedule(cfg, traj, bound, end_ns, period_ns, dt_min_ns, dt_cap_ns))
     n_workers = default_workers() if workers is None else int(workers)
     procs: list[tuple[Any, Any]] = []
-    if n_workers > 0:
-        try:
-            ctx = multiprocessing.get_context("fork")
-        except ValueError:  # no fork on this platform: everything here
-            ctx = None
-        for band in bands if ctx is not None else []:
+    if n_workers > 0 and can_fork():  # (forking beside other threads can deadlock a band: then all here)
+        ctx = multiprocessing.get_context("fork")
+        for band in bands:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_band_loop, args=(band, child), daemon=True)
             proc.start()

@@ -146,11 +146,33 @@ def _digest(seed: int, workers: int) -> str:
     return w.h.hexdigest()
 
 
+@pytest.mark.fork_first  # (band processes are forked only while this process has no other thread)
 def test_same_seed_same_events_whatever_the_process_count() -> None:
     a = _digest(1, 0)
     assert a == _digest(1, 0)
     assert a == _digest(1, 2)
     assert a != _digest(2, 0)
+
+
+def test_bands_are_not_forked_beside_another_thread(monkeypatch) -> None:
+    """With another thread alive, `simulate` renders every band here (a forked band could deadlock
+    on a lock that thread held), with the same events."""
+    import multiprocessing
+    import threading
+
+    want = _digest(1, 0)
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)
+    other.start()
+    try:
+        def no_fork(*args, **kwargs):
+            raise AssertionError("forked beside another thread")
+
+        monkeypatch.setattr(multiprocessing, "get_context", no_fork)
+        assert _digest(1, 2) == want
+    finally:
+        stop.set()
+        other.join()
 
 
 def _camera_yaml(tmp_path: Path) -> Path:
