@@ -83,12 +83,37 @@ library's second thread only competes with them (OpenCV's blur of a 240×180 ima
 with 2 threads against 88 µs with one, on 2 cores)."""
 
 
+MALLOC_KEEP = {-1: 64 << 20, -3: 4 << 20}
+"""glibc `mallopt` settings (M_TRIM_THRESHOLD 64 MiB, M_MMAP_THRESHOLD 4 MiB) unless the environment
+sets MALLOC_TRIM_THRESHOLD_ or MALLOC_MMAP_THRESHOLD_: freed blocks under 4 MiB stay in the heap for
+the next window instead of going back to the kernel and being faulted in again. With glibc's
+defaults, `evproc detect --depth-cue` (a dozen 170–520 KB images per depth frame) took 196,000
+page faults and 0.55 s of system time in its main process, 14,700 and 0.07 s with these; peak
+memory is the same (79 MB)."""
+
+
+def keep_freed_memory() -> bool:
+    """Apply `MALLOC_KEEP` to this process (and the processes it forks later); False where it
+    does not apply (not Linux, no `mallopt`, or the environment sets glibc's own variables)."""
+    if not sys.platform.startswith("linux") or any(
+            k in os.environ for k in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_")):
+        return False
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # a C library without it
+        return False
+    return all(mallopt(option, value) == 1 for option, value in MALLOC_KEEP.items())
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI and map errors to exit codes (SIGTERM: cleaned up, exit 143)."""
     import signal
 
     for name in ONE_THREAD_ENV:  # read when numpy and cv2 are first imported, which is later
         os.environ.setdefault(name, "1")
+    keep_freed_memory()
 
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
