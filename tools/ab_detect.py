@@ -36,8 +36,11 @@ def main() -> None:
     ap.add_argument("old", type=Path, help="the other checkout (e.g. a git worktree)")
     ap.add_argument("log", type=Path)
     ap.add_argument("--pairs", type=int, default=8)
-    ap.add_argument("extra", nargs="*", help="more options for evproc detect (after --)")
-    a = ap.parse_args()
+    ap.add_argument("extra", nargs="*", help="more options for evproc detect (after --, e.g. -- --depth-cue)")
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)  # (argparse gives options after -- to no positional)
+    a = ap.parse_args(argv[:cut])
+    a.extra = a.extra + argv[cut + 1:]
     log = a.log.resolve()
     for path, what in ((a.old / "evproc", "a checkout (no evproc/ in it)"), (log, "a log")):
         if not path.exists():
