@@ -329,7 +329,9 @@ class CompensationPipeline:
         early, self.early_reader = self.early_reader, None
         if early is not None and self.cfg.read_ahead_process:
             self.reader_process = True
-            return early.windows(L, self.setup.kinds, self.sync)
+            windows = early.windows(L, self.setup.kinds, self.sync)
+            self.compensator.calib.model.lut_u  # noqa: B018 - built now, while the reader reads its first windows
+            return windows
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
             return read_ahead(L, self.setup.kinds, self.sync)
