@@ -127,15 +127,22 @@ def approach_regions(
         mask[:, -b:] = 0
     if not cv2.countNonZero(mask):
         return []
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    # Labelling costs time per pixel (300 us on the whole image): label the box that holds the
+    # mask, from even offsets (the labeller's 2x2 blocks, hence its numbering, stay the same)
+    bx, by, bw_all, bh_all = cv2.boundingRect(mask)
+    bx, by = bx - bx % 2, by - by % 2
+    crop = np.ascontiguousarray(mask[by:by + bh_all + 1, bx:bx + bw_all + 1])
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(crop, connectivity=8, ltype=cv2.CV_32S)
     out: list[ApproachRegion] = []
     for i in np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1:
         if stats[i, cv2.CC_STAT_AREA] < cfg.min_area_px:
             break
         x0, y0, bw, bh = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                       cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        member = labels[y0:y0 + bh, x0:x0 + bw] == i
+        x0, y0 = x0 + bx, y0 + by
         box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
-        member = (labels[box] == i) & np.isfinite(depth[box]) & np.isfinite(speed[box])
+        member &= np.isfinite(depth[box]) & np.isfinite(speed[box])
         if not member.any():
             continue
         dm = depth[box][member].astype(np.float64)

@@ -99,6 +99,27 @@ def test_ball_coming_head_on_gives_one_region_at_the_ball():
     assert 1.2 * r_px < det.width_px < 2.6 * r_px
 
 
+def test_two_balls_give_two_regions_largest_first_each_on_its_ball():
+    """Regions are labelled in the box that holds the mask (`approach_regions`): each region's
+    points must still be its own ball's, wherever the balls lie (odd pixel offsets included)."""
+    cfg = DepthCueConfig(enabled=True)
+    t = 0.2
+    near, far = ball_at(t) + np.array([-2.1, 0.3, -1.0]), ball_at(t) + np.array([1.4, -0.7, 0.5])
+
+    def frame(t_s: float, noise_seed: int) -> DepthPose:
+        f = render(t_s, ball_at(t_s) + np.array([-2.1, 0.3, -1.0]), noise_rel=0.01, seed=noise_seed)
+        R, p = pose(t_s)
+        other = sphere_depth_image(K, W, H, R.T @ (ball_at(t_s) + np.array([1.4, -0.7, 0.5]) - p), 0.3,
+                                   background_m=np.inf)
+        return DepthPose(f.t_ns, np.fmin(f.depth_m, other.astype(np.float32)), R, p)
+
+    regions = approach_regions(frame(t, 1), frame(t - 0.1, 2), RAYS, K, cfg)
+    assert len(regions) == 2
+    assert regions[0].points_world_m.shape[0] > regions[1].points_world_m.shape[0]  # the nearer ball
+    for r, centre in zip(regions, (near, far), strict=True):
+        assert np.linalg.norm(r.points_world_m - centre, axis=1).max() < 0.3 + 0.15
+
+
 def test_cue_compares_with_the_frame_about_the_baseline_before_and_forgets_older_ones():
     cue = DepthMotionCue(DepthCueConfig(enabled=True, baseline_ms=100.0), RAYS, K)
     found = []
