@@ -173,9 +173,12 @@ def to_detection(
     u = K_event[0, 0] * P[:, 0] / P[:, 2] + K_event[0, 2]
     v = K_event[1, 1] * P[:, 1] / P[:, 2] + K_event[1, 2]
     on = (u > -0.5) & (u < width - 0.5) & (v > -0.5) & (v < height - 0.5)
-    px = np.unique(np.stack([np.rint(u[on]), np.rint(v[on])], axis=1).astype(np.int64), axis=0)
-    if px.shape[0] == 0:
+    # the pixels hit, each once, in np.unique(axis=0)'s order (by column, then row) from one
+    # integer key per pixel (a row-wise unique sorts structured rows: 5x slower)
+    key = np.unique(np.rint(u[on]).astype(np.int64) * height + np.rint(v[on]).astype(np.int64))
+    if key.shape[0] == 0:
         return None
+    px = np.stack([key // height, key % height], axis=1)
     area, pad = int(px.shape[0]), 1.0  # pixels hit; a point's extent: one pixel
     if depth_px_area > 1.0:  # sparse points: each stands for its depth pixel's footprint
         area = max(area, round(int(np.count_nonzero(on)) * float(depth_px_area)))
