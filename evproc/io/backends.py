@@ -278,16 +278,195 @@ def _mcap_chunk_records(record: bytes, zstd: Any) -> bytes:
     raise ValueError(f"unsupported MCAP chunk compression {compression!r}")
 
 
+@dataclass(frozen=True, slots=True)
+class McapSchema:
+    id: int
+    name: str
+    encoding: str
+    data: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class McapChannel:
+    id: int
+    schema_id: int
+    topic: str
+    message_encoding: str
+    metadata: dict[str, str]
+
+
+@dataclass(frozen=True, slots=True)
+class McapStatistics:
+    message_count: int
+    schema_count: int
+    channel_count: int
+    attachment_count: int
+    metadata_count: int
+    chunk_count: int
+    message_start_time: int
+    message_end_time: int
+    channel_message_counts: dict[int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class McapChunkIndex:
+    message_start_time: int
+    message_end_time: int
+    chunk_start_offset: int
+    chunk_length: int
+    message_index_offsets: dict[int, int]
+    message_index_length: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+
+
+@dataclass
+class McapSummary:
+    """An MCAP file's summary section, with the `mcap` library's `Summary` attributes we read."""
+
+    schemas: dict[int, McapSchema]
+    channels: dict[int, McapChannel]
+    chunk_indexes: list[McapChunkIndex]
+    statistics: McapStatistics | None
+
+
+class _NotPlain(Exception):
+    """The summary section is not one `read_mcap_summary` reads: the `mcap` library reads it."""
+
+
+class _Fields:
+    """Little-endian fields of one record's content, each read within it (`_NotPlain` past it)."""
+
+    __slots__ = ("buf", "end", "pos")
+
+    def __init__(self, buf: memoryview, pos: int, end: int) -> None:
+        self.buf, self.pos, self.end = buf, pos, end
+
+    def take(self, fmt: struct.Struct) -> tuple[Any, ...]:
+        if self.pos + fmt.size > self.end:
+            raise _NotPlain
+        out = fmt.unpack_from(self.buf, self.pos)
+        self.pos += fmt.size
+        return out
+
+    def raw(self) -> bytes:
+        (n,) = self.take(_U32)
+        if self.pos + n > self.end:
+            raise _NotPlain
+        out = bytes(self.buf[self.pos : self.pos + n])
+        self.pos += n
+        return out
+
+    def text(self) -> str:
+        try:
+            return self.raw().decode()
+        except UnicodeDecodeError:
+            raise _NotPlain from None
+
+    def int_map(self, entry: struct.Struct) -> dict[int, int]:
+        (n,) = self.take(_U32)
+        stop = self.pos + n
+        if stop > self.end or n % entry.size:
+            raise _NotPlain
+        out = dict(entry.iter_unpack(self.buf[self.pos : stop]))
+        self.pos = stop
+        return out
+
+    def text_map(self) -> dict[str, str]:
+        (n,) = self.take(_U32)
+        stop = self.pos + n
+        if stop > self.end:
+            raise _NotPlain
+        out, sub = {}, _Fields(self.buf, self.pos, stop)
+        while sub.pos < stop:
+            key = sub.text()
+            out[key] = sub.text()
+        self.pos = stop
+        return out
+
+
+_U32 = struct.Struct("<I")
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER = struct.Struct("<BQQQI")  # opcode 0x02, length 20, summary start, summary offset start, crc
+_STATISTICS = struct.Struct("<QHIIIIQQ")
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQ")
+_U64 = struct.Struct("<Q")
+_U16_U64 = struct.Struct("<HQ")
+_SUMMARY_OPCODES = {0x03, 0x04, 0x08, 0x0A, 0x0B, 0x0D, 0x0E}  # schema, channel, chunk/attachment index, ...
+
+
+def read_mcap_summary(handle: Any) -> McapSummary | None:
+    """The summary section of the MCAP file open as `handle` (None: the footer says there is
+    none), read with `struct` (the `mcap` library's reader: ~40 ms with its import). Raises
+    `_NotPlain` for anything but plain records from the footer's summary start to the footer
+    (a damaged or unusual file: the library reads it, and says what is wrong)."""
+    size = handle.seek(0, 2)
+    if size < 8 + _FOOTER.size + 8:
+        raise _NotPlain
+    handle.seek(0)
+    if handle.read(8) != _MCAP_MAGIC:
+        raise _NotPlain
+    handle.seek(size - 8 - _FOOTER.size)
+    tail = handle.read(_FOOTER.size + 8)
+    opcode, length, start, _offsets, _crc = _FOOTER.unpack_from(tail)
+    if opcode != 0x02 or length != 20 or tail[_FOOTER.size:] != _MCAP_MAGIC:
+        raise _NotPlain
+    if start == 0:
+        return None
+    footer_at = size - 8 - _FOOTER.size
+    if not 8 <= start <= footer_at:
+        raise _NotPlain
+    handle.seek(start)
+    buf = memoryview(handle.read(footer_at - start))
+    summary = McapSummary({}, {}, [], None)
+    pos = 0
+    while pos < len(buf):
+        opcode, length = _RECORD_HEAD.unpack_from(buf, pos) if pos + 9 <= len(buf) else (None, 0)
+        if opcode not in _SUMMARY_OPCODES or pos + 9 + length > len(buf):
+            raise _NotPlain
+        f = _Fields(buf, pos + 9, pos + 9 + length)
+        if opcode == 0x03:
+            (sid,) = f.take(_U16)
+            schema = McapSchema(sid, f.text(), f.text(), f.raw())
+            summary.schemas[schema.id] = schema
+        elif opcode == 0x04:
+            cid, schema_id = f.take(_U16_U16)
+            channel = McapChannel(cid, schema_id, f.text(), f.text(), f.text_map())
+            summary.channels[channel.id] = channel
+        elif opcode == 0x0B:
+            summary.statistics = McapStatistics(*f.take(_STATISTICS), f.int_map(_U16_U64))
+        elif opcode == 0x08:
+            head = f.take(_CHUNK_INDEX_HEAD)
+            offsets = f.int_map(_U16_U64)
+            (index_length,) = f.take(_U64)
+            compression = f.text()
+            sizes = f.take(_U64_U64)
+            summary.chunk_indexes.append(McapChunkIndex(*head, offsets, index_length, compression, *sizes))
+        else:  # attachment and metadata indexes, summary offsets: not read
+            f.pos = f.end
+        if f.pos != f.end:  # (a record may grow fields in a later version: the library reads it)
+            raise _NotPlain
+        pos = f.end
+    return summary
+
+
+_U16 = struct.Struct("<H")
+_U16_U16 = struct.Struct("<HH")
+_U64_U64 = struct.Struct("<QQ")
+
+
 class _IndexedMcap:
     """An MCAP file with a summary section: topics from the summary, messages in log-time order."""
 
     def __init__(self, path: Path, handle: Any) -> None:
-        from mcap.reader import make_reader
-
         self.path = path
         self.handle = handle
-        self.reader = make_reader(handle)
-        summary = self.reader.get_summary()
+        self._reader: Any = None
+        try:
+            summary: Any = read_mcap_summary(handle)
+        except _NotPlain:
+            summary = self.reader.get_summary()
         if summary is None:
             raise LogFormatError("MCAP file has no summary section", path)
         self.summary = summary
@@ -297,6 +476,16 @@ class _IndexedMcap:
         stats = summary.statistics
         self.span = (stats.message_start_time, stats.message_end_time) if stats and stats.message_count else None
         self.damage: str | None = None
+
+    @property
+    def reader(self) -> Any:
+        """The `mcap` library's reader of this file (made on first use: most reads need none)."""
+        if self._reader is None:
+            from mcap.reader import make_reader
+
+            self.handle.seek(0)  # (it reads the magic where the handle is)
+            self._reader = make_reader(self.handle)
+        return self._reader
 
     def messages(self, topics: list[str]) -> Iterator[RawMessage]:
         """Messages of `topics` in the `mcap` library's log-time order (log time, chunk offset,
@@ -475,8 +664,6 @@ class McapBackend(Backend):
 
     def reopened(self) -> McapBackend:
         """The same files through handles of their own, the summaries kept (not parsed again)."""
-        from mcap.reader import make_reader
-
         twin = copy.copy(self)
         twin._files, twin._sources = [], []
         for source in self._sources:
@@ -484,7 +671,7 @@ class McapBackend(Backend):
                 handle = source.path.open("rb")
                 twin._files.append(handle)
                 source = copy.copy(source)
-                source.handle, source.reader = handle, make_reader(handle)
+                source.handle, source._reader = handle, None
             twin._sources.append(source)  # (a scanned file opens itself when read)
         return twin
 

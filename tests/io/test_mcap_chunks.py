@@ -201,3 +201,83 @@ def test_is_mcap_file_by_its_first_bytes(tmp_path):
     assert is_mcap_file(write_with_evproc(tmp_path / "a.mcap", "mcap", content))
     assert not is_mcap_file(write_with_evproc(tmp_path / "a.bag", "rosbag1", content))
     assert not is_mcap_file(tmp_path / "missing.mcap") and not is_mcap_file(tmp_path)
+
+
+def _summary_fields(s) -> tuple:
+    """What of a summary (ours or the `mcap` library's) the reader uses, as plain values."""
+    index = ("message_start_time", "message_end_time", "chunk_start_offset", "chunk_length", "message_index_offsets",
+             "message_index_length", "compression", "compressed_size", "uncompressed_size")
+    stats = ("message_count", "schema_count", "channel_count", "attachment_count", "metadata_count", "chunk_count",
+             "message_start_time", "message_end_time", "channel_message_counts")
+    return ({k: (v.name, v.encoding, bytes(v.data)) for k, v in s.schemas.items()},
+            {k: (v.schema_id, v.topic, v.message_encoding, dict(v.metadata)) for k, v in s.channels.items()},
+            [tuple(getattr(c, n) for n in index) for c in s.chunk_indexes],
+            None if s.statistics is None else tuple(getattr(s.statistics, n) for n in stats))
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_summary_read_with_struct_equals_the_library_s(tmp_path, compression):
+    """`read_mcap_summary` (used instead of the `mcap` library's reader, whose import and parse
+    took ~40 ms) gives the library's schemas, channels (with metadata), chunk indexes and
+    statistics; the message reader on it gives the library's messages."""
+    from evproc.io.backends import read_mcap_summary
+
+    path = _write(tmp_path / "s.mcap", _monotonic(300, 5), compression=compression, chunk_size=300)
+    with path.open("rb") as fh:
+        ours = read_mcap_summary(fh)
+        fh.seek(0)
+        theirs = make_reader(fh).get_summary()
+    assert ours is not None and len(ours.chunk_indexes) > 5
+    assert _summary_fields(ours) == _summary_fields(theirs)
+    assert _ours(path, TOPICS) == _library(path, TOPICS)
+    # channel metadata (ROS 2 writers record the QoS profiles there)
+    path = tmp_path / "m.mcap"
+    with path.open("wb") as fh:
+        writer = Writer(fh, compression=compression)
+        writer.start("ros2", "test")
+        schema = writer.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        writer.register_channel("/a", "cdr", schema, metadata={"offered_qos_profiles": "- history: 3", "é": ""})
+        writer.finish()
+    with path.open("rb") as fh:
+        ours = read_mcap_summary(fh)
+        fh.seek(0)
+        theirs = make_reader(fh).get_summary()
+    assert ours is not None and ours.channels[next(iter(ours.channels))].metadata["é"] == ""
+    assert _summary_fields(ours) == _summary_fields(theirs)
+
+
+def test_summary_read_with_struct_leaves_what_is_not_plain_to_the_library(tmp_path):
+    """A file without a summary section is None; a damaged footer, summary or leading magic is
+    not read by `read_mcap_summary` (`_NotPlain`: the library reads it and says what is wrong),
+    and a record cut short or grown is not either."""
+    import struct
+
+    from evproc.io.backends import _NotPlain, read_mcap_summary
+
+    path = _write(tmp_path / "s.mcap", _monotonic(100, 6))
+    good = path.read_bytes()
+    with path.open("rb") as fh:
+        assert read_mcap_summary(fh) is not None
+    none = tmp_path / "none.mcap"
+    with none.open("wb") as fh:
+        writer = Writer(fh, index_types=IndexType.NONE, use_summary_offsets=False, repeat_channels=False,
+                        repeat_schemas=False, use_statistics=False, use_chunking=False)
+        writer.start("ros2", "test")
+        writer.finish()
+    with none.open("rb") as fh:
+        assert read_mcap_summary(fh) is None  # (its footer's summary start is 0)
+    footer_at = len(good) - 8 - 29
+    start = struct.unpack_from("<Q", good, footer_at + 9)[0]
+    damaged = {
+        "magic": b"X" + good[1:],
+        "footer opcode": good[:footer_at] + b"\x07" + good[footer_at + 1:],
+        "summary start past the footer": good[:footer_at + 9] + struct.pack("<Q", footer_at + 1) + good[footer_at + 17:],
+        "a record's length": good[:start + 1] + struct.pack("<Q", 1 << 40) + good[start + 9:],
+        "an unknown record": good[:start] + b"\x55" + good[start + 1:],
+        "cut": good[: len(good) - 3],
+    }
+    for _what, data in damaged.items():
+        bad = tmp_path / "bad.mcap"
+        bad.write_bytes(data)
+        with bad.open("rb") as fh, pytest.raises(_NotPlain):
+            read_mcap_summary(fh)
