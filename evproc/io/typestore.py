@@ -21,6 +21,11 @@ from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+try:  # (internals: one parse per message of a definition, `_types_from_msg`)
+    from rosbags.typesys.msg import MSGParser, make_typesdict
+except ImportError:  # pragma: no cover - another rosbags
+    MSGParser = make_typesdict = None
+
 logger = logging.getLogger(__name__)
 
 ROS2_STORE = Stores.ROS2_HUMBLE
@@ -159,6 +164,32 @@ def shared_ros1_typestore() -> Typestore:
     return ros1_typestore()
 
 
+_MSG_SEPARATOR = "\n" + "=" * 80 + "\n"
+"""Between the messages of a `ros1msg`/`ros2msg` definition (rosbags' `MSGParser.Separator`)."""
+
+
+@functools.lru_cache(maxsize=512)
+def _messages_of_section(section: str) -> tuple[Any, ...]:
+    """rosbags' parse of one message of a definition (`MSG: name` and its lines): the messages of
+    a log's schemas repeat (a Header and a Time in most), each is parsed once."""
+    return tuple(MSGParser(section).specification())
+
+
+def _types_from_msg(text: str, msgtype: str) -> dict[str, object]:
+    """`get_types_from_msg(text, msgtype)`, each of its messages parsed once per process
+    (`_messages_of_section`; the whole text in one parse where rosbags' internals are not as
+    expected)."""
+    if MSGParser is None:
+        return dict(get_types_from_msg(text, msgtype))
+    sections = f"MSG: {msgtype}\n{text}".split(_MSG_SEPARATOR)
+    if any(not part.startswith("MSG: ") for part in sections[1:]):
+        return dict(get_types_from_msg(text, msgtype))  # (its error, as the whole text's parse gives)
+    # a section but the last ends at its separator's newline: the whole text's parse sees it so
+    messages = [m for i, part in enumerate(sections)
+                for m in _messages_of_section(part + "\n" if i + 1 < len(sections) else part)]
+    return dict(make_typesdict(messages))
+
+
 def parse_embedded(msgtype: str, text: str, encoding: str) -> dict[str, object]:
     """Parse a log-embedded definition (`ros1msg`/`ros2msg` text with `MSG:` sections, or `ros2idl`).
 
@@ -167,7 +198,7 @@ def parse_embedded(msgtype: str, text: str, encoding: str) -> dict[str, object]:
     section is parsed on its own, without its includes.
     """
     if encoding != "ros2idl":
-        return dict(get_types_from_msg(text, msgtype))
+        return _types_from_msg(text, msgtype)
     types: dict[str, object] = {}
     for section in re.split(r"^=+\s*$", text, flags=re.MULTILINE):
         body = "\n".join(

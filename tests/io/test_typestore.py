@@ -92,3 +92,38 @@ def test_a_standard_log_is_opened_and_read_without_building_a_type_store(tmp_pat
         assert {k for k, _ in items} >= {"events", "imu", "depth", "odometry", "obstacles", "segments", "event_labels"}
         assert log._store is None and not log.stats.undecodable_messages
         assert log.typestore.fielddefs  # built when asked for
+
+
+def test_definitions_parsed_message_by_message_equal_rosbags_whole_parse():
+    """`_types_from_msg` (each message of a definition parsed once per process) gives what
+    `get_types_from_msg` gives on the whole text, for definitions with dependencies (ROS 2 and
+    ROS 1 texts as writers embed them), and fails where it fails."""
+    from rosbags.typesys import get_types_from_msg
+
+    from evproc.io.typestore import _types_from_msg
+
+    texts = {}
+    for version, store in ((2, ROS2_STORE), (1, ROS1_STORE)):
+        ts = get_typestore(store)
+        for name in ("nav_msgs/msg/Odometry", "sensor_msgs/msg/Imu", "visualization_msgs/msg/MarkerArray",
+                     "sensor_msgs/msg/CameraInfo", "geometry_msgs/msg/TransformStamped"):
+            text, _md5 = ts.generate_msgdef(name, ros_version=version)
+            texts[(name, version)] = text
+    assert any("=" * 80 in t for t in texts.values())
+    for (name, _v), text in texts.items():
+        assert _types_from_msg(text, name) == dict(get_types_from_msg(text, name))
+        assert _types_from_msg(text, name) == dict(get_types_from_msg(text, name))  # from the cache
+    text = texts[("nav_msgs/msg/Odometry", 2)]
+    raised = 0
+    for broken in (text.replace("=" * 80, "=" * 79, 1), text + "\n" + "=" * 80 + "\n",
+                   text.replace("\nMSG: ", "\n MSG: ", 1), text.replace("float64", "float65", 1),
+                   text.replace("\nMSG: ", "\nMSG:", 1)):
+        try:
+            whole = dict(get_types_from_msg(broken, "nav_msgs/msg/Odometry"))
+        except Exception as exc:  # noqa: BLE001 - rosbags' classes
+            raised += 1
+            with pytest.raises(type(exc)):
+                _types_from_msg(broken, "nav_msgs/msg/Odometry")
+        else:
+            assert _types_from_msg(broken, "nav_msgs/msg/Odometry") == whole
+    assert raised >= 3
