@@ -3,9 +3,10 @@ IMU samples that cover it, the nearest depth frame, the pose at the window end a
 
 Streaming: input is an iterator of `(kind, item)` in log-time order as produced by
 `log.iter_streams(...)` (kinds `events`, `imu`, `depth`, `odometry`, `segments`, `obstacles`,
-`event_labels`, and `imu_batch` / `odometry_batch` from `iter_streams(..., batches=True)`: a
-batch counts as its first sample's time, its later samples are buffered early; others are
-ignored). Memory is bounded by the event rate times (window length + lookahead), not by the log
+`event_labels`, and `imu_batch` / `odometry_batch` / `events_batch` / `event_labels_batch` from
+`iter_streams(..., batches=True)`: a batch counts as its first sample's (or message's) time, its
+later samples are buffered early; an events batch waits for the labels of all its messages, else,
+when they are overdue, goes on message by message; others are ignored). Memory is bounded by the event rate times (window length + lookahead), not by the log
 length.
 
 Windows: by `Δt` (`window_ns`), tiling time from the first event, `[t0 + kΔt, t0 + (k+1)Δt)`,
@@ -33,6 +34,7 @@ from evproc.types import (
     EventChunk,
     EventLabels,
     Events,
+    EventsBatch,
     Obstacle,
     ObstacleSet,
     Odometry,
@@ -316,6 +318,19 @@ class Synchronizer:
             self._labels[int(item.t_ns)] = item
             self._last_label_stamp = max(self._last_label_stamp, int(item.t_ns))
             self._flush_labels(force=False)
+        elif kind == "events_batch":  # as its first message (the others' events are added early)
+            o = item.offsets
+            self._now = max(self._now, int(item.events.t_ns[o[1] - 1]) if o[1] else item.stamp_ns)
+            if self.p.with_labels:
+                self._unlabelled.append(item)
+                self._flush_labels(force=False)
+            else:
+                self._add_events(item.events, None)
+        elif kind == "event_labels_batch":
+            for lab in item.items():
+                self._labels[lab.t_ns] = lab
+            self._last_label_stamp = max(self._last_label_stamp, item.stamps_ns[0])
+            self._flush_labels(force=False)
         elif kind == "imu":
             self._now = max(self._now, int(item.t_ns))
             self._imu_frame = item.frame_id
@@ -345,6 +360,10 @@ class Synchronizer:
         while self._unlabelled:
             chunk = self._unlabelled[0]
             stamp = int(chunk.stamp_ns)
+            if isinstance(chunk, EventsBatch):
+                if not self._flush_batch(chunk, force):
+                    return
+                continue
             lab = self._labels.pop(stamp, None)
             if lab is None:
                 overdue = self._last_label_stamp > stamp or self._now > stamp + self.p.lookahead_ns
@@ -365,6 +384,30 @@ class Synchronizer:
             # labels stamped before this chunk can no longer match one (stamps increase)
             for old in [k for k in self._labels if k < stamp]:
                 del self._labels[old]
+
+    def _flush_batch(self, batch: EventsBatch, force: bool) -> bool:
+        """`_flush_labels` of the events batch at the head of `_unlabelled`: its events with the
+        labels of all its messages when they are in (each message's count); else, when the first
+        message's are overdue or some message's do not fit, its messages in its place, one by
+        one. False: it waits."""
+        stamps, o = batch.stamps_ns, batch.offsets
+        labs = [self._labels.get(s) for s in stamps]
+        if all(lab is not None and lab.labels.shape[0] == o[i + 1] - o[i] for i, lab in enumerate(labs)):
+            self._unlabelled.popleft()
+            for s in stamps:
+                del self._labels[s]
+            labels = np.concatenate([lab.labels for lab in labs]).astype(np.uint16, copy=False)  # type: ignore[union-attr]
+            self._add_events(batch.events, labels)
+            for old in [k for k in self._labels if k < stamps[-1]]:  # as after each of its messages
+                del self._labels[old]
+            return True
+        complete = all(lab is not None for lab in labs)
+        overdue = self._last_label_stamp > stamps[0] or self._now > stamps[0] + self.p.lookahead_ns
+        if not (force or overdue or complete):
+            return False
+        self._unlabelled.popleft()
+        self._unlabelled.extendleft(reversed(batch.chunks()))
+        return True
 
     def _add_events(self, ev: Events, labels: np.ndarray | None) -> None:
         n = len(ev)

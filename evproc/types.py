@@ -96,6 +96,43 @@ class EventChunk:
 
 
 @dataclass(frozen=True, slots=True)
+class EventsBatch:
+    """Consecutive events messages of one topic as one item (`Log.iter_streams(..., batches=True)`):
+    their events joined (`events`, sorted by time across the messages too, every event inside the
+    sensor: nothing dropped or reordered), message i's being `events[offsets[i]:offsets[i + 1]]`,
+    its header stamp `stamps_ns[i]`. `stamp_ns`: the first message's."""
+
+    stamp_ns: int
+    stamps_ns: tuple[int, ...]
+    offsets: tuple[int, ...]
+    frame_id: str
+    width: int
+    height: int
+    events: Events
+
+    def chunks(self) -> list[EventChunk]:
+        """One `EventChunk` per message (views of `events`)."""
+        ev, o = self.events, self.offsets
+        return [EventChunk(s, self.frame_id, self.width, self.height, ev.select(slice(o[i], o[i + 1])))
+                for i, s in enumerate(self.stamps_ns)]
+
+
+@dataclass(frozen=True, slots=True)
+class LabelsBatch:
+    """Consecutive `EventLabels` messages as one item (`Log.iter_streams(..., batches=True)`):
+    message i's labels `labels[offsets[i]:offsets[i + 1]]`, stamped `stamps_ns[i]`."""
+
+    stamps_ns: tuple[int, ...]
+    offsets: tuple[int, ...]
+    labels: np.ndarray
+
+    def items(self) -> list[EventLabels]:
+        """One `EventLabels` per message (views of `labels`)."""
+        o = self.offsets
+        return [EventLabels(s, self.labels[o[i]:o[i + 1]]) for i, s in enumerate(self.stamps_ns)]
+
+
+@dataclass(frozen=True, slots=True)
 class ImuSample:
     """One IMU sample in the IMU frame: `omega_imu` rad/s, `accel_imu` m/s² (+9.81 up at rest)."""
 

@@ -5,7 +5,7 @@ from evproc.config import CompensationConfig
 from evproc.errors import UsageError
 from evproc.geometry import so3_exp, so3_log
 from evproc.sync import LABEL_MISSING, SyncParams, Synchronizer, interpolate_odometry
-from evproc.types import DepthFrame, EventChunk, EventLabels, Odometry
+from evproc.types import DepthFrame, EventChunk, EventLabels, Events, Odometry
 from tests.synthetic import random_events, sensor_stream
 
 T0 = 1_000_000_000
@@ -292,9 +292,9 @@ def test_obstacles_are_interpolated_at_the_window_end():
 
 def _batched(stream, group: int):
     """The stream as `Log.iter_streams(..., batches=True)` gives it: among each `group` items in a
-    row, the IMU samples (one frame) and the odometry samples as one batch item each, at the
-    place of the first of them."""
-    from evproc.types import ImuBatch, OdometryBatch
+    row, the IMU samples (one frame), the odometry samples, the events messages and the labels
+    messages as one batch item each, at the place of the first of them."""
+    from evproc.types import EventsBatch, ImuBatch, LabelsBatch, OdometryBatch
 
     items = list(stream)
     out = []
@@ -302,8 +302,26 @@ def _batched(stream, group: int):
         part = items[k : k + group]
         imu = [s for kind, s in part if kind == "imu"]
         odo = [s for kind, s in part if kind == "odometry"]
+        chunks = [c for kind, c in part if kind == "events"]
+        labs = [lab for kind, lab in part if kind == "event_labels"]
         placed = set()
         for kind, item in part:
+            if kind == "events" and len(chunks) > 1:
+                if "events" not in placed:
+                    placed.add("events")
+                    ends = tuple(np.cumsum([0] + [len(c.events) for c in chunks]).tolist())
+                    joint = Events.concat([c.events for c in chunks])
+                    assert not (np.diff(joint.t_ns) < 0).any()  # (what the reader batches)
+                    out.append(("events_batch", EventsBatch(chunks[0].stamp_ns, tuple(c.stamp_ns for c in chunks),
+                                                            ends, "dvs", 240, 180, joint)))
+                continue
+            if kind == "event_labels" and len(labs) > 1:
+                if "labels" not in placed:
+                    placed.add("labels")
+                    ends = tuple(np.cumsum([0] + [lab.labels.shape[0] for lab in labs]).tolist())
+                    out.append(("event_labels_batch", LabelsBatch(tuple(lab.t_ns for lab in labs), ends,
+                                                                  np.concatenate([lab.labels for lab in labs]))))
+                continue
             if kind == "imu" and len({s.frame_id for s in imu}) == 1:
                 if "imu" not in placed:
                     placed.add("imu")
@@ -350,6 +368,54 @@ def test_windows_from_batches_equal_windows_from_samples(kw, group):
     want, st_want = run(stream(), **kw)
     got, st_got = run(_batched(stream(), group), **kw)
     assert len(got) == len(want) > 30 and st_got.windows_with_imu_gap == st_want.windows_with_imu_gap > 0
+    for a, b in zip(got, want, strict=True):
+        for name in a.__dataclass_fields__:
+            assert _same_value(getattr(a, name), getattr(b, name)), (a.index, name)
+
+
+def _with_labels(stream, lost=(), wrong=(), first=()):
+    """`stream` with an `EventLabels` message for each events message k (labels k·1000 + i),
+    after it or (`first`) before it; none for k in `lost`, one label too many for k in `wrong`."""
+    k = 0
+    for kind, item in stream:
+        if kind != "events":
+            yield kind, item
+            continue
+        n = len(item.events) + (k in wrong)
+        labels = ("event_labels", EventLabels(item.stamp_ns, ((np.arange(n) + k * 1000) % 60000).astype(np.uint16)))
+        if k in lost:
+            yield kind, item
+        elif k in first:
+            yield from (labels, (kind, item))
+        else:
+            yield from ((kind, item), labels)
+        k += 1
+
+
+@pytest.mark.parametrize("kw", [
+    {"window_ns": 10 * MS, "with_labels": True},
+    {"window_ns": 5 * MS, "depth_pose": True, "with_labels": True},
+    {"window_ns": None, "batch_events": 700, "with_labels": True},
+    {"window_ns": 10 * MS},
+], ids=["10ms", "5ms-depth-pose", "700-events", "no-labels"])
+@pytest.mark.parametrize("group", [7, 64, 256])
+@pytest.mark.parametrize("labels", [{}, {"lost": (5, 40, 41)}, {"wrong": (9, 77)}, {"first": (3, 4, 60)}],
+                         ids=["clean", "lost", "wrong-count", "labels-first"])
+def test_events_and_labels_batches_give_the_windows_of_one_message_per_item(kw, group, labels):
+    """Events and labels messages as batch items (`events_batch`, `event_labels_batch`) give the
+    windows and labels of one message per item, to the bit, with labels that are lost, of the
+    wrong length or logged before their events."""
+    def stream():
+        return _with_labels(sensor_stream(300 * MS, np.random.default_rng(12), odom_ns=MS), **labels)
+
+    want, st_want = run(stream(), **kw)
+    batched = _batched(stream(), group)
+    assert any(k == "events_batch" for k, _ in batched)
+    got, st_got = run(batched, **kw)
+    assert len(got) == len(want) > 25
+    assert st_got.chunks_missing_labels == st_want.chunks_missing_labels
+    if kw.get("with_labels"):
+        assert st_want.chunks_missing_labels == len(labels.get("lost", ())) + len(labels.get("wrong", ()))
     for a, b in zip(got, want, strict=True):
         for name in a.__dataclass_fields__:
             assert _same_value(getattr(a, name), getattr(b, name)), (a.index, name)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -37,7 +38,7 @@ from evproc.io.typestore import (
     same_definitions,
     typestore_for_log,
 )
-from evproc.types import CameraModel, EventChunk, EventLabels, Events, Transform
+from evproc.types import CameraModel, EventChunk, EventLabels, Events, EventsBatch, LabelsBatch, Transform
 
 logger = logging.getLogger(__name__)
 
@@ -593,9 +594,9 @@ class Log:
         for topic, kinds in by_topic.items():
             msgtype = self.topics[topic].msgtype
             if kinds == ["events"] and self._event_fast.get(msgtype):
-                out[topic] = self._event_group
+                out[topic] = self._event_batch_group if batches else self._event_group
             elif kinds == ["event_labels"]:
-                out[topic] = self._labels_group
+                out[topic] = self._labels_batch_group if batches else self._labels_group
             elif kinds in (["imu"], ["odometry"], ["obstacles"]) and msgtype in std_codecs.BATCH_DECODERS and self._std_fast.get(msgtype):
                 if batches and msgtype in std_codecs.ARRAY_DECODERS:
                     out[topic] = functools.partial(self._std_group, f"{kinds[0]}_batch", std_codecs.ARRAY_DECODERS[msgtype])
@@ -659,12 +660,51 @@ class Log:
         return [None if d is None else ("event_labels", EventLabels(d[0], d[2]))
                 for d in event_codecs.decode_labels_many(raws, self.cdr)]
 
+    def _labels_batch_group(self, raws: list[Any]) -> list[Any]:
+        """`_labels_group` as one `("event_labels_batch", LabelsBatch)` at the first message, the
+        others taken by it (`_IN_BATCH`), when every message decodes; else as `_labels_group`."""
+        got = event_codecs.decode_labels_many(raws, self.cdr)
+        if len(got) < 2 or any(d is None for d in got):
+            return [None if d is None else ("event_labels", EventLabels(d[0], d[2])) for d in got]
+        offsets = (0, *itertools.accumulate(d[2].shape[0] for d in got))
+        batch = LabelsBatch(tuple(d[0] for d in got), offsets, np.concatenate([d[2] for d in got]))
+        return [("event_labels_batch", batch), *[_IN_BATCH] * (len(raws) - 1)]
+
+    def _event_batch_group(self, raws: list[Any]) -> list[Any]:
+        """`_event_group` as one `("events_batch", EventsBatch)` at the first message, the others
+        taken by it (`_IN_BATCH`), when every message decodes with the same frame id and size and
+        `_clean_events` would change none of them: every event inside the known sensor, in time
+        order across the messages too (a `Synchronizer` then cuts the joint events as it would
+        cut them message by message); else as `_event_group`."""
+        decoded, joint = event_codecs.decode_event_arrays(raws, self.cdr)
+        if len(decoded) < 2 or self.camera is None or not len(joint) or any(d is None for d in decoded):
+            return self._event_items(decoded, joint)
+        t, h0 = joint.t_ns, decoded[0][0]  # type: ignore[index]
+        if (int(joint.x.max()) >= self.camera.width or int(joint.y.max()) >= self.camera.height
+                or bool((t[1:] < t[:-1]).any())
+                or any(h.frame_id != h0.frame_id or h.width != h0.width or h.height != h0.height
+                       for h, _ in decoded)):  # type: ignore[misc]
+            return self._event_items(decoded, joint)
+        counts = [len(ev) for _, ev in decoded]  # type: ignore[misc]
+        st = self.stats  # as `_clean_events` counts each message
+        st.event_messages += len(counts)
+        st.empty_event_messages += counts.count(0)
+        st.events += len(joint)
+        if self.io_config.polarity_inverted:
+            joint = Events(joint.t_ns, joint.x, joint.y, (-joint.p).astype(np.int8))
+        batch = EventsBatch(h0.stamp_ns, tuple(h.stamp_ns for h, _ in decoded),  # type: ignore[misc]
+                            (0, *itertools.accumulate(counts)), h0.frame_id, h0.width, h0.height, joint)
+        return [("events_batch", batch), *[_IN_BATCH] * (len(raws) - 1)]
+
     def _event_group(self, raws: list[Any]) -> list[Any]:
         """The events messages `raws` that decode together, as `("events", chunk)`; the others None
-        (decoded one by one). The sensor and order checks of `_clean_events` are made once on all
-        of them when that gives each message's answer (a known sensor size; boundaries between
-        messages not compared)."""
-        decoded, joint = event_codecs.decode_event_arrays(raws, self.cdr)
+        (decoded one by one)."""
+        return self._event_items(*event_codecs.decode_event_arrays(raws, self.cdr))
+
+    def _event_items(self, decoded: list[Any], joint: Events) -> list[Any]:
+        """`_event_group` of `decode_event_arrays`' answer. The sensor and order checks of
+        `_clean_events` are made once on all of them when that gives each message's answer (a
+        known sensor size; boundaries between messages not compared)."""
         checked = False
         if self.camera is not None and len(joint):
             t = joint.t_ns

@@ -7,6 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from evproc.config import IoConfig
 from evproc.errors import InputError
 from evproc.io.reader import Log, TfTree, open_log
 from evproc.io.writer import LogWriter
@@ -181,11 +182,10 @@ def test_imu_and_odometry_read_in_batches_equal_one_by_one(tmp_path, monkeypatch
         _assert_items_equal(kind, a, b)
     # batches=True: each batch at its first sample's place, its samples those of one by one
     kinds_of = [k for k, _ in with_batches]
-    assert "imu_batch" in kinds_of and "odometry_batch" in kinds_of and len(with_batches) < len(expected) / 2
-    flat, first_at = [], []
+    assert {"imu_batch", "odometry_batch", "events_batch"} <= set(kinds_of) and len(with_batches) < len(expected) / 2
+    flat = []
     for kind, item in with_batches:
-        samples = item.samples() if kind.endswith("_batch") else [item]
-        first_at.append(len(flat))
+        samples = item.chunks() if kind == "events_batch" else item.samples() if kind.endswith("_batch") else [item]
         flat += [(kind.removesuffix("_batch"), s) for s in samples]
     for k in kinds:
         mine, theirs = [a for c, a in flat if c == k], [b for c, b in expected if c == k]
@@ -194,10 +194,14 @@ def test_imu_and_odometry_read_in_batches_equal_one_by_one(tmp_path, monkeypatch
             _assert_items_equal(k, a, b)
     others = [k for k, _ in expected if k == "events"]
     assert [k for k, _ in flat if k == "events"] == others
-    for (kind, item), at in zip(with_batches, first_at, strict=True):  # nothing logged after its first sample comes before it
-        if kind.endswith("_batch"):
-            place = next(i for i, (c, b) in enumerate(expected) if c == kind.removesuffix("_batch") and b.t_ns == int(item.t_ns[0]))
-            assert sum(c == "events" for c, _ in flat[:at]) == sum(c == "events" for c, _ in expected[:place])
+    # each item at its first message's place: the items in the order of their first messages
+    def key(kind, item):
+        if kind == "events_batch" or kind == "events":
+            return "events", int(item.stamp_ns)
+        return kind.removesuffix("_batch"), int(item.t_ns[0] if kind.endswith("_batch") else item.t_ns)
+    place = {key(c, b): i for i, (c, b) in enumerate(expected)}
+    places = [place[key(c, b)] for c, b in with_batches]
+    assert places == sorted(places) and len(set(places)) == len(places)
 
 
 def _assert_items_equal(kind, a, b):
@@ -210,10 +214,13 @@ def _assert_items_equal(kind, a, b):
 
 
 @pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
-@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted")])
+@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted"), ("overlap",)])
 def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
     """Events messages decoded together (`Log._event_group`): the chunks and the read counters are
-    those of one by one, with events outside the sensor or out of order in one message of a group."""
+    those of one by one, with events outside the sensor or out of order in one message of a group.
+    With `batches=True` (`events_batch`, `event_labels_batch`) the messages and their labels are
+    those of one by one too; a group with such a message, or with a message that starts before the
+    one before it ends, is not one batch."""
     path = tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag")
     rng = np.random.default_rng(9)
     with LogWriter(path, fmt) as w:
@@ -226,11 +233,16 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
                 x[0] = CAMERA.width + 3
             if k == 150 and "unsorted" in dirty and n > 1:
                 t = t[::-1].copy()
+            if k == 200 and "overlap" in dirty and n:
+                t[0] = 10**9 + 150 * 10**6  # before the messages before it end
             ev = Events(t, x, rng.integers(0, CAMERA.height, n).astype(np.uint16), np.ones(n, np.int8))
             w.write_events("/dvs/events", 10**9 + k * 10**6, "cam", CAMERA.width, CAMERA.height, ev)
+            w.write_labels("/ground_truth/event_labels", 10**9 + k * 10**6, "cam", (np.arange(n) + k).astype(np.uint16))
     with open_log(path) as log:
         got = list(log.iter_streams(["events"]))
         stats = log.stats
+        with_batches = list(log.iter_streams(["events", "event_labels"], batches=True))
+        assert log.stats == stats
     with open_log(path) as log:
         expected = []
         for topic, t_ns, raw in log._raw_messages([log.streams["events"]]):
@@ -239,6 +251,24 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
     assert ("outside" in dirty) == (stats.events_outside_sensor > 0)
     assert ("unsorted" in dirty) == (stats.events_unsorted_messages == 1)
     assert len(got) == len(expected) == 300
+    dirty_at = [k for k, what in ((100, "outside"), (150, "unsorted"), (200, "overlap")) if what in dirty]
+    chunks, labels = [], []
+    for kind, item in with_batches:
+        if kind == "events_batch":  # no dirty message in a batch
+            assert not {10**9 + k * 10**6 for k in dirty_at} & set(item.stamps_ns)
+        chunks += item.chunks() if kind == "events_batch" else [item] if kind == "events" else []
+        labels += item.items() if kind == "event_labels_batch" else [item] if kind == "event_labels" else []
+    kinds = {k for k, _ in with_batches}
+    assert {"events_batch", "event_labels_batch"} <= kinds and ("events" in kinds) == bool(dirty)
+    with open_log(path, IoConfig(polarity_inverted=True)) as log:  # inverted in batches too
+        p_inv = [item.events.p for _k, item in log.iter_streams(["events"], batches=True)]
+    np.testing.assert_array_equal(np.concatenate(p_inv), -np.concatenate([b.events.p for _, b in expected]))
+    assert len(chunks) == len(labels) == 300
+    for c, lab, (_, b) in zip(chunks, labels, expected, strict=True):
+        assert c.stamp_ns == lab.t_ns == b.stamp_ns
+        np.testing.assert_array_equal(lab.labels, (np.arange(b.message_events) + (b.stamp_ns - 10**9) // 10**6).astype(np.uint16))
+        if b.kept is None:
+            assert all(getattr(c.events, n).tobytes() == getattr(b.events, n).tobytes() for n in ("t_ns", "x", "y", "p"))
     for (_, a), (_, b) in zip(got, expected, strict=True):
         assert (a.stamp_ns, a.message_events) == (b.stamp_ns, b.message_events)
         assert (a.kept is None and b.kept is None) or np.array_equal(a.kept, b.kept)
