@@ -214,8 +214,9 @@ class DepthMotionCue:
         next window's, or a late repeat) is not compared again."""
         self.frames_compared = 0
 
-    def regions(self, frame: DepthPose) -> list[ApproachRegion]:
-        """Regions of `frame` (cached: windows sharing a depth frame get the same regions)."""
+    def regions(self, frame: DepthPose, found: list[ApproachRegion] | None = None) -> list[ApproachRegion]:
+        """Regions of `frame` (cached: windows sharing a depth frame get the same regions);
+        `found`: its regions from elsewhere (another process compared it), kept, not compared."""
         cached = self._found.get(frame.t_ns)
         if cached is not None:
             return cached
@@ -225,12 +226,13 @@ class DepthMotionCue:
             self._frames.popleft()
         for t in [t for t in self._found if frame.t_ns - t > keep_ns]:
             del self._found[t]
-        older = [f for f in self._frames if frame.t_ns - f.t_ns >= 0.5 * base_ns]
-        found: list[ApproachRegion] = []
-        if older:
-            prev = min(older, key=lambda f: abs(frame.t_ns - f.t_ns - base_ns))
-            found = approach_regions(frame, prev, self.rays, self.K_depth, self.cfg, self.D_depth)
-            self.frames_compared += 1
+        if found is None:
+            found = []
+            older = [f for f in self._frames if frame.t_ns - f.t_ns >= 0.5 * base_ns]
+            if older:
+                prev = min(older, key=lambda f: abs(frame.t_ns - f.t_ns - base_ns))
+                found = approach_regions(frame, prev, self.rays, self.K_depth, self.cfg, self.D_depth)
+                self.frames_compared += 1
         if not self._frames or frame.t_ns > self._frames[-1].t_ns:
             self._frames.append(frame)
         self._found[frame.t_ns] = found

@@ -18,7 +18,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -316,6 +316,9 @@ class CompensationPipeline:
         self.early_reader: EarlyReader | None = None
         """A reader process started before the log was opened (`reader_process.EarlyReader`), used
         by the next pass when it reads what this pipeline reads (`read_ahead_process`)."""
+        self.reader_work: Callable[[Window], Any] | None = None
+        """A later stage's work on each window, done in the reader process where one reads (its
+        result is the window's `from_reader`; `DetectionPipeline`: the depth-motion cue)."""
 
     @property
     def read_key(self) -> tuple[int, frozenset[str], SyncParams, bool]:
@@ -329,17 +332,25 @@ class CompensationPipeline:
         early, self.early_reader = self.early_reader, None
         if early is not None and self.cfg.read_ahead_process:
             self.reader_process = True
-            windows = early.windows(L, self.setup.kinds, self.sync)
+            windows = early.windows(L, self.setup.kinds, self.sync, self.reader_work)
             self.compensator.calib.model.lut_u  # noqa: B018 - built now, while the reader reads its first windows
             return windows
         self.reader_process = self.cfg.read_ahead_process and can_fork()
         if self.reader_process:
-            return read_ahead(L, self.setup.kinds, self.sync)
+            return read_ahead(L, self.setup.kinds, self.sync, self.reader_work)
         return self.sync.windows(L.iter_streams(self.setup.kinds, batches=True))
 
     def windows(self) -> Iterator[tuple[Window, str]]:
         """Synchronised windows (static events only with `static_only`) and their segment."""
         yield from self._prepared(self.source if self.source is not None else self.synchronised())
+
+    def prepared(self, w: Window) -> Window:
+        """`w` through the pipeline's own filters (`_prepared`), as its iteration sees it."""
+        return next(self._prepared(iter((w,))))[0]
+
+    def skips(self, w: Window) -> bool:
+        """Whether the iteration leaves `w` uncompensated (an IMU gap in a log with IMU)."""
+        return "imu" in self.setup.kinds and w.imu_gap
 
     def _prepared(self, source: Iterator[Window]) -> Iterator[tuple[Window, str]]:
         """The windows of `source` through the pipeline's own filters (static-only events, depth
@@ -362,13 +373,12 @@ class CompensationPipeline:
 
     def __iter__(self) -> Iterator[WindowResult]:
         st = self.stats
-        uses_imu = "imu" in self.setup.kinds
         uses_depth = "depth" in self.setup.kinds
         for w, segment in self.windows():
             st.windows += 1
             st.segments[segment] = st.segments.get(segment, 0) + 1
             omega_norm, speed = mean_gyro_norm(w), _speed(w)
-            if uses_imu and w.imu_gap:
+            if self.skips(w):
                 log.debug("window %d (%d ns): IMU gap, not compensated", w.index, w.t_end_ns)
                 st.windows_skipped_imu_gap += 1
                 yield WindowResult(w, segment, None, "imu_gap", omega_norm, speed)
@@ -558,6 +568,10 @@ class DetectionPipeline:
             self.notes.append("no /ground_truth/obstacles: every detection is scored as a false positive")
         self._alive: set[int] = set()
         self.depth_cue: DepthMotionCue | None = None
+        self._cue_key: tuple[Any, ...] | None = None
+        self._cue_owner: dict[int, bool] = {}
+        """(Reader process.) Recent depth frames by time: compared there (True) or here."""
+        self._cue_new_frames = 0
         self._depth_px_area = 1.0
         """Footprint of one depth pixel in event pixels, (fx·fy)_event / (fx·fy)_depth (`to_detection`)."""
         if det_cfg.depth_cue.enabled:
@@ -567,20 +581,68 @@ class DetectionPipeline:
             else:
                 self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K, plumb_bob(dcam))
                 self._depth_px_area = float(self.K[0, 0] * self.K[1, 1] / (dcam.K[0, 0] * dcam.K[1, 1]))
+                reg = setup.depth
+                self._cue_key = (det_cfg.depth_cue, *(np.asarray(a, float).tobytes() for a in (
+                    self.R_body_cam, self.t_body_cam, reg.R_event_depth, reg.t_event_depth_m, dcam.K)))
+                """What the cue's regions depend on besides the windows: a reader's regions made with
+                other settings (a shared read) are not used."""
+                self.compensation.reader_work = self._cue_in_reader
 
     def _camera_pose(self, odo: Odometry) -> tuple[np.ndarray, np.ndarray]:
         """(R_world_cam, p_world_cam) of the event camera from a body pose."""
         return odo.R_world_body @ self.R_body_cam, odo.p_world_m + odo.R_world_body @ self.t_body_cam
 
+    def _feeds_cue(self, w: Window) -> bool:
+        """Whether the iteration (`__iter__`) gives `w`'s depth frame to the cue: a window it
+        skips (IMU gap), or one with a pose (the others have no camera pose for its rectangles)."""
+        return self.compensation.skips(w) or w.odometry is not None
+
+    def _cue_in_reader(self, w: Window) -> tuple[Any, ...] | None:
+        """(In the reader process: `CompensationPipeline.reader_work`.) The cue on the window as
+        the iteration here sees it: every other new depth frame is compared there, the others
+        here (the cue's work split over both processes). → `("depth_cue", _cue_key, regions,
+        frames compared)` for a frame compared there, with `regions` None for one to compare
+        here; None for a window the iteration does not give the cue. Both processes see the
+        frames in the same order, and each keeps all of them (the older frame of a comparison)."""
+        w = self.compensation.prepared(w)
+        frame = self._depth_pose(w) if self._feeds_cue(w) else None
+        if frame is None or self.depth_cue is None:
+            return None
+        owner = self._cue_owner
+        if frame.t_ns not in owner:
+            self._cue_new_frames += 1
+            owner[frame.t_ns] = self._cue_new_frames % 2 == 1  # the first, third, ... there
+            while len(owner) > 16:  # (windows share a frame only with their neighbours)
+                del owner[next(iter(owner))]
+        if not owner[frame.t_ns]:
+            self.depth_cue.regions(frame, found=[])  # kept as an older frame; compared here
+            return ("depth_cue", self._cue_key, None, 0)
+        before = self.depth_cue.frames_compared
+        regions = self.depth_cue.regions(frame)
+        return ("depth_cue", self._cue_key, regions, self.depth_cue.frames_compared - before)
+
+    def _depth_pose(self, w: Window) -> DepthPose | None:
+        """The window's depth frame with the depth camera's pose in W at its time, for the cue;
+        None without the cue's registration, depth or the pose at the frame."""
+        reg, odo = self._registration, w.depth_odometry
+        if reg is None or w.depth is None or odo is None:
+            return None
+        R_wc_d, p_wc_d = self._camera_pose(odo)
+        return DepthPose(int(w.depth.t_ns), w.depth.depth_m, R_wc_d @ reg.R_event_depth,
+                         p_wc_d + R_wc_d @ reg.t_event_depth_m)
+
     def _cue_regions(self, w: Window) -> list[ApproachRegion]:
         """The depth-motion cue's regions of the window's depth frame (W), [] without the cue,
-        depth or the pose at the frame; each frame goes into the cue's buffer."""
-        cue, reg, odo = self.depth_cue, self._registration, w.depth_odometry
-        if cue is None or reg is None or w.depth is None or odo is None:
+        depth or the pose at the frame; each frame goes into the cue's buffer. A frame the
+        reader process compared (`_cue_in_reader`) comes with its regions."""
+        cue = self.depth_cue
+        frame = self._depth_pose(w) if cue is not None else None
+        if cue is None or frame is None:
             return []
-        R_wc_d, p_wc_d = self._camera_pose(odo)
-        frame = DepthPose(int(w.depth.t_ns), w.depth.depth_m, R_wc_d @ reg.R_event_depth,
-                          p_wc_d + R_wc_d @ reg.t_event_depth_m)
+        got = w.from_reader
+        if got is not None and got[0] == "depth_cue" and got[1] == self._cue_key and got[2] is not None:
+            self.stats.depth_cue_frames += got[3]
+            return cue.regions(frame, found=got[2])
         before = cue.frames_compared
         regions = cue.regions(frame)
         self.stats.depth_cue_frames += cue.frames_compared - before

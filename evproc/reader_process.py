@@ -304,11 +304,12 @@ class Shared:
         return Shared(SharedSlots(ctx, EVENT_SLOTS, EVENT_SLOT_BYTES, "window"), depth)
 
 
-def _window_state(w: Window, same_depth: bool, shared: Shared | None = None) -> tuple[Any, ...]:
+def _window_state(w: Window, same_depth: bool, shared: Shared | None = None, from_reader: Any = None) -> tuple[Any, ...]:
     """`w` as a flat tuple of plain values and packed arrays (`_window_from_state` undoes it):
     unpickling it costs a fraction of unpickling the dataclasses, whose `__setstate__` is Python
     code. The events and labels are in a shared slot when they fit one; the depth frame is `True`
-    when `same_depth` (the receiver has it from the window before)."""
+    when `same_depth` (the receiver has it from the window before); `from_reader` becomes the
+    received window's `from_reader`."""
     ev, obs = w.events, w.obstacles
     bulk = [ev.t_ns, ev.x, ev.y, ev.p] if w.labels is None else [ev.t_ns, ev.x, ev.y, ev.p, w.labels]
     at = shared.events.put(bulk) if shared is not None and shared.events is not None else None
@@ -318,7 +319,7 @@ def _window_state(w: Window, same_depth: bool, shared: Shared | None = None) -> 
             _odometry_state(w.odometry), w.segment,
             None if obs is None else (obs.t_ns, tuple((q.id, _packed(q.centre_world_m), q.radius_m,
                                                        _packed(q.velocity_world_m_s)) for q in obs.obstacles)),
-            _odometry_state(w.depth_odometry))
+            _odometry_state(w.depth_odometry), from_reader)
 
 
 def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None, shared: Shared | None = None) -> Window:
@@ -343,6 +344,7 @@ def _window_from_state(s: tuple[Any, ...], depth: DepthFrame | None, shared: Sha
         obstacles=None if obs is None else ObstacleSet(
             obs[0], tuple(Obstacle(q[0], _unpacked(q[1]), q[2], _unpacked(q[3])) for q in obs[1])),
         depth_odometry=_odometry_from_state(s[12]),
+        from_reader=s[13],
     )
 
 
@@ -371,28 +373,35 @@ class _SendHandler(logging.Handler):
         self.send(("log", record))
 
 
-def _reopened(L: Log, kinds: tuple[str, ...], sync: Synchronizer) -> tuple[Log, tuple[str, ...], Synchronizer]:
+Work = Callable[["Window"], Any]
+"""Work a pipeline does on each synchronised window in the reader process (`CompensationPipeline.
+reader_work`); its result travels with the window (`Window.from_reader`)."""
+
+
+def _reopened(L: Log, kinds: tuple[str, ...], sync: Synchronizer, work: Work | None
+              ) -> tuple[Log, tuple[str, ...], Synchronizer, Work | None]:
     """(In the child of `read_ahead`.) The parent's opened log through a handle of its own."""
     L.reopen_in_child()  # the parent's metadata (streams, calibration, types) as it is
-    return L, kinds, sync
+    return L, kinds, sync, work
 
 
-def _opened(path: Any, io_config: Any, make_pipeline: Callable[[Log], Any]) -> tuple[Log, tuple[str, ...], Synchronizer]:
+def _opened(path: Any, io_config: Any, make_pipeline: Callable[[Log], Any]
+            ) -> tuple[Log, tuple[str, ...], Synchronizer, Work | None]:
     """(In the child of `EarlyReader`.) The log opened here and the same pipeline built on it as
-    the parent builds: its streams and synchroniser (the parent checks they are its own)."""
+    the parent builds: its streams, synchroniser (the parent checks they are its own) and work."""
     from evproc.io.reader import open_log
     from evproc.pipeline import _reading
 
     L = open_log(path, io_config)
     comp = _reading(make_pipeline(L))
-    return L, tuple(sorted(comp.setup.kinds)), comp.sync
+    return L, tuple(sorted(comp.setup.kinds)), comp.sync, comp.reader_work
 
 
-def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer]], wfd: int, rfd: int,
-                 shared: Shared | None = None, send_spec: bool = False) -> None:
+def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer, Work | None]], wfd: int,
+                 rfd: int, shared: Shared | None = None, send_spec: bool = False) -> None:
     """The reader process: `setup()` (the log with a handle of its own, the streams to read, the
-    synchroniser), then synchronise, send windows, then its counters (first what it reads, with
-    `send_spec`)."""
+    synchroniser, the work on each window), then synchronise, send windows with the work's
+    results, then its counters (first what it reads, with `send_spec`)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
@@ -420,7 +429,7 @@ def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer]],
     try:
         handler.muted = True  # opening is deterministic: its warnings (damage) are the parent's too
         try:
-            L, kinds, sync = setup()
+            L, kinds, sync, work = setup()
         finally:
             handler.muted = False
         if send_spec:
@@ -430,7 +439,7 @@ def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer]],
             for w in sync.windows(L.iter_streams(kinds, batches=True)):
                 same = w.depth is not None and w.depth.t_ns == last_depth_ns
                 last_depth_ns = w.depth.t_ns if w.depth is not None else None
-                put(("window", _window_state(w, same, shared)))
+                put(("window", _window_state(w, same, shared, None if work is None else work(w))))
             put(("end", L.stats, L.damage, sync.stats))
     except BaseException as exc:  # noqa: BLE001 - sent to the parent, raised there
         cls = type(exc)
@@ -473,10 +482,11 @@ def _start(ctx: Any, args: tuple[Any, ...], rfd: int, wfd: int) -> Any:
     return proc
 
 
-def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Window]:
+def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer, work: Work | None = None) -> Iterator[Window]:
     """`sync.windows(L.iter_streams(kinds))`, produced by a forked process that reads the log
-    (`L.path`, `L.io_config`) on the other core. At the end, `L.stats`, `L.damage` and
-    `sync.stats` hold the reader's counters, as if it had run here; its errors are raised here."""
+    (`L.path`, `L.io_config`) on the other core, each window with `work(window)` done there as its
+    `from_reader`. At the end, `L.stats`, `L.damage` and `sync.stats` hold the reader's counters,
+    as if it had run here; its errors are raised here."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("fork")
@@ -484,7 +494,7 @@ def read_ahead(L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Win
     cam = L.depth_camera
     shared = Shared.create(ctx, 4 * cam.width * cam.height if "depth" in kinds and cam is not None else None)
     rfd, wfd = _pipe()
-    proc = _start(ctx, (functools.partial(_reopened, L, kinds, sync), wfd, rfd, shared), rfd, wfd)
+    proc = _start(ctx, (functools.partial(_reopened, L, kinds, sync, work), wfd, rfd, shared), rfd, wfd)
     return _windows(proc, rfd, shared, L, sync, None)
 
 
@@ -505,12 +515,13 @@ class EarlyReader:
                                  self.shared, True), self.rfd, wfd)
         self.taken = False
 
-    def windows(self, L: Log, kinds: Iterable[str], sync: Synchronizer) -> Iterator[Window]:
-        """As `read_ahead(L, kinds, sync)`, from this reader (once)."""
+    def windows(self, L: Log, kinds: Iterable[str], sync: Synchronizer, work: Work | None = None) -> Iterator[Window]:
+        """As `read_ahead(L, kinds, sync, work)`, from this reader (once; its work is that of the
+        pipeline it built, `work` that of a `read_ahead` in its place)."""
         if self.taken:
             raise RuntimeError("EarlyReader.windows: already taken")
         self.taken = True
-        return _windows(self.proc, self.rfd, self.shared, L, sync, tuple(sorted(kinds)))
+        return _windows(self.proc, self.rfd, self.shared, L, sync, tuple(sorted(kinds)), work)
 
     def close(self) -> None:
         """End the reader if its windows were never taken (an error before reading)."""
@@ -523,7 +534,7 @@ class EarlyReader:
 
 
 def _windows(proc: Any, rfd: int, shared: Shared, L: Log, sync: Synchronizer,
-             spec: tuple[str, ...] | None) -> Iterator[Window]:
+             spec: tuple[str, ...] | None, work: Work | None = None) -> Iterator[Window]:
     """The windows the reader process `proc` sends on `rfd` (first its `spec`, which must be
     `spec` and `sync`'s parameters, else it is ended and the log read as `read_ahead`)."""
     import select
@@ -567,7 +578,7 @@ def _windows(proc: Any, rfd: int, shared: Shared, L: Log, sync: Synchronizer,
                 if (msg[1], msg[2]) != (spec, sync.p):  # not what this pipeline reads: read it alone
                     logger.debug("early reader read %s with %s, not %s with %s", msg[1], msg[2], spec, sync.p)
                     proc.terminate()
-                    yield from read_ahead(L, spec or (), sync)
+                    yield from read_ahead(L, spec or (), sync, work)
                     return
             elif kind == "log":
                 record = msg[1]

@@ -76,6 +76,9 @@ class Window:
     """Pose/velocity at the depth frame's own time `depth.t_ns` (as `odometry`) when
     `SyncParams.depth_pose`, else None (also without depth or pose). The depth-motion cue compares
     depth frames through these poses."""
+    from_reader: Any = None
+    """What a pipeline had computed for this window in the reader process (its `reader_work`,
+    `reader_process`); None where the window was read in this process."""
 
 
 @dataclass

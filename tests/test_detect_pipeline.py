@@ -3,6 +3,8 @@ synthetic log with a known moving ball."""
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 
 import numpy as np
@@ -237,6 +239,50 @@ def test_depth_cue_keeps_its_history_through_windows_skipped_for_an_imu_gap(ball
         results = list(pipe)
     assert all(r.perception is None for r in results) and pipe.stats.windows_detected == 0
     assert pipe.stats.depth_cue_frames >= 3  # compared, although no window was detected
+
+
+def _cue_pipeline(L, read_ahead_process: bool) -> DetectionPipeline:
+    from evproc.config import DepthCueConfig
+
+    return DetectionPipeline(L, CompensationConfig(read_ahead_process=read_ahead_process),
+                             DetectionConfig(depth_cue=DepthCueConfig(enabled=True)), "nonlinear")
+
+
+def _cue_outputs(results: list) -> list:
+    return [(r.perception.result.detections, [None if loc is None else loc.p_world_m.tolist()
+                                              for loc in r.perception.located]) for r in results]
+
+
+@pytest.mark.fork_first
+def test_depth_cue_shares_its_frames_with_the_reader_process(ball_log):
+    """With a reader process, every other new depth frame is compared there and comes with its
+    regions (`DetectionPipeline._cue_in_reader`), the others here: the same detections, 3D and
+    counts as reading here, with part of the comparisons made here."""
+    with open_log(ball_log) as L:
+        here = _cue_pipeline(L, read_ahead_process=False)
+        expected = _cue_outputs(list(here))
+    with open_log(ball_log) as L:
+        split = _cue_pipeline(L, read_ahead_process=True)
+        got = _cue_outputs(list(split))
+    assert split.compensation.reader_process
+    assert split.stats.detections_depth_cue == here.stats.detections_depth_cue >= 1
+    assert got == expected
+    assert split.stats.depth_cue_frames == here.stats.depth_cue_frames == here.depth_cue.frames_compared >= 3
+    assert 0 < split.depth_cue.frames_compared < split.stats.depth_cue_frames  # the rest: there
+
+
+def test_depth_cue_regions_made_with_other_settings_are_not_used(ball_log):
+    """A window whose reader-made regions carry another key (a read shared by pipelines with other
+    settings) is compared here as if it had none."""
+    with open_log(ball_log) as L:
+        here = _cue_pipeline(L, read_ahead_process=False)
+        expected = _cue_outputs(list(here))
+        windows = list(_cue_pipeline(L, read_ahead_process=False).compensation.synchronised())
+        other = _cue_pipeline(L, read_ahead_process=False)
+        other.compensation.source = iter([dataclasses.replace(w, from_reader=("depth_cue", ("other",), [], 7))
+                                          for w in windows])
+        assert _cue_outputs(list(other)) == expected
+    assert other.stats.depth_cue_frames == here.stats.depth_cue_frames
 
 
 def test_batch_windows_with_a_last_batch_of_one_event(ball_log):
