@@ -6,8 +6,8 @@ Streaming: input is an iterator of `(kind, item)` in log-time order as produced 
 `event_labels`, and `imu_batch` / `odometry_batch` / `events_batch` / `event_labels_batch` from
 `iter_streams(..., batches=True)`: a batch counts as its first sample's (or message's) time, its
 later samples are buffered early; an events batch waits for the labels of all its messages, else,
-when they are overdue, goes on message by message; others are ignored). Memory is bounded by the event rate times (window length + lookahead), not by the log
-length.
+when they are overdue, goes on message by message; others are ignored). Memory is bounded by the
+event rate times (window length + lookahead), not by the log length.
 
 Windows: by `Δt` (`window_ns`), tiling time from the first event, `[t0 + kΔt, t0 + (k+1)Δt)`,
 `t_end_ns = t0 + (k+1)Δt`; empty windows inside the stream are emitted too (zero events). Or by `N`
@@ -398,7 +398,7 @@ class Synchronizer:
         if all(lab is not None and lab.labels.shape[0] == o[i + 1] - o[i] for i, lab in enumerate(labs)):
             self._unlabelled.popleft()
             for s in stamps:
-                del self._labels[s]
+                self._labels.pop(s, None)  # (stamps increase: each once)
             labels = np.concatenate([lab.labels for lab in labs]).astype(np.uint16, copy=False)  # type: ignore[union-attr]
             self._add_events(batch.events, labels)
             for old in [k for k in self._labels if k < stamps[-1]]:  # as after each of its messages

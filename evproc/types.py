@@ -100,7 +100,7 @@ class EventsBatch:
     """Consecutive events messages of one topic as one item (`Log.iter_streams(..., batches=True)`):
     their events joined (`events`, sorted by time across the messages too, every event inside the
     sensor: nothing dropped or reordered), message i's being `events[offsets[i]:offsets[i + 1]]`,
-    its header stamp `stamps_ns[i]`. `stamp_ns`: the first message's."""
+    its header stamp `stamps_ns[i]` (increasing). `stamp_ns`: the first message's."""
 
     stamp_ns: int
     stamps_ns: tuple[int, ...]

@@ -672,10 +672,10 @@ class Log:
 
     def _event_batch_group(self, raws: list[Any]) -> list[Any]:
         """`_event_group` as one `("events_batch", EventsBatch)` at the first message, the others
-        taken by it (`_IN_BATCH`), when every message decodes with the same frame id and size and
-        `_clean_events` would change none of them: every event inside the known sensor, in time
-        order across the messages too (a `Synchronizer` then cuts the joint events as it would
-        cut them message by message); else as `_event_group`."""
+        taken by it (`_IN_BATCH`), when every message decodes with the same frame id and size, the
+        stamps increase and `_clean_events` would change none of them: every event inside the
+        known sensor, in time order across the messages too (a `Synchronizer` then cuts the joint
+        events as it would cut them message by message); else as `_event_group`."""
         decoded, joint = event_codecs.decode_event_arrays(raws, self.cdr)
         if len(decoded) < 2 or self.camera is None or not len(joint) or any(d is None for d in decoded):
             return self._event_items(decoded, joint)
@@ -685,6 +685,9 @@ class Log:
                 or any(h.frame_id != h0.frame_id or h.width != h0.width or h.height != h0.height
                        for h, _ in decoded)):  # type: ignore[misc]
             return self._event_items(decoded, joint)
+        stamps = tuple(h.stamp_ns for h, _ in decoded)  # type: ignore[misc]
+        if any(a >= b for a, b in zip(stamps, stamps[1:])):  # (labels are found by stamp)
+            return self._event_items(decoded, joint)
         counts = [len(ev) for _, ev in decoded]  # type: ignore[misc]
         st = self.stats  # as `_clean_events` counts each message
         st.event_messages += len(counts)
@@ -692,8 +695,8 @@ class Log:
         st.events += len(joint)
         if self.io_config.polarity_inverted:
             joint = Events(joint.t_ns, joint.x, joint.y, (-joint.p).astype(np.int8))
-        batch = EventsBatch(h0.stamp_ns, tuple(h.stamp_ns for h, _ in decoded),  # type: ignore[misc]
-                            (0, *itertools.accumulate(counts)), h0.frame_id, h0.width, h0.height, joint)
+        batch = EventsBatch(h0.stamp_ns, stamps, (0, *itertools.accumulate(counts)), h0.frame_id, h0.width,
+                            h0.height, joint)
         return [("events_batch", batch), *[_IN_BATCH] * (len(raws) - 1)]
 
     def _event_group(self, raws: list[Any]) -> list[Any]:

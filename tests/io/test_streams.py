@@ -214,7 +214,7 @@ def _assert_items_equal(kind, a, b):
 
 
 @pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
-@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted"), ("overlap",)])
+@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted"), ("overlap",), ("repeat",)])
 def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
     """Events messages decoded together (`Log._event_group`): the chunks and the read counters are
     those of one by one, with events outside the sensor or out of order in one message of a group.
@@ -236,8 +236,10 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
             if k == 200 and "overlap" in dirty and n:
                 t[0] = 10**9 + 150 * 10**6  # before the messages before it end
             ev = Events(t, x, rng.integers(0, CAMERA.height, n).astype(np.uint16), np.ones(n, np.int8))
-            w.write_events("/dvs/events", 10**9 + k * 10**6, "cam", CAMERA.width, CAMERA.height, ev)
-            w.write_labels("/ground_truth/event_labels", 10**9 + k * 10**6, "cam", (np.arange(n) + k).astype(np.uint16))
+            stamp = 10**9 + (k - 1 if k == 250 and "repeat" in dirty else k) * 10**6  # (the one before's stamp)
+            w.write_events("/dvs/events", stamp, "cam", CAMERA.width, CAMERA.height, ev)
+            if not (k == 250 and "repeat" in dirty):
+                w.write_labels("/ground_truth/event_labels", stamp, "cam", (np.arange(n) + k).astype(np.uint16))
     with open_log(path) as log:
         got = list(log.iter_streams(["events"]))
         stats = log.stats
@@ -251,7 +253,7 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
     assert ("outside" in dirty) == (stats.events_outside_sensor > 0)
     assert ("unsorted" in dirty) == (stats.events_unsorted_messages == 1)
     assert len(got) == len(expected) == 300
-    dirty_at = [k for k, what in ((100, "outside"), (150, "unsorted"), (200, "overlap")) if what in dirty]
+    dirty_at = [k for k, what in ((100, "outside"), (150, "unsorted"), (200, "overlap"), (249, "repeat")) if what in dirty]
     chunks, labels = [], []
     for kind, item in with_batches:
         if kind == "events_batch":  # no dirty message in a batch
@@ -263,12 +265,14 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
     with open_log(path, IoConfig(polarity_inverted=True)) as log:  # inverted in batches too
         p_inv = [item.events.p for _k, item in log.iter_streams(["events"], batches=True)]
     np.testing.assert_array_equal(np.concatenate(p_inv), -np.concatenate([b.events.p for _, b in expected]))
-    assert len(chunks) == len(labels) == 300
-    for c, lab, (_, b) in zip(chunks, labels, expected, strict=True):
-        assert c.stamp_ns == lab.t_ns == b.stamp_ns
-        np.testing.assert_array_equal(lab.labels, (np.arange(b.message_events) + (b.stamp_ns - 10**9) // 10**6).astype(np.uint16))
+    for c, (_, b) in zip(chunks, expected, strict=True):
+        assert c.stamp_ns == b.stamp_ns
         if b.kept is None:
             assert all(getattr(c.events, n).tobytes() == getattr(b.events, n).tobytes() for n in ("t_ns", "x", "y", "p"))
+    labelled = [b for k, (_, b) in enumerate(expected) if not (k == 250 and "repeat" in dirty)]
+    for lab, b in zip(labels, labelled, strict=True):
+        assert lab.t_ns == b.stamp_ns
+        np.testing.assert_array_equal(lab.labels, (np.arange(b.message_events) + (b.stamp_ns - 10**9) // 10**6).astype(np.uint16))
     for (_, a), (_, b) in zip(got, expected, strict=True):
         assert (a.stamp_ns, a.message_events) == (b.stamp_ns, b.message_events)
         assert (a.kept is None and b.kept is None) or np.array_equal(a.kept, b.kept)
