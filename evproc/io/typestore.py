@@ -4,12 +4,15 @@ The bundled definitions (`msgdefs/pkg__Type.msg`) cover the event and ground-tru
 rosbags does not ship (and `tf2_msgs/TFMessage`, missing from its ROS 1 store). Definitions
 embedded in a log are used by the readers, alone when they define all of the log's types
 (`typestore_for_log`). `msgdefs/reference/ros{1,2}/` holds copies of rosbags' Noetic and Humble
-definitions of the types evproc's fast codecs assume (`reference_types`).
+definitions of the types evproc's fast codecs assume (`reference_types`); `msgdefs/reference/
+known.json` the parse of the bundled definitions and of those evproc's writers embed, so that
+neither is parsed again in each process (`bundled_types`, `known_definition`).
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
 import re
 from collections.abc import Iterable, Mapping
@@ -43,10 +46,17 @@ def _parse_folder(folder: Any) -> dict[str, object]:
     return types
 
 
+def bundled_folder() -> Any:
+    """`msgdefs/`: the bundled definitions (`pkg__Type.msg`)."""
+    return resources.files("evproc.io").joinpath("msgdefs")
+
+
 @functools.cache
 def bundled_types() -> Mapping[str, object]:
-    """Field definitions of the bundled `.msg` files, keyed `pkg/msg/Type` (parsed once, read-only)."""
-    return MappingProxyType(_parse_folder(resources.files("evproc.io").joinpath("msgdefs")))
+    """Field definitions of the bundled `.msg` files, keyed `pkg/msg/Type` (read-only): their parse,
+    as `tools/msgdefs_reference.py` wrote it into `msgdefs/reference/known.json` (tests check it
+    equals the parse of the files; parsing them takes ~6 ms)."""
+    return MappingProxyType(fielddefs_from_json(_known()["bundled"]))
 
 
 def reference_folder(ros_version: int) -> Any:
@@ -190,13 +200,54 @@ def _types_from_msg(text: str, msgtype: str) -> dict[str, object]:
     return dict(make_typesdict(messages))
 
 
+def definition_key(msgtype: str, text: str) -> str:
+    """The key of an embedded definition in `known.json`: SHA-256 of the type's name and text."""
+    return hashlib.sha256(f"{msgtype}\n{text}".encode()).hexdigest()
+
+
+@functools.cache
+def _known() -> Mapping[str, Any]:
+    import json
+
+    return json.loads(resources.files("evproc.io").joinpath("msgdefs", "reference", "known.json").read_text())
+
+
+def generated_definitions(typestore: Typestore, ros_version: int) -> dict[str, str]:
+    """The definition `typestore` generates (as evproc's writers embed it, `ros_version` 1 or 2)
+    for each type evproc reads fast or bundles, by type name: the texts of `known.json`."""
+    from evproc.io.std_codecs import REFERENCE_TYPES
+
+    names = sorted({*REFERENCE_TYPES, *(n for n in _parse_folder(bundled_folder()) if "/msg/" in n)})
+    return {n: typestore.generate_msgdef(n, ros_version=ros_version)[0] for n in names}
+
+
+def known_definition(msgtype: str, text: str, encoding: str) -> dict[str, object] | None:
+    """`parse_embedded`'s answer for a definition evproc's writers embed (`msgdefs/reference/
+    known.json`, written by `tools/msgdefs_reference.py` from rosbags' parse of the texts its
+    stores generate; tests check they are still those texts and that parse), else None."""
+    known = _known().get(encoding)
+    names = None if known is None else known["texts"].get(definition_key(msgtype, text))
+    if names is None:
+        return None
+    return fielddefs_from_json({n: known["types"][n] for n in names})
+
+
 def parse_embedded(msgtype: str, text: str, encoding: str) -> dict[str, object]:
     """Parse a log-embedded definition (`ros1msg`/`ros2msg` text with `MSG:` sections, or `ros2idl`).
 
     `ros2idl` schemas (as `ros2 bag record` writes them) hold one `IDL: pkg/msg/Type` section per
     type, separated by lines of `=`, with `#include` lines that name the other sections: each
-    section is parsed on its own, without its includes.
+    section is parsed on its own, without its includes. A definition evproc's writers embed is
+    not parsed: its parse is read (`known_definition`; parsing a log's ~10 takes ~12 ms).
     """
+    known = known_definition(msgtype, text, encoding)
+    if known is not None:
+        return known
+    return parse_definition(msgtype, text, encoding)
+
+
+def parse_definition(msgtype: str, text: str, encoding: str) -> dict[str, object]:
+    """`parse_embedded` by rosbags' parsers."""
     if encoding != "ros2idl":
         return _types_from_msg(text, msgtype)
     types: dict[str, object] = {}

@@ -127,3 +127,62 @@ def test_definitions_parsed_message_by_message_equal_rosbags_whole_parse():
         else:
             assert _types_from_msg(broken, "nav_msgs/msg/Odometry") == whole
     assert raised >= 3
+
+
+def test_the_known_parse_of_the_bundled_definitions_is_their_parse():
+    """`bundled_types` (read from `known.json`) is the parse of the bundled `.msg` files; if this
+    fails, run `python tools/msgdefs_reference.py`."""
+    from evproc.io.typestore import _parse_folder, bundled_folder, bundled_types
+
+    parsed = _parse_folder(bundled_folder())
+    assert dict(bundled_types()) == parsed and len(parsed) >= 8
+    assert repr(sorted(bundled_types().items())) == repr(sorted(parsed.items()))
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_the_definitions_evproc_writes_are_known_with_rosbags_parse(version):
+    """Each definition the stores generate for the types evproc writes (`generated_definitions`)
+    is in `known.json` with rosbags' parse of its text, and an unknown text is parsed; if this
+    fails after a rosbags update, run `python tools/msgdefs_reference.py`."""
+    from evproc.io.typestore import (
+        generated_definitions,
+        known_definition,
+        parse_definition,
+        parse_embedded,
+        ros1_typestore,
+        ros2_typestore,
+    )
+
+    texts = generated_definitions(ros1_typestore() if version == 1 else ros2_typestore(), version)
+    assert {"dvs_msgs/msg/EventArray", "evproc_msgs/msg/EventLabels", "nav_msgs/msg/Odometry"} <= set(texts)
+    encoding = f"ros{version}msg"
+    for msgtype, text in texts.items():
+        known = known_definition(msgtype, text, encoding)
+        assert known is not None, msgtype
+        parsed = parse_definition(msgtype, text, encoding)
+        assert known == parsed and repr(sorted(known.items())) == repr(sorted(parsed.items())), msgtype
+    text = texts["nav_msgs/msg/Odometry"]
+    assert known_definition("nav_msgs/msg/Odometry", text + "\n", encoding) is None
+    assert known_definition("nav_msgs/msg/Odometry", text, "ros2idl") is None
+    changed = text.replace("float64 x", "float32 x", 1)
+    assert known_definition("nav_msgs/msg/Odometry", changed, encoding) is None
+    assert parse_embedded("nav_msgs/msg/Odometry", changed, encoding) == parse_definition("nav_msgs/msg/Odometry", changed, encoding)
+    assert parse_embedded("nav_msgs/msg/Odometry", changed, encoding) != parse_embedded("nav_msgs/msg/Odometry", text, encoding)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1", "rosbag2"])
+def test_logs_evproc_writes_are_opened_without_parsing_a_definition(tmp_path, fmt, monkeypatch):
+    """Every definition a `LogWriter` embeds is known (`known_definition`): opening such a log
+    parses none."""
+    from evproc.io import typestore
+
+    content = make_content(seed=4, messages_n=3, per_message=10)
+    path = write_with_evproc(tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag" if fmt == "rosbag1" else "b"), fmt, content)
+    parsed = []
+    real = typestore.parse_definition
+    monkeypatch.setattr(typestore, "parse_definition", lambda *a: parsed.append(a[0]) or real(*a))
+    with open_log(path) as log:
+        assert {t.definition_encoding for t in log.topics.values() if t.definition} == {"ros1msg" if fmt == "rosbag1" else "ros2msg"}
+        assert len([t for t in log.topics.values() if t.definition]) >= 4
+        log.typestore  # noqa: B018 - its store too
+    assert parsed == []
