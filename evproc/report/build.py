@@ -3,7 +3,9 @@ self-contained index.html, the figures, every stage's CSVs and metrics, config.y
 
 Stages per log (each in its own sub-folder, written by the stage's own command code): compensate
 (all methods, density tables, images), detect (when the log has events; metrics with ground
-truth), plan (open-loop replay of the tracks, when the log has a pose stream). Once per report:
+truth), detect again with the depth-motion cue (`detect_depth_cue/`, when the log has depth and a
+pose stream and the configuration does not turn the cue on already), plan (open-loop replay of
+the paper's tracks, when the log has a pose stream). Once per report:
 the closed-loop planner benchmark for the paper's Fig. 7d (APF against roll) and Fig. 8 (two
 balls). Each stage's wall time is measured for the runtime table.
 """
@@ -42,6 +44,8 @@ class LogSection:
     timings: dict[str, float] = field(default_factory=dict)
     density_table: list[dict[str, str]] = field(default_factory=list)
     metrics: dict[str, Any] | None = None
+    metrics_depth_cue: dict[str, Any] | None = None
+    """Metrics of the second detection run, with the depth-motion cue (`_depth_cue_config`)."""
     notes: list[str] = field(default_factory=list)
 
 
@@ -226,6 +230,9 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
                 _save(fig, base / "fig_compensation_detections.png")
                 doc.image(f"{rel}fig_compensation_detections.png",
                           "One window compensated by each method, with its detections (red rectangles) (the paper's Fig. 4).")  # fmt: skip
+        cue_cfg = _depth_cue_config(log_path, cfg)
+        if cue_cfg is not None:
+            _depth_cue_section(log_path, cue_cfg, base, rel, sec, doc, echo, pose, obstacles)
         if tracks and len(pose["t_ns"]):
             from evproc.cli.plan import _open_loop
 
@@ -241,6 +248,63 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
         doc.heading(2, "UAV motion (Fig. 7a–c)")
         doc.image(f"{rel}fig_trajectory.png", "UAV trajectory, position and orientation against time; obstacles dotted.")
     return sec
+
+
+def _depth_cue_config(log_path: Path, cfg: Config) -> Config | None:
+    """`cfg` with the depth-motion cue on, for a second detection run beside the paper's; None
+    when `cfg` has it on already or the log has no depth or pose stream (the cue needs both)."""
+    import dataclasses
+
+    from evproc.io.reader import open_log
+
+    if cfg.detection.depth_cue.enabled:
+        return None
+    with open_log(log_path, cfg.io) as L:
+        if not {"depth", "odometry"} <= set(L.streams):
+            return None
+    det = dataclasses.replace(cfg.detection, depth_cue=dataclasses.replace(cfg.detection.depth_cue, enabled=True))
+    return dataclasses.replace(cfg, detection=det)
+
+
+def _headline(m: dict[str, Any]) -> list[Any]:
+    """The comparison table's cells of one run's metrics: within-range precision and recall,
+    false detections per s, median position error, first detection range, warning times."""
+    near, per = m.get("object_within_range", {}), m.get("per_obstacle", {})
+    warn = [v.get("collision_warning_time_before_closest_approach_s") for v in per.values()]
+    return [near.get("precision"), near.get("recall"), m["object"]["false_per_s"], m["position_error_m"]["median"],
+            m["first_detection_range_m"], " / ".join("–" if w is None else f"{w:.2f}" for w in warn) or "–"]
+
+
+def _depth_cue_section(log_path: Path, cfg: Config, base: Path, rel: str, sec: LogSection, doc: Document,
+                       echo: Callable[[str], None], pose: dict[str, np.ndarray],
+                       obstacles: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+    """The detection again with the depth-motion cue (`detect --depth-cue`, beyond the paper) into
+    `detect_depth_cue/`, with a table beside the paper's run and its Fig. 6."""
+    import json
+
+    from evproc.cli import detect as detect_cli
+
+    echo(f"{log_path.name}: detect --depth-cue")
+    out = base / "detect_depth_cue"
+    _timed(sec.timings, "detect (depth cue)", lambda: detect_cli.run_detect(log_path, cfg, DETECT_METHOD, out, True, stdout=False))
+    dets, tracks = _read_csv(out / "detections.csv"), _read_csv(out / "tracks.csv")
+    doc.heading(2, "Detection with the depth-motion cue")
+    n_depth = sum(r.get("source") == "depth" for r in dets)
+    doc.para(f"The same detection with the depth-motion cue (`evproc detect --depth-cue`, beyond the paper: "
+             f"depth frames that come closer than the UAV's motion explains): {len(dets)} detections "
+             f"({n_depth} from depth), {len({r['track_id'] for r in tracks})} tracks.")
+    if (out / "metrics.json").exists():
+        sec.metrics_depth_cue = json.loads((out / "metrics.json").read_text())
+        rng = sec.metrics_depth_cue["object_within_range"]["range_m"]
+        cols = ["detection", f"precision (≤ {rng:g} m)", f"recall (≤ {rng:g} m)", "false/s", "position error (m)",
+                "first detection (m)", "warning before closest approach (s)"]
+        rows = [["the paper's", *_headline(sec.metrics)]] if sec.metrics else []
+        doc.table(cols, [*rows, ["with the depth-motion cue", *_headline(sec.metrics_depth_cue)]])
+    cam = _camera_size(log_path, cfg)
+    _save(_detection_figure(dets, tracks, pose, obstacles, cam[0], cam[1], f"{log_path.name}, depth-motion cue"),
+          base / "fig_detections_depth_cue.png")
+    doc.image(f"{rel}fig_detections_depth_cue.png", "2D detections (a) and 3D tracks against ground truth (b, c), "
+              "with the depth-motion cue.")
 
 
 def _camera_size(log_path: Path, cfg: Config) -> tuple[int, int]:
@@ -329,10 +393,12 @@ def _combined(doc: Document, sections: list[LogSection], methods: list[str]) -> 
         for r in s.density_table:
             rows.append([s.name, r.get("segment"), *[r.get(m, "") for m in methods]])
     doc.table(["log", "segment", *methods], rows)
-    with_metrics = [s for s in sections if s.metrics]
-    if with_metrics:
-        keys = ["object.precision", "object.recall", "object.false_per_s", "position_error_m.median"]
-        doc.table(["log", *keys], [[s.name, *[_flatten(s.metrics).get(k) for k in keys]] for s in with_metrics])
+    keys = ["object.precision", "object.recall", "object.false_per_s", "position_error_m.median"]
+    rows = [[s.name, "the paper's", *[_flatten(s.metrics).get(k) for k in keys]] for s in sections if s.metrics]
+    rows += [[s.name, "with the depth-motion cue", *[_flatten(s.metrics_depth_cue).get(k) for k in keys]]
+             for s in sections if s.metrics_depth_cue]
+    if rows:
+        doc.table(["log", "detection", *keys], rows)
 
 
 def _runtime(doc: Document, sections: list[LogSection], extra: dict[str, float], root: Path) -> None:

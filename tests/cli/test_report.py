@@ -42,6 +42,42 @@ def test_report_has_every_part(report_dir):
         assert 300 <= width <= 4000 and 200 <= height <= 4000, (ref, width, height)  # of a sensible size
 
 
+def test_report_compares_the_paper_s_detection_with_the_depth_cue(tmp_path):
+    """On a log with a ball coming closer, depth and odometry: a second detection run with the
+    depth-motion cue (its detections from depth counted in the text), and a table of both runs'
+    headline metrics, cell for cell those of their metrics.json."""
+    import csv
+    import json
+
+    from evproc.report.document import _cell
+    from tests.test_detect_pipeline import write_ball_log
+
+    report_dir = tmp_path / "rep"
+    code, _, err = run("report", write_ball_log(tmp_path / "ball.mcap"), "--out", report_dir, "--plan-seeds", "0")
+    assert code == 0, err
+    for name in ("detect/metrics.json", "detect_depth_cue/metrics.json", "detect_depth_cue/detections.csv",
+                 "detect_depth_cue/config.yaml", "fig_detections_depth_cue.png"):
+        assert (report_dir / name).exists(), name
+    assert "enabled: true" in (report_dir / "detect_depth_cue" / "config.yaml").read_text()
+    md = (report_dir / "index.md").read_text()
+    assert "## Detection with the depth-motion cue" in md
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in md.splitlines() if line.startswith(("| the paper's", "| with the depth-motion cue"))}
+    assert set(rows) == {"the paper's", "with the depth-motion cue"}
+    for label, folder in (("the paper's", "detect"), ("with the depth-motion cue", "detect_depth_cue")):
+        m = json.loads((report_dir / folder / "metrics.json").read_text())
+        near = m["object_within_range"]
+        assert rows[label][:5] == [_cell(v) for v in (near["precision"], near["recall"], m["object"]["false_per_s"],
+                                                       m["position_error_m"]["median"], m["first_detection_range_m"])]
+    assert "detect (depth cue)" in md  # its time in the runtime table
+    sources = {}
+    for folder in ("detect", "detect_depth_cue"):
+        with (report_dir / folder / "detections.csv").open() as fh:
+            sources[folder] = [r["source"] for r in csv.DictReader(fh)]
+    assert "depth" not in sources["detect"] and sources["detect_depth_cue"].count("depth") >= 1
+    assert f"{len(sources['detect_depth_cue'])} detections ({sources['detect_depth_cue'].count('depth')} from depth)" in md
+
+
 def test_html_is_self_contained(report_dir):
     html = (report_dir / "index.html").read_text()
     srcs = re.findall(r"src='([^']*)'", html)
