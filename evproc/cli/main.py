@@ -108,7 +108,9 @@ def keep_freed_memory() -> bool:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Run the CLI and map errors to exit codes (SIGTERM: cleaned up, exit 143)."""
+    """Run the CLI and map errors to exit codes (SIGTERM: cleaned up, exit 143). Run as the
+    console script (`argv` None), the process then ends without the interpreter's teardown
+    where nothing else runs in it (`end_now`)."""
     import signal
 
     for name in ONE_THREAD_ENV:  # read when numpy and cv2 are first imported, which is later
@@ -117,9 +119,41 @@ def main(argv: list[str] | None = None) -> None:
 
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        _main(argv)
+        _main(argv)  # (always ends in SystemExit)
+    except SystemExit as exc:
+        if argv is None:
+            signal.signal(signal.SIGTERM, previous)
+            end_now(exc.code)
+        raise
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def end_now(code: object) -> None:
+    """End the process with `code` (as `SystemExit` would: None 0, a text on stderr and 1) at once,
+    without the interpreter's teardown of its modules and objects (~45 ms of `evproc detect`,
+    whose outputs are all written and moved into place by then): stdout, stderr and the logging
+    handlers are flushed first. Returns, for the usual exit, where another thread or a child
+    process still runs (a Dask cluster, say), which the teardown may have to wait for."""
+    import threading
+
+    mp = sys.modules.get("multiprocessing")
+    if threading.active_count() > 1 or (mp is not None and mp.active_children()):
+        return
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:
+        print(code, file=sys.stderr)
+        status = 1
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said there
+            pass
+    os._exit(status)
 
 
 def _main(argv: list[str] | None) -> None:

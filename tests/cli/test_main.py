@@ -49,3 +49,45 @@ def test_glibc_environment_variables_take_precedence() -> None:
     env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "131072"}
     applied, _ = _faults_per_round("keep", env)
     assert applied == "False"
+
+
+CONSOLE = "import sys; sys.argv[0] = 'evproc'; from evproc.cli.main import main; main()"
+
+
+def test_the_console_script_ends_without_teardown_with_its_output_and_code(tmp_path) -> None:
+    """Run as the console script, `main` ends the process at once (`end_now`): the whole of its
+    stdout arrives (a JSON document), with the exit codes of `SystemExit` (0, 2 usage, 3 bad
+    input), and no atexit handler runs (the teardown is skipped)."""
+    import json
+
+    from tests.synthetic_logs import make_content, write_with_evproc
+
+    log = write_with_evproc(tmp_path / "log.mcap", "mcap", make_content(seed=1, messages_n=4, per_message=20))
+    probe = "import atexit; atexit.register(lambda: print('teardown', flush=True)); " + CONSOLE
+    ok = subprocess.run([sys.executable, "-c", probe, "info", str(log), "--json"], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["format"] == "mcap" and "teardown" not in ok.stdout
+    bad = subprocess.run([sys.executable, "-c", probe, "info", str(tmp_path / "missing.mcap")], capture_output=True, text=True)
+    assert bad.returncode == 3 and bad.stderr.startswith("evproc: error: ") and "teardown" not in bad.stdout
+    usage = subprocess.run([sys.executable, "-c", probe, "info", "--bogus"], capture_output=True, text=True)
+    assert usage.returncode == 2 and "No such option" in usage.stderr
+
+
+def test_end_now_leaves_the_exit_to_python_while_another_thread_runs() -> None:
+    """With another thread alive (a Dask client, say) `end_now` returns, and the process exits as
+    usual; a text code goes to stderr with status 1, as `SystemExit` does."""
+    import threading
+
+    from evproc.cli.main import end_now
+
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        assert end_now(0) is None  # (it would have ended this test process otherwise)
+    finally:
+        stop.set()
+        t.join()
+    text = subprocess.run([sys.executable, "-c", "from evproc.cli.main import end_now; end_now('a message')"],
+                          capture_output=True, text=True)
+    assert text.returncode == 1 and text.stderr.strip() == "a message"
