@@ -662,9 +662,12 @@ class Log:
 
     def _labels_batch_group(self, raws: list[Any]) -> list[Any]:
         """`_labels_group` as one `("event_labels_batch", LabelsBatch)` at the first message, the
-        others taken by it (`_IN_BATCH`), when every message decodes; else as `_labels_group`."""
+        others taken by it (`_IN_BATCH`), when every message decodes and the stamps increase (a
+        `Synchronizer` finds labels by stamp: two of one batch with the same stamp would be one);
+        else as `_labels_group`."""
         got = event_codecs.decode_labels_many(raws, self.cdr)
-        if len(got) < 2 or any(d is None for d in got):
+        if (len(got) < 2 or any(d is None for d in got)
+                or any(a[0] >= b[0] for a, b in zip(got, got[1:]))):  # type: ignore[index]
             return [None if d is None else ("event_labels", EventLabels(d[0], d[2])) for d in got]
         offsets = (0, *itertools.accumulate(d[2].shape[0] for d in got))
         batch = LabelsBatch(tuple(d[0] for d in got), offsets, np.concatenate([d[2] for d in got]))

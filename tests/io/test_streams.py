@@ -214,15 +214,18 @@ def _assert_items_equal(kind, a, b):
 
 
 @pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
-@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted"), ("overlap",), ("repeat",)])
+@pytest.mark.parametrize("dirty", [(), ("outside",), ("unsorted",), ("outside", "unsorted"), ("overlap",), ("repeat",),
+                                   ("repeat", "labelled")])
 def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
     """Events messages decoded together (`Log._event_group`): the chunks and the read counters are
     those of one by one, with events outside the sensor or out of order in one message of a group.
     With `batches=True` (`events_batch`, `event_labels_batch`) the messages and their labels are
     those of one by one too; a group with such a message, or with a message that starts before the
-    one before it ends, is not one batch."""
+    one before it ends, is not one batch; nor are labels messages with a repeated stamp
+    ("labelled": the repeated events message has labels too)."""
     path = tmp_path / ("log.mcap" if fmt == "mcap" else "log.bag")
     rng = np.random.default_rng(9)
+    written_labels = []
     with LogWriter(path, fmt) as w:
         w.write_camera_info("/dvs/camera_info", 0, CAMERA)
         for k in range(300):
@@ -238,8 +241,9 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
             ev = Events(t, x, rng.integers(0, CAMERA.height, n).astype(np.uint16), np.ones(n, np.int8))
             stamp = 10**9 + (k - 1 if k == 250 and "repeat" in dirty else k) * 10**6  # (the one before's stamp)
             w.write_events("/dvs/events", stamp, "cam", CAMERA.width, CAMERA.height, ev)
-            if not (k == 250 and "repeat" in dirty):
+            if not (k == 250 and "repeat" in dirty) or "labelled" in dirty:
                 w.write_labels("/ground_truth/event_labels", stamp, "cam", (np.arange(n) + k).astype(np.uint16))
+                written_labels.append((stamp, (np.arange(n) + k).astype(np.uint16)))
     with open_log(path) as log:
         got = list(log.iter_streams(["events"]))
         stats = log.stats
@@ -269,10 +273,22 @@ def test_events_read_in_batches_equal_one_by_one(tmp_path, fmt, dirty):
         assert c.stamp_ns == b.stamp_ns
         if b.kept is None:
             assert all(getattr(c.events, n).tobytes() == getattr(b.events, n).tobytes() for n in ("t_ns", "x", "y", "p"))
-    labelled = [b for k, (_, b) in enumerate(expected) if not (k == 250 and "repeat" in dirty)]
-    for lab, b in zip(labels, labelled, strict=True):
-        assert lab.t_ns == b.stamp_ns
-        np.testing.assert_array_equal(lab.labels, (np.arange(b.message_events) + (b.stamp_ns - 10**9) // 10**6).astype(np.uint16))
+    for lab, (stamp, want) in zip(labels, written_labels, strict=True):
+        assert lab.t_ns == stamp
+        np.testing.assert_array_equal(lab.labels, want)
+    if "labelled" in dirty:  # the two labels messages stamped alike are not one batch
+        batches = [item for kind, item in with_batches if kind == "event_labels_batch"]
+        assert not any(10**9 + 249 * 10**6 in b.stamps_ns for b in batches)
+        from evproc.sync import Synchronizer, SyncParams
+
+        def windows(batches: bool) -> tuple[list[tuple[int, bytes, bytes]], int]:
+            with open_log(path) as log:
+                sync = Synchronizer(SyncParams(window_ns=5 * 10**6, with_labels=True))
+                got = [(w.index, w.events.t_ns.tobytes(), w.labels.tobytes())
+                       for w in sync.windows(log.iter_streams(["events", "event_labels"], batches=batches))]
+                return got, sync.stats.chunks_missing_labels
+        assert windows(True) == windows(False)
+        assert windows(True)[1] == 0
     for (_, a), (_, b) in zip(got, expected, strict=True):
         assert (a.stamp_ns, a.message_events) == (b.stamp_ns, b.message_events)
         assert (a.kept is None and b.kept is None) or np.array_equal(a.kept, b.kept)
