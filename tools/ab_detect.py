@@ -4,8 +4,9 @@
     git worktree add /tmp/old REV
     python tools/ab_detect.py /tmp/old datasets/ball_s101.mcap --pairs 8
 
-Each run is `python -c 'from evproc.cli.main import main; main()' detect LOG` started in the
-checkout's folder, so that its own `evproc` is imported (the folder comes first on `sys.path`;
+Each run is the console script's entry point (`console_main`; `main` in older checkouts) on
+`detect LOG`, started in the checkout's folder, so that its own `evproc` is imported (the folder
+comes first on `sys.path`;
 `PYTHONPATH` from elsewhere would import this checkout's). Reports `elapsed_s` of `summary.json`:
 medians, and the paired differences (new − old). Remove the worktree afterwards
 (`git worktree remove /tmp/old`).
@@ -25,7 +26,7 @@ HERE = Path(__file__).resolve().parents[1]
 
 
 def elapsed(checkout: Path, log: Path, out: Path, extra: list[str]) -> float:
-    code = "from evproc.cli.main import main; main()"
+    code = "from evproc.cli import main as m; getattr(m, 'console_main', m.main)()"
     subprocess.run([sys.executable, "-c", code, "detect", str(log), "--out", str(out), "--force", *extra],
                    cwd=checkout, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return float(json.loads((out / "summary.json").read_text())["elapsed_s"])

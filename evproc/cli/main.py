@@ -85,18 +85,17 @@ with 2 threads against 88 µs with one, on 2 cores)."""
 
 MALLOC_KEEP = {-1: 64 << 20, -3: 4 << 20}
 """glibc `mallopt` settings (M_TRIM_THRESHOLD 64 MiB, M_MMAP_THRESHOLD 4 MiB) unless the environment
-sets MALLOC_TRIM_THRESHOLD_ or MALLOC_MMAP_THRESHOLD_: freed blocks under 4 MiB stay in the heap for
-the next window instead of going back to the kernel and being faulted in again. With glibc's
-defaults, `evproc detect --depth-cue` (a dozen 170–520 KB images per depth frame) took 196,000
-page faults and 0.55 s of system time in its main process, 14,700 and 0.07 s with these; peak
-memory is the same (79 MB)."""
+sets MALLOC_TRIM_THRESHOLD_, MALLOC_MMAP_THRESHOLD_ or glibc.malloc tunables: freed blocks under
+4 MiB stay in the heap for the next window instead of going back to the kernel and being faulted
+in again (page faults and system time: README, detect speed)."""
 
 
 def keep_freed_memory() -> bool:
     """Apply `MALLOC_KEEP` to this process (and the processes it forks later); False where it
     does not apply (not Linux, no `mallopt`, or the environment sets glibc's own variables)."""
-    if not sys.platform.startswith("linux") or any(
-            k in os.environ for k in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_")):
+    if (not sys.platform.startswith("linux")
+            or any(k in os.environ for k in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"))
+            or "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", "")):
         return False
     import ctypes
 
@@ -104,37 +103,44 @@ def keep_freed_memory() -> bool:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # a C library without it
         return False
-    return all(mallopt(option, value) == 1 for option, value in MALLOC_KEEP.items())
+    applied = [mallopt(option, value) == 1 for option, value in MALLOC_KEEP.items()]  # each one tried
+    return all(applied)
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Run the CLI and map errors to exit codes (SIGTERM: cleaned up, exit 143). Run as the
-    console script (`argv` None), the process then ends without the interpreter's teardown
-    where nothing else runs in it (`end_now`)."""
+    """Run the CLI on `argv` (None: `sys.argv[1:]`) and map errors to exit codes; always ends in
+    `SystemExit` (SIGTERM: cleaned up, exit 143). Sets the one-thread defaults (`ONE_THREAD_ENV`)
+    where the environment gives none; nothing else outlives it."""
     import signal
 
     for name in ONE_THREAD_ENV:  # read when numpy and cv2 are first imported, which is later
         os.environ.setdefault(name, "1")
-    keep_freed_memory()
-
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         _main(argv)  # (always ends in SystemExit)
-    except SystemExit as exc:
-        if argv is None:
-            signal.signal(signal.SIGTERM, previous)
-            end_now(exc.code)
-        raise
     finally:
         signal.signal(signal.SIGTERM, previous)
 
 
+def console_main() -> None:
+    """The console script `evproc` (and `python -m evproc.cli.main`): `main` in a process of its
+    own, so glibc keeps freed memory (`keep_freed_memory`) and the process ends right after the
+    command (`end_now`) where nothing else runs in it."""
+    keep_freed_memory()
+    try:
+        main()
+    except SystemExit as exc:
+        end_now(exc.code)
+        raise
+
+
 def end_now(code: object) -> None:
     """End the process with `code` (as `SystemExit` would: None 0, a text on stderr and 1) at once,
-    without the interpreter's teardown of its modules and objects (~45 ms of `evproc detect`,
-    whose outputs are all written and moved into place by then): stdout, stderr and the logging
-    handlers are flushed first. Returns, for the usual exit, where another thread or a child
-    process still runs (a Dask cluster, say), which the teardown may have to wait for."""
+    without the interpreter's teardown of its modules and objects (the command's outputs are all
+    written and moved into place by then): stdout, stderr and the logging handlers are flushed
+    first (stdout that cannot be flushed: status 120, as the interpreter gives). Returns, for the
+    usual exit, where another thread or a child process still runs (a Dask cluster, say), which
+    the teardown may have to wait for."""
     import threading
 
     mp = sys.modules.get("multiprocessing")
@@ -145,14 +151,18 @@ def end_now(code: object) -> None:
     elif isinstance(code, int):
         status = code
     else:
-        print(code, file=sys.stderr)
         status = 1
+        try:
+            print(code, file=sys.stderr)
+        except (OSError, ValueError):
+            pass
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said there
-            pass
+            if stream is sys.stdout and status == 0:
+                status = 120  # as the interpreter's exit when it cannot flush stdout
     os._exit(status)
 
 
@@ -187,4 +197,4 @@ def _main(argv: list[str] | None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    console_main()

@@ -1,4 +1,4 @@
-"""Run the CLI in-process the way the console script does, capturing exit code and output."""
+"""Run the CLI in-process through `main` (what the console script runs, without its allocator setting and immediate exit: `console_main`), capturing exit code and output."""
 
 from __future__ import annotations
 

@@ -51,7 +51,7 @@ def test_glibc_environment_variables_take_precedence() -> None:
     assert applied == "False"
 
 
-CONSOLE = "import sys; sys.argv[0] = 'evproc'; from evproc.cli.main import main; main()"
+CONSOLE = "import sys; sys.argv[0] = 'evproc'; from evproc.cli.main import console_main; console_main()"
 
 
 def test_the_console_script_ends_without_teardown_with_its_output_and_code(tmp_path) -> None:
@@ -71,6 +71,32 @@ def test_the_console_script_ends_without_teardown_with_its_output_and_code(tmp_p
     assert bad.returncode == 3 and bad.stderr.startswith("evproc: error: ") and "teardown" not in bad.stdout
     usage = subprocess.run([sys.executable, "-c", probe, "info", "--bogus"], capture_output=True, text=True)
     assert usage.returncode == 2 and "No such option" in usage.stderr
+
+
+def test_main_itself_leaves_the_process_to_its_caller(tmp_path) -> None:
+    """`main` (a caller's own program, a notebook) ends in `SystemExit` and the interpreter's
+    usual exit: its atexit handlers run; only the console script's `console_main` ends at once.
+    Output that `end_now` cannot flush (stdout a closed pipe) gives status 120, not 0; a command
+    that meets the closed pipe itself exits 1 (`BrokenPipeError`)."""
+    import os
+
+    probe = ("import atexit; atexit.register(lambda: print('teardown', flush=True))\n"
+             "from evproc.cli.main import main\n"
+             "try:\n    main(['--version'])\nexcept SystemExit as e:\n    print('exit', e.code)\n")
+    got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert got.returncode == 0 and got.stdout.splitlines()[-2:] == ["exit 0", "teardown"], got
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        unflushed = subprocess.run([sys.executable, "-c", "import sys; sys.stdout.write('x'); "
+                                    "from evproc.cli.main import end_now; end_now(0)"], stdout=write_end,
+                                   env={k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"})
+        command = subprocess.run([sys.executable, "-c", CONSOLE, "--version"], stdout=write_end,
+                                 stderr=subprocess.PIPE, text=True)
+    finally:
+        os.close(write_end)
+    assert unflushed.returncode == 120
+    assert command.returncode == 1, command.stderr
 
 
 def test_end_now_leaves_the_exit_to_python_while_another_thread_runs() -> None:
