@@ -386,7 +386,10 @@ class _Fields:
         return out
 
 
+_U16 = struct.Struct("<H")
+_U16_U16 = struct.Struct("<HH")
 _U32 = struct.Struct("<I")
+_U64_U64 = struct.Struct("<QQ")
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _FOOTER = struct.Struct("<BQQQI")  # opcode 0x02, length 20, summary start, summary offset start, crc
 _STATISTICS = struct.Struct("<QHIIIIQQ")
@@ -394,13 +397,17 @@ _CHUNK_INDEX_HEAD = struct.Struct("<QQQQ")
 _U64 = struct.Struct("<Q")
 _U16_U64 = struct.Struct("<HQ")
 _SUMMARY_OPCODES = {0x03, 0x04, 0x08, 0x0A, 0x0B, 0x0D, 0x0E}  # schema, channel, chunk/attachment index, ...
+SUMMARY_MAX_BYTES = 64 << 20
+"""A summary section larger than this is left to the `mcap` library, which reads it record by
+record (a damaged footer's summary start could otherwise take the whole data section at once)."""
 
 
 def read_mcap_summary(handle: Any) -> McapSummary | None:
     """The summary section of the MCAP file open as `handle` (None: the footer says there is
-    none), read with `struct` (the `mcap` library's reader: ~40 ms with its import). Raises
-    `_NotPlain` for anything but plain records from the footer's summary start to the footer
-    (a damaged or unusual file: the library reads it, and says what is wrong)."""
+    none), read with `struct` instead of the `mcap` library's reader and its import. Raises
+    `_NotPlain` for anything but plain records from the footer's summary start to the footer, or
+    more than `SUMMARY_MAX_BYTES` of them (a damaged or unusual file: the library reads it, and
+    says what is wrong)."""
     size = handle.seek(0, 2)
     if size < 8 + _FOOTER.size + 8:
         raise _NotPlain
@@ -415,10 +422,13 @@ def read_mcap_summary(handle: Any) -> McapSummary | None:
     if start == 0:
         return None
     footer_at = size - 8 - _FOOTER.size
-    if not 8 <= start <= footer_at:
+    if not 8 <= start <= footer_at or footer_at - start > SUMMARY_MAX_BYTES:
         raise _NotPlain
     handle.seek(start)
-    buf = memoryview(handle.read(footer_at - start))
+    head = handle.read(_RECORD_HEAD.size)
+    if start < footer_at and (len(head) < _RECORD_HEAD.size or head[0] not in _SUMMARY_OPCODES):
+        raise _NotPlain  # (not a summary record where the footer says: checked before reading on)
+    buf = memoryview(head + handle.read(footer_at - start - len(head)))
     summary = McapSummary({}, {}, [], None)
     pos = 0
     while pos < len(buf):
@@ -449,11 +459,6 @@ def read_mcap_summary(handle: Any) -> McapSummary | None:
             raise _NotPlain
         pos = f.end
     return summary
-
-
-_U16 = struct.Struct("<H")
-_U16_U16 = struct.Struct("<HH")
-_U64_U64 = struct.Struct("<QQ")
 
 
 class _IndexedMcap:
@@ -609,7 +614,7 @@ def _unreadable(source: _ScannedMcap) -> str:
     """Why an MCAP file without a usable summary gave no channel: nothing after its magic, no
     record, or no channel before the damage. (The library's exception says little here: it reads
     a footer from whatever bytes end the file.)"""
-    magic = len(b"\x89MCAP0\r\n")
+    magic = len(_MCAP_MAGIC)
     if source.size <= magic:
         return "nothing after the magic bytes (a recording cut off at its start)"
     if source.intact_bytes <= magic:
@@ -889,7 +894,7 @@ def is_mcap_file(path: Path) -> bool:
     """Does `path` name a file that starts as an MCAP file does (False for anything else)?"""
     try:
         with path.open("rb") as fh:
-            return fh.read(8) == b"\x89MCAP0\r\n"
+            return fh.read(8) == _MCAP_MAGIC
     except OSError:
         return False
 
@@ -909,7 +914,7 @@ def open_backend(path: Path) -> Backend:
         raise LogFormatError(f"cannot read: {exc.strerror}", path) from None
     if not magic:
         raise LogFormatError("file is empty", path)
-    if magic.startswith(b"\x89MCAP0\r\n"):
+    if magic.startswith(_MCAP_MAGIC):
         return McapBackend([path], path)
     if magic.startswith(b"#ROSBAG V2.0"):
         return Rosbag1Backend(path)

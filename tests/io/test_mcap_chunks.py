@@ -281,3 +281,35 @@ def test_summary_read_with_struct_leaves_what_is_not_plain_to_the_library(tmp_pa
         bad.write_bytes(data)
         with bad.open("rb") as fh, pytest.raises(_NotPlain):
             read_mcap_summary(fh)
+
+
+def test_summary_read_with_struct_reads_no_data_section(tmp_path, monkeypatch):
+    """A footer whose summary start points into the data section (a flipped bit) is refused after
+    the first record's head, not after reading everything up to the footer; a summary larger
+    than `SUMMARY_MAX_BYTES` is left to the library too."""
+    import io
+    import struct
+
+    from evproc.io import backends
+    from evproc.io.backends import _NotPlain, read_mcap_summary
+
+    good = _write(tmp_path / "s.mcap", _monotonic(2000, 6)).read_bytes()
+    footer_at = len(good) - 8 - 29
+    start = struct.unpack_from("<Q", good, footer_at + 9)[0]
+    into_data = good[:footer_at + 9] + struct.pack("<Q", 8) + good[footer_at + 17:]  # the header record
+    reads: list[int] = []
+
+    class Counting(io.BytesIO):
+        def read(self, n=-1):
+            out = super().read(n)
+            reads.append(len(out))
+            return out
+
+    with pytest.raises(_NotPlain):
+        read_mcap_summary(Counting(into_data))
+    assert start > 10_000 and max(reads) <= 37 and sum(reads) < 100
+    monkeypatch.setattr(backends, "SUMMARY_MAX_BYTES", footer_at - start - 1)
+    with pytest.raises(_NotPlain):
+        read_mcap_summary(Counting(good))
+    monkeypatch.setattr(backends, "SUMMARY_MAX_BYTES", footer_at - start)
+    assert read_mcap_summary(Counting(good)) is not None
