@@ -344,25 +344,26 @@ class CompensationPipeline:
         """Synchronised windows (static events only with `static_only`) and their segment."""
         yield from self._prepared(self.source if self.source is not None else self.synchronised())
 
-    def prepared(self, w: Window) -> Window:
-        """`w` through the pipeline's own filters (`_prepared`), as its iteration sees it."""
-        return next(self._prepared(iter((w,))))[0]
-
     def skips(self, w: Window) -> bool:
         """Whether the iteration leaves `w` uncompensated (an IMU gap in a log with IMU)."""
         return "imu" in self.setup.kinds and w.imu_gap
 
+    def depth_fits(self, w: Window) -> bool:
+        """False where `w` has a depth frame of another size than the depth registration's (the
+        iteration drops it, `_prepared`)."""
+        reg = self.setup.depth
+        return reg is None or w.depth is None or w.depth.shape == reg.depth_shape
+
     def _prepared(self, source: Iterator[Window]) -> Iterator[tuple[Window, str]]:
         """The windows of `source` through the pipeline's own filters (static-only events, depth
         frames of the wrong size), with their segment."""
-        reg = self.setup.depth
         st = self.stats
         for w in source:
             if self.cfg.static_only and w.labels is not None:
                 keep = np.flatnonzero(w.labels == LABEL_STATIC)
                 st.events_dropped_not_static += len(w.events) - keep.shape[0]
                 w = dataclasses.replace(w, events=w.events.select(keep), labels=w.labels[keep])
-            if reg is not None and w.depth is not None and w.depth.shape != reg.depth_shape:
+            if not self.depth_fits(w):
                 st.depth_frames_bad_size += 1
                 w = dataclasses.replace(w, depth=None)
             if self.setup.segments_from == "log":
@@ -582,8 +583,9 @@ class DetectionPipeline:
                 self.depth_cue = DepthMotionCue(det_cfg.depth_cue, setup.depth.rays, dcam.K, plumb_bob(dcam))
                 self._depth_px_area = float(self.K[0, 0] * self.K[1, 1] / (dcam.K[0, 0] * dcam.K[1, 1]))
                 reg = setup.depth
-                self._cue_key = (det_cfg.depth_cue, *(np.asarray(a, float).tobytes() for a in (
-                    self.R_body_cam, self.t_body_cam, reg.R_event_depth, reg.t_event_depth_m, dcam.K)))
+                self._cue_key = (det_cfg.depth_cue, reg.depth_shape, *(np.asarray(a, float).tobytes() for a in (
+                    self.R_body_cam, self.t_body_cam, reg.R_event_depth, reg.t_event_depth_m, dcam.K,
+                    plumb_bob(dcam))))
                 """What the cue's regions depend on besides the windows: a reader's regions made with
                 other settings (a shared read) are not used."""
                 self.compensation.reader_work = self._cue_in_reader
@@ -604,9 +606,10 @@ class DetectionPipeline:
         frames compared)` for a frame compared there, with `regions` None for one to compare
         here; None for a window the iteration does not give the cue. Both processes see the
         frames in the same order, and each keeps all of them (the older frame of a comparison)."""
-        w = self.compensation.prepared(w)
-        frame = self._depth_pose(w) if self._feeds_cue(w) else None
-        if frame is None or self.depth_cue is None:
+        if self.depth_cue is None or not self._feeds_cue(w) or not self.compensation.depth_fits(w):
+            return None  # (a depth frame of the wrong size: the iteration drops it)
+        frame = self._depth_pose(w)
+        if frame is None:
             return None
         owner = self._cue_owner
         if frame.t_ns not in owner:
@@ -648,12 +651,12 @@ class DetectionPipeline:
         self.stats.depth_cue_frames += cue.frames_compared - before
         return regions
 
-    def _cue_detections(self, w: Window, R_wc: np.ndarray, p_wc: np.ndarray
+    def _cue_detections(self, regions: list[ApproachRegion], R_wc: np.ndarray, p_wc: np.ndarray
                         ) -> list[tuple[Detection, Located | None]]:
-        """The depth-motion cue's regions of the window's depth frame as rectangles in the event
-        camera at the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
+        """The depth-motion cue's regions (`_cue_regions`) as rectangles in the event camera at
+        the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
         out: list[tuple[Detection, Located | None]] = []
-        for r in self._cue_regions(w):
+        for r in regions:
             d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, self._depth_px_area)
             if d is not None:
                 out.append((d, locate_points(r.points_world_m, R_wc, p_wc, self.det_cfg.depth)))
@@ -677,8 +680,9 @@ class DetectionPipeline:
         st = self.stats
         for res in self.compensation:
             w, comp = res.window, res.compensation
+            # the cue sees the windows `_feeds_cue` says (the reader process's share too): one place
+            regions = self._cue_regions(w) if self._feeds_cue(w) else []
             if comp is None:  # not compensated (IMU gap): no detection, but the cue keeps its history
-                self._cue_regions(w)
                 yield DetectionWindowResult(res, None, None, None, None, None)
                 continue
             warped = comp.results[self.method][0]
@@ -705,7 +709,7 @@ class DetectionPipeline:
                 v_norm_m_s=speed, depth_m=depth, R_world_cam=R_wc,
                 p_world_cam=p_wc if p_wc is not None else np.zeros(3), p_uav_world_m=p_uav,
                 v_uav_world_m_s=v_uav,
-                extra=self._cue_detections(w, R_wc, p_wc) if p_wc is not None else ())
+                extra=self._cue_detections(regions, R_wc, p_wc) if p_wc is not None else ())
             st.detections += len(wp.result.detections)
             st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections
             st.detections_3d += sum(loc is not None for loc in wp.located)
