@@ -252,7 +252,8 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
 
 def _depth_cue_config(log_path: Path, cfg: Config) -> Config | None:
     """`cfg` with the depth-motion cue on, for a second detection run beside the paper's; None
-    when `cfg` has it on already or the log has no depth or pose stream (the cue needs both)."""
+    when `cfg` has it on already or the log has no depth stream, depth camera calibration or pose
+    stream (the cue needs them all)."""
     import dataclasses
 
     from evproc.io.reader import open_log
@@ -260,7 +261,7 @@ def _depth_cue_config(log_path: Path, cfg: Config) -> Config | None:
     if cfg.detection.depth_cue.enabled:
         return None
     with open_log(log_path, cfg.io) as L:
-        if not {"depth", "odometry"} <= set(L.streams):
+        if not {"depth", "odometry"} <= set(L.streams) or L.depth_camera is None:
             return None
     det = dataclasses.replace(cfg.detection, depth_cue=dataclasses.replace(cfg.detection.depth_cue, enabled=True))
     return dataclasses.replace(cfg, detection=det)
@@ -287,8 +288,13 @@ def _depth_cue_section(log_path: Path, cfg: Config, base: Path, rel: str, sec: L
     echo(f"{log_path.name}: detect --depth-cue")
     out = base / "detect_depth_cue"
     _timed(sec.timings, "detect (depth cue)", lambda: detect_cli.run_detect(log_path, cfg, DETECT_METHOD, out, True, stdout=False))
-    dets, tracks = _read_csv(out / "detections.csv"), _read_csv(out / "tracks.csv")
     doc.heading(2, "Detection with the depth-motion cue")
+    unused = [n for n in json.loads((out / "summary.json").read_text()).get("notes", [])
+              if n.startswith("depth cue:") and "not used" in n]
+    if unused:  # (the run is the first one again: no table, no figure)
+        doc.para(f"The depth-motion cue could not run on this log ({unused[0]}).")
+        return
+    dets, tracks = _read_csv(out / "detections.csv"), _read_csv(out / "tracks.csv")
     n_depth = sum(r.get("source") == "depth" for r in dets)
     doc.para(f"The same detection with the depth-motion cue (`evproc detect --depth-cue`, beyond the paper: "
              f"depth frames that come closer than the UAV's motion explains): {len(dets)} detections "
@@ -378,7 +384,7 @@ def build_report(logs: Sequence[Path], out: Path, cfg: Config, plan_seeds: int =
             echo("closed-loop planner benchmark")
             _closed_loop(cfg, tmp, plan_seeds, doc, timings)
         if len(sections) > 1:
-            _combined(doc, sections, list(cfg.compensation.methods))
+            _combined(doc, sections, list(cfg.compensation.methods), cfg.detection.depth_cue.enabled)
         _runtime(doc, sections, timings, tmp)
         (tmp / "config.yaml").write_text(dump_yaml(cfg))
         (tmp / "index.md").write_text(doc.to_markdown())
@@ -386,7 +392,9 @@ def build_report(logs: Sequence[Path], out: Path, cfg: Config, plan_seeds: int =
     return sections
 
 
-def _combined(doc: Document, sections: list[LogSection], methods: list[str]) -> None:
+def _combined(doc: Document, sections: list[LogSection], methods: list[str], cue_configured: bool) -> None:
+    """The tables of all logs: density per segment; each detection run's headline metrics, log by
+    log (the first run is the paper's unless the configuration turns the cue on)."""
     doc.heading(1, "All logs")
     rows = []
     for s in sections:
@@ -394,9 +402,12 @@ def _combined(doc: Document, sections: list[LogSection], methods: list[str]) -> 
             rows.append([s.name, r.get("segment"), *[r.get(m, "") for m in methods]])
     doc.table(["log", "segment", *methods], rows)
     keys = ["object.precision", "object.recall", "object.false_per_s", "position_error_m.median"]
-    rows = [[s.name, "the paper's", *[_flatten(s.metrics).get(k) for k in keys]] for s in sections if s.metrics]
-    rows += [[s.name, "with the depth-motion cue", *[_flatten(s.metrics_depth_cue).get(k) for k in keys]]
-             for s in sections if s.metrics_depth_cue]
+    first = "with the depth-motion cue (configured)" if cue_configured else "the paper's"
+    rows = []
+    for s in sections:
+        for label, m in ((first, s.metrics), ("with the depth-motion cue", s.metrics_depth_cue)):
+            if m:
+                rows.append([s.name, label, *[_flatten(m).get(k) for k in keys]])
     if rows:
         doc.table(["log", "detection", *keys], rows)
 

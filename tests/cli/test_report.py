@@ -67,8 +67,10 @@ def test_report_compares_the_paper_s_detection_with_the_depth_cue(tmp_path):
     for label, folder in (("the paper's", "detect"), ("with the depth-motion cue", "detect_depth_cue")):
         m = json.loads((report_dir / folder / "metrics.json").read_text())
         near = m["object_within_range"]
-        assert rows[label][:5] == [_cell(v) for v in (near["precision"], near["recall"], m["object"]["false_per_s"],
-                                                       m["position_error_m"]["median"], m["first_detection_range_m"])]
+        warn = [v.get("collision_warning_time_before_closest_approach_s") for v in m.get("per_obstacle", {}).values()]
+        assert rows[label] == [*(_cell(v) for v in (near["precision"], near["recall"], m["object"]["false_per_s"],
+                                                    m["position_error_m"]["median"], m["first_detection_range_m"])),
+                               " / ".join("–" if w is None else f"{w:.2f}" for w in warn) or "–"]
     assert "detect (depth cue)" in md  # its time in the runtime table
     sources = {}
     for folder in ("detect", "detect_depth_cue"):
@@ -76,6 +78,27 @@ def test_report_compares_the_paper_s_detection_with_the_depth_cue(tmp_path):
             sources[folder] = [r["source"] for r in csv.DictReader(fh)]
     assert "depth" not in sources["detect"] and sources["detect_depth_cue"].count("depth") >= 1
     assert f"{len(sources['detect_depth_cue'])} detections ({sources['detect_depth_cue'].count('depth')} from depth)" in md
+
+
+def test_all_logs_table_goes_log_by_log_and_names_the_configured_cue():
+    """The all-logs detection table: each log's runs together, in the logs' order; the first run
+    is called the paper's only when the configuration leaves the cue off."""
+    from evproc.report.build import LogSection, _combined
+    from evproc.report.document import Document
+
+    def metrics(p: float) -> dict:
+        return {"object": {"precision": p, "recall": 0.5, "false_per_s": 0.1}, "position_error_m": {"median": 0.2}}
+
+    sections = [LogSection("a", "a", metrics=metrics(0.1), metrics_depth_cue=metrics(0.2)),
+                LogSection("b", "b", metrics=metrics(0.3), metrics_depth_cue=metrics(0.4)),
+                LogSection("c", "c", metrics=metrics(0.5))]
+    for configured, first in ((False, "the paper's"), (True, "with the depth-motion cue (configured)")):
+        doc = Document("t")
+        _combined(doc, sections, ["none"], configured)
+        table = [b for b in doc.blocks if b[0] == "table" and "detection" in b[1]][0]
+        assert [(r[0], r[1], r[2]) for r in table[2]] == [
+            ("a", first, 0.1), ("a", "with the depth-motion cue", 0.2), ("b", first, 0.3),
+            ("b", "with the depth-motion cue", 0.4), ("c", first, 0.5)]
 
 
 def test_html_is_self_contained(report_dir):
