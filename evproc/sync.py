@@ -290,7 +290,7 @@ class Synchronizer:
         self._seen_odometry = False
         self._segments: deque[Segment] = deque()
         self._obstacles: deque[ObstacleSet] = deque()
-        self._unlabelled: deque[EventChunk] = deque()
+        self._unlabelled: deque[EventChunk | EventsBatch] = deque()
         self._labels: dict[int, EventLabels] = {}
         self._last_label_stamp = -(2**62)
 
@@ -368,10 +368,8 @@ class Synchronizer:
                     return
                 continue
             lab = self._labels.pop(stamp, None)
-            if lab is None:
-                overdue = self._last_label_stamp > stamp or self._now > stamp + self.p.lookahead_ns
-                if not (force or overdue):
-                    return
+            if lab is None and not (force or self._overdue(stamp)):
+                return
             self._unlabelled.popleft()
             n = len(chunk.events)
             n_message = n if chunk.kept is None else chunk.message_events
@@ -384,9 +382,17 @@ class Synchronizer:
                 log.debug("events message stamped %d ns: no matching labels message", stamp)
                 labels = np.full(n, LABEL_MISSING, dtype=np.uint16)
             self._add_events(chunk.events, labels)
-            # labels stamped before this chunk can no longer match one (stamps increase)
-            for old in [k for k in self._labels if k < stamp]:
-                del self._labels[old]
+            self._drop_labels_before(stamp)
+
+    def _overdue(self, stamp: int) -> bool:
+        """Whether the labels of the events message stamped `stamp` can no longer come: a later
+        labels message came, or the log is `lookahead_ns` past it."""
+        return self._last_label_stamp > stamp or self._now > stamp + self.p.lookahead_ns
+
+    def _drop_labels_before(self, stamp: int) -> None:
+        """Labels stamped before `stamp` can no longer match an events message (stamps increase)."""
+        for old in [k for k in self._labels if k < stamp]:
+            del self._labels[old]
 
     def _flush_batch(self, batch: EventsBatch, force: bool) -> bool:
         """`_flush_labels` of the events batch at the head of `_unlabelled`: its events with the
@@ -401,12 +407,10 @@ class Synchronizer:
                 self._labels.pop(s, None)  # (stamps increase: each once)
             labels = np.concatenate([lab.labels for lab in labs]).astype(np.uint16, copy=False)  # type: ignore[union-attr]
             self._add_events(batch.events, labels)
-            for old in [k for k in self._labels if k < stamps[-1]]:  # as after each of its messages
-                del self._labels[old]
+            self._drop_labels_before(stamps[-1])  # as after each of its messages
             return True
         complete = all(lab is not None for lab in labs)
-        overdue = self._last_label_stamp > stamps[0] or self._now > stamps[0] + self.p.lookahead_ns
-        if not (force or overdue or complete):
+        if not (force or complete or self._overdue(stamps[0])):
             return False
         self._unlabelled.popleft()
         self._unlabelled.extendleft(reversed(batch.chunks()))

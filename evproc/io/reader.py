@@ -556,10 +556,11 @@ class Log:
         Items: events → `EventChunk` (time-sorted), imu → `ImuSample`, depth → `DepthFrame`,
         odometry → `Odometry`, obstacles → `ObstacleSet`, event_labels → `EventLabels`,
         segments → `Segment`, camera_info / depth_camera_info → `CameraModel`.
-        With `batches`, a group of IMU or odometry messages decoded at once (`_iter_batched`) may
-        come as one `("imu_batch", ImuBatch)` or `("odometry_batch", OdometryBatch)` at its first
-        message's place: its later samples come before items of other streams logged before them
-        (the synchroniser takes that; 20 000 items fewer per 10 s of log).
+        With `batches`, a group of IMU, odometry, events or labels messages decoded at once
+        (`_iter_batched`) may come as one `("imu_batch", ImuBatch)`, `("odometry_batch",
+        OdometryBatch)`, `("events_batch", EventsBatch)` or `("event_labels_batch", LabelsBatch)`
+        at its first message's place: its later messages come before items of other streams
+        logged before them (the synchroniser takes that).
         """
         by_topic: dict[str, list[str]] = {}
         for kind in kinds:
