@@ -243,3 +243,26 @@ def test_in_shared_runs_an_output_that_cannot_be_opened_fails_its_run_only(ball_
     assert "No space left" in str(results[1][0]) and not outs[1].exists()
     assert [isinstance(r[0], dict) for r in results] == [True, False, True]
     assert all((o / "detections.csv").exists() for o in (outs[0], outs[2]))
+
+
+def test_the_console_script_with_the_depth_cue_equals_one_process(ball_log, tmp_path):
+    """The default path of `evproc detect --depth-cue` (the console script in a process of its own:
+    a reader process started before the log is opened, the cue's frames compared in both
+    processes) writes the files of one process reading and comparing alone, byte for byte."""
+    import subprocess
+    import sys
+
+    console = "from evproc.cli.main import console_main; console_main()"
+    two = tmp_path / "two"
+    got = subprocess.run([sys.executable, "-c", console, "detect", str(ball_log), "--depth-cue", "--out", str(two)],
+                         capture_output=True, text=True)
+    assert got.returncode == 0, got.stderr
+    one = tmp_path / "one"
+    code, _, err = run("detect", ball_log, "--depth-cue", "--out", one, "--config", _no_reader_process(tmp_path))
+    assert code == 0, err
+    for name in ("detections.csv", "tracks.csv", "metrics.json"):
+        assert (two / name).read_bytes() == (one / name).read_bytes(), name
+    s_two, s_one = (json.loads((d / "summary.json").read_text()) for d in (two, one))
+    assert s_two["reader_process"] and not s_one["reader_process"]
+    assert s_two["detection"] == s_one["detection"] and s_one["detection"]["depth_cue_frames"] > 0
+    assert s_one["detection"]["detections_depth_cue"] > 0
