@@ -173,8 +173,11 @@ class ThresholdConfig:
 
     method: str = "adaptive"
     """`adaptive` (the paper), `fixed` (τ = fixed_b) or `falanga` (τ = falanga_a·‖ω‖ + falanga_b)."""
-    k_sigma: float = 1.5
-    """adaptive: weight of σ_ρ, the spatial standard deviation of ρ over active pixels."""
+    k_sigma: float = 0.5
+    """adaptive: weight of σ_ρ, the spatial standard deviation of ρ over active pixels. The
+    adaptive constants (k_sigma, bias, tau_min) are `tools/tune_thresholds.py`'s choice on seed 0
+    (ball_s0, static_s0, nonlinear; its report: tools/tune_thresholds.md); on seeds 7–9 / 11–13 it
+    chooses the same. There τ rarely rises above tau_min: the adaptive threshold is the fixed one."""
     k_omega_s_rad: float = 0.05
     """adaptive: weight of the angular speed ‖ω‖, per rad/s."""
     k_v_s_m: float = 0.01
@@ -186,14 +189,12 @@ class ThresholdConfig:
     tau_max: float = 0.45
     """adaptive: upper clip of τ (ρ of a single late event is at most about 0.5)."""
     fixed_b: float = 0.12
-    """fixed: τ = fixed_b. Falanga's released b = 0.2 is for unsmoothed ρ and detects almost
-    nothing after the σ = 2.5 px smoothing; 0.12 is the lowest b (steps of 0.02) with ≤ 0.5 false
-    detections/s on the training log static seed 13 with nonlinear (0.10: 0.9/s, 0.12: 0.0/s;
-    tools/compare_detection.py, README detection section), the rule the adaptive one was tuned by."""
+    """fixed: τ = fixed_b (`tools/tune_thresholds.py` on seed 0, as the adaptive constants).
+    Falanga's released b = 0.2 is for unsmoothed ρ and detects almost nothing after the σ = 2.5 px
+    smoothing."""
     falanga_a: float = 0.2
-    """falanga: a in τ = a·‖ω‖ + b, per rad/s. Their released (a, b) = (0.5, 0.2), scaled by 0.4:
-    the lowest factor (steps of 0.1) with ≤ 0.5 false detections/s on static seed 13 with nonlinear
-    (0.3: 2.6/s, 0.4: 0.1/s), keeping their ratio a/b = 2.5 s/rad."""
+    """falanga: a in τ = a·‖ω‖ + b, per rad/s: their released (a, b) = (0.5, 0.2) scaled by 0.4,
+    their ratio a/b = 2.5 s/rad kept (`tools/tune_thresholds.py` on seed 0)."""
     falanga_b: float = 0.08
     """falanga: b in τ = a·‖ω‖ + b (see falanga_a)."""
 
@@ -307,9 +308,10 @@ class DepthCueConfig:
 class DetectionConfig:
     """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring.
 
-    Defaults of smoothing, k_sigma, tau_min and min area: sweep on simulator training logs (ball
-    seeds 7, 8 (4 s), 9 (10 s); static seeds 11, 12 (4 s), 13 (10 s); nonlinear): the setting with
-    ≤ 0.5 false detections/s on every static log and the most ball detections (README, detection).
+    Defaults of smoothing and min area: sweep on simulator training logs (ball seeds 7, 8 (4 s),
+    9 (10 s); static seeds 11, 12 (4 s), 13 (10 s); nonlinear): the setting with ≤ 0.5 false
+    detections/s on every static log and the most ball detections (README, detection); the
+    threshold's constants: `tools/tune_thresholds.py` by the same rule on seed 0 (`ThresholdConfig`).
     """
 
     smoothing_sigma_px: float = 2.5

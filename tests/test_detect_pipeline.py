@@ -337,7 +337,7 @@ def test_shared_pass_gives_each_pipeline_its_own_results(ball_log, reader_proces
         mine = pipe.summary()
         assert mine["sync"] == summary["sync"] and mine["pipeline"] == summary["pipeline"]  # the shared read's counters
         assert mine["reader"] == summary["reader"] and mine["detection"] == summary["detection"]
-    assert outcome != alone[1][0]  # the settings differ in what they find
+    assert any(a[0] != alone[0][0] for a in alone[1:])  # the settings differ in what they find
 
 
 def test_shared_pass_drops_a_failing_pipeline_and_keeps_the_others(ball_log, monkeypatch):

@@ -1,5 +1,6 @@
 # Detection comparison (the detection issue): compensation method × threshold × scenario, on an
-# evaluation seed (100) distinct from the seeds the detection defaults were tuned on (7-13).
+# evaluation seed (100) distinct from the seeds the detection defaults were tuned on (thresholds: 0;
+# smoothing and min area: 7-13).
 #   evproc sweep tools/grids/detection.yaml --out sweeps/detection --log-cache sweeps/logs
 stage: detect
 simulate:

@@ -1,0 +1,168 @@
+"""Tune the detection thresholds' constants on training logs (issue 5, item 5).
+
+For each threshold (`fixed`, `falanga`, `adaptive`; SPEC §5.3) it runs the real pipeline (the runs of
+`tools/compare_detection.py`, the same code as `evproc detect`) over a grid of that threshold's
+constants on the given `ball` and `static` training logs and picks, by one rule for all three:
+
+- feasible: at most `--max-false-per-s` (0.5, the issue's `static` target) false detections per
+  second on every static log;
+- among those, the most detections matched to the ball over the ball logs (object level, every
+  window; the rate of the recall within 12 m moves with it, in steps too small to rank on);
+- ties: fewer false detections per second on the ball logs, then on the static logs, then the
+  higher threshold (the grid's later entry).
+
+Grids (the constants not listed keep their defaults):
+- fixed: `fixed_b` 0.06–0.30 in steps of 0.02;
+- falanga: their released (a, b) = (0.5 s/rad, 0.2) scaled by 0.1–1.0 in steps of 0.1 (their ratio
+  a/b kept; the released b is for unsmoothed ρ);
+- adaptive: `k_sigma` 0.5–2.5 in steps of 0.5 × `bias` {0, 0.05, 0.1} × `tau_min` 0.08–0.14 in steps
+  of 0.02 (`k_omega_s_rad`, `k_v_s_m`, `tau_max` as the paper's form has them: not tuned).
+
+Never give it evaluation logs (the README's comparison is on seed 101). Writes a markdown report
+(every grid point's figures and the choice) to `--out` and prints the chosen constants as
+`--set` arguments. Usage, on seed 0 (`evproc simulate --scenario ball --seed 0 --out
+datasets/ball_s0.mcap`, the same for static):
+
+    .venv/bin/python tools/tune_thresholds.py --ball datasets/ball_s0.mcap \
+        --static datasets/static_s0.mcap --jobs 2 --out tools/tune_thresholds.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from compare_detection import resolve_config, run_one  # noqa: E402
+
+Point = tuple[tuple[str, float], ...]
+"""One grid point: ((dotted key suffix under detection.threshold, value), ...)."""
+
+
+def _steps(lo: float, hi: float, step: float) -> list[float]:
+    n = int(round((hi - lo) / step))
+    return [round(lo + i * step, 6) for i in range(n + 1)]
+
+
+def grids() -> dict[str, list[Point]]:
+    """The grid of each threshold, lowest threshold first (module doc)."""
+    fixed = [(("fixed_b", b),) for b in _steps(0.06, 0.30, 0.02)]
+    falanga = [(("falanga_a", round(0.5 * s, 6)), ("falanga_b", round(0.2 * s, 6))) for s in _steps(0.1, 1.0, 0.1)]
+    adaptive = [(("k_sigma", k), ("bias", b), ("tau_min", t))
+                for t in _steps(0.08, 0.14, 0.02) for b in (0.0, 0.05, 0.1) for k in _steps(0.5, 2.5, 0.5)]
+    return {"fixed": fixed, "falanga": falanga, "adaptive": adaptive}
+
+
+def choose(points: Sequence[Point], figures: Mapping[Point, Mapping[str, float]], max_false_per_s: float) -> Point | None:
+    """The rule of the module doc. `figures[p]`: `ball_matched` (sum over the ball logs),
+    `ball_false_per_s`, `static_false_per_s` (the largest over the static logs; mean over the
+    ball logs). None when no point is feasible. Ties go to the later point in `points`."""
+    best: Point | None = None
+    best_key: tuple[float, float, float, int] | None = None
+    for i, p in enumerate(points):
+        f = figures[p]
+        if not f["static_false_per_s"] <= max_false_per_s:
+            continue
+        key = (f["ball_matched"], -f["ball_false_per_s"], -f["static_false_per_s"], i)
+        if best_key is None or key > best_key:
+            best, best_key = p, key
+    return best
+
+
+def _sets(threshold: str, p: Point) -> list[str]:
+    return [f"detection.threshold.method={threshold}"] + [f"detection.threshold.{k}={v:g}" for k, v in p]
+
+
+def _label(p: Point) -> str:
+    return ", ".join(f"{k} = {v:g}" for k, v in p)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ball", type=Path, action="append", required=True, help="A ball training log (repeatable).")
+    ap.add_argument("--static", type=Path, action="append", required=True,
+                    help="A static training log (repeatable).")
+    ap.add_argument("--method", default="nonlinear", help="Compensation method (default nonlinear).")
+    ap.add_argument("--thresholds", default="fixed,falanga,adaptive")
+    ap.add_argument("--max-false-per-s", type=float, default=0.5)
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=None, help="Markdown report (default: stdout only).")
+    a = ap.parse_args(argv)
+    for log in [*a.ball, *a.static]:
+        if not log.is_file():
+            ap.error(f"{log}: no such file")
+        if "101" in log.stem:
+            print(f"warning: {log} looks like an evaluation log (seed 101)", file=sys.stderr)
+    all_grids = grids()
+    thresholds = [t for t in a.thresholds.split(",") if t]
+    for t in thresholds:
+        if t not in all_grids:
+            ap.error(f"unknown threshold {t} (choose from {', '.join(all_grids)})")
+    resolve_config(_sets(thresholds[0], all_grids[thresholds[0]][0]))  # fail early on a bad key
+    jobs = [(str(log), a.method, t, _sets(t, p), t, p, kind)
+            for t in thresholds for p in all_grids[t]
+            for kind, logs in (("ball", a.ball), ("static", a.static)) for log in logs]
+    t0 = time.perf_counter()
+    runs = [j[:4] for j in jobs]
+    if a.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(a.jobs) as pool:
+            results = pool.map(run_one, runs, chunksize=1)
+    else:
+        results = [run_one(r) for r in runs]
+    per: dict[tuple[str, Point], dict[str, list[dict[str, Any]]]] = {}
+    for j, r in zip(jobs, results):
+        per.setdefault((j[4], j[5]), {"ball": [], "static": []})[j[6]].append(r)
+
+    lines = ["# Detection thresholds: tuning on training logs\n",
+             f"Command: `.venv/bin/python tools/tune_thresholds.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n",
+             (f"Compensation `{a.method}`. Rule (tools/tune_thresholds.py): at most {a.max_false_per_s:g} false "
+              "detections/s on every static log, then the most detections matched to the ball, then fewer false "
+              "detections/s on ball, then on static, then the higher threshold. Ball logs: "
+              f"{', '.join(p.name for p in a.ball)}; static logs: {', '.join(p.name for p in a.static)}.\n")]
+    chosen: dict[str, Point | None] = {}
+    for t in thresholds:
+        figures: dict[Point, dict[str, float]] = {}
+        table = ["| constants | ball matched | ball R (≤12 m) | ball false/s | static false/s |",
+                 "|---|---:|---:|---:|---:|"]
+        for p in all_grids[t]:
+            runs_p = per[(t, p)]
+            ball, static = runs_p["ball"], runs_p["static"]
+            f = {"ball_matched": float(sum(r["object"].get("matched", 0) for r in ball)),
+                 "ball_false_per_s": sum(r["object"].get("false_per_s", 0.0) for r in ball) / len(ball),
+                 "static_false_per_s": max(r["object"].get("false_per_s", 0.0) for r in static)}
+            figures[p] = f
+            recall = [r["near"].get("recall") for r in ball]
+            rtxt = " / ".join("–" if v is None else f"{v:.2f}" for v in recall)
+            table.append(f"| {_label(p)} | {f['ball_matched']:.0f} | {rtxt} | {f['ball_false_per_s']:.2f} | "
+                         f"{f['static_false_per_s']:.2f} |")
+        chosen[t] = choose(all_grids[t], figures, a.max_false_per_s)
+        pick = "none feasible" if chosen[t] is None else _label(chosen[t])
+        lines += [f"## {t}\n", f"Chosen: **{pick}**\n", "\n".join(table) + "\n"]
+    defaults = resolve_config([]).detection.threshold
+    lines.append("## Chosen against the defaults (evproc/config.py)\n")
+    for t in thresholds:
+        p = chosen[t]
+        if p is None:
+            lines.append(f"- {t}: none feasible")
+            continue
+        now = ", ".join(f"{k} = {getattr(defaults, k):g}" for k, _ in p)
+        same = all(abs(getattr(defaults, k) - v) < 1e-9 for k, v in p)
+        lines.append(f"- {t}: {_label(p)} ({'the default' if same else 'default: ' + now})")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    for t in thresholds:
+        if chosen[t] is not None:
+            print(" ".join(f"--set {s}" for s in _sets(t, chosen[t])[1:]), file=sys.stderr)
+    print(f"({len(jobs)} runs in {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    if a.out is not None:
+        a.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
