@@ -331,12 +331,13 @@ class McapSummary:
     statistics: McapStatistics | None
 
 
-class _NotPlain(Exception):
-    """The summary section is not one `read_mcap_summary` reads: the `mcap` library reads it."""
+class NotPlainSummary(Exception):
+    """Raised by `read_mcap_summary`: the summary section is not one it reads (damaged, unusual
+    or too large); the `mcap` library reads it instead. Not an `EvprocError`: no input error yet."""
 
 
 class _Fields:
-    """Little-endian fields of one record's content, each read within it (`_NotPlain` past it)."""
+    """Little-endian fields of one record's content, each read within it (`NotPlainSummary` past it)."""
 
     __slots__ = ("buf", "end", "pos")
 
@@ -345,7 +346,7 @@ class _Fields:
 
     def take(self, fmt: struct.Struct) -> tuple[Any, ...]:
         if self.pos + fmt.size > self.end:
-            raise _NotPlain
+            raise NotPlainSummary
         out = fmt.unpack_from(self.buf, self.pos)
         self.pos += fmt.size
         return out
@@ -353,7 +354,7 @@ class _Fields:
     def raw(self) -> bytes:
         (n,) = self.take(_U32)
         if self.pos + n > self.end:
-            raise _NotPlain
+            raise NotPlainSummary
         out = bytes(self.buf[self.pos : self.pos + n])
         self.pos += n
         return out
@@ -362,13 +363,13 @@ class _Fields:
         try:
             return self.raw().decode()
         except UnicodeDecodeError:
-            raise _NotPlain from None
+            raise NotPlainSummary from None
 
     def int_map(self, entry: struct.Struct) -> dict[int, int]:
         (n,) = self.take(_U32)
         stop = self.pos + n
         if stop > self.end or n % entry.size:
-            raise _NotPlain
+            raise NotPlainSummary
         out = dict(entry.iter_unpack(self.buf[self.pos : stop]))
         self.pos = stop
         return out
@@ -377,7 +378,7 @@ class _Fields:
         (n,) = self.take(_U32)
         stop = self.pos + n
         if stop > self.end:
-            raise _NotPlain
+            raise NotPlainSummary
         out, sub = {}, _Fields(self.buf, self.pos, stop)
         while sub.pos < stop:
             key = sub.text()
@@ -405,36 +406,36 @@ record (a damaged footer's summary start could otherwise take the whole data sec
 def read_mcap_summary(handle: Any) -> McapSummary | None:
     """The summary section of the MCAP file open as `handle` (None: the footer says there is
     none), read with `struct` instead of the `mcap` library's reader and its import. Raises
-    `_NotPlain` for anything but plain records from the footer's summary start to the footer, or
+    `NotPlainSummary` for anything but plain records from the footer's summary start to the footer, or
     more than `SUMMARY_MAX_BYTES` of them (a damaged or unusual file: the library reads it, and
     says what is wrong)."""
     size = handle.seek(0, 2)
     if size < 8 + _FOOTER.size + 8:
-        raise _NotPlain
+        raise NotPlainSummary
     handle.seek(0)
     if handle.read(8) != _MCAP_MAGIC:
-        raise _NotPlain
+        raise NotPlainSummary
     handle.seek(size - 8 - _FOOTER.size)
     tail = handle.read(_FOOTER.size + 8)
     opcode, length, start, _offsets, _crc = _FOOTER.unpack_from(tail)
     if opcode != 0x02 or length != 20 or tail[_FOOTER.size:] != _MCAP_MAGIC:
-        raise _NotPlain
+        raise NotPlainSummary
     if start == 0:
         return None
     footer_at = size - 8 - _FOOTER.size
     if not 8 <= start <= footer_at or footer_at - start > SUMMARY_MAX_BYTES:
-        raise _NotPlain
+        raise NotPlainSummary
     handle.seek(start)
     head = handle.read(_RECORD_HEAD.size)
     if start < footer_at and (len(head) < _RECORD_HEAD.size or head[0] not in _SUMMARY_OPCODES):
-        raise _NotPlain  # (not a summary record where the footer says: checked before reading on)
+        raise NotPlainSummary  # (not a summary record where the footer says: checked before reading on)
     buf = memoryview(head + handle.read(footer_at - start - len(head)))
     summary = McapSummary({}, {}, [], None)
     pos = 0
     while pos < len(buf):
         opcode, length = _RECORD_HEAD.unpack_from(buf, pos) if pos + 9 <= len(buf) else (None, 0)
         if opcode not in _SUMMARY_OPCODES or pos + 9 + length > len(buf):
-            raise _NotPlain
+            raise NotPlainSummary
         f = _Fields(buf, pos + 9, pos + 9 + length)
         if opcode == 0x03:
             (sid,) = f.take(_U16)
@@ -456,7 +457,7 @@ def read_mcap_summary(handle: Any) -> McapSummary | None:
         else:  # attachment and metadata indexes, summary offsets: not read
             f.pos = f.end
         if f.pos != f.end:  # (a record may grow fields in a later version: the library reads it)
-            raise _NotPlain
+            raise NotPlainSummary
         pos = f.end
     return summary
 
@@ -470,7 +471,7 @@ class _IndexedMcap:
         self._reader: Any = None
         try:
             summary: Any = read_mcap_summary(handle)
-        except _NotPlain:
+        except NotPlainSummary:
             summary = self.reader.get_summary()
         if summary is None:
             raise LogFormatError("MCAP file has no summary section", path)

@@ -117,3 +117,23 @@ def test_end_now_leaves_the_exit_to_python_while_another_thread_runs() -> None:
     text = subprocess.run([sys.executable, "-c", "from evproc.cli.main import end_now; end_now('a message')"],
                           capture_output=True, text=True)
     assert text.returncode == 1 and text.stderr.strip() == "a message"
+
+
+def test_end_now_leaves_the_exit_to_python_while_a_child_process_runs() -> None:
+    """With a live `multiprocessing` child (a local Dask worker, say) `end_now` returns; once the
+    child has ended it ends the process at once (no atexit handler runs)."""
+    probe = (
+        "import atexit, multiprocessing as mp, sys\n"
+        "from evproc.cli.main import end_now\n"
+        "atexit.register(lambda: print('teardown', flush=True))\n"
+        "if __name__ == '__main__':\n"
+        "    ctx = mp.get_context('fork')\n"
+        "    stop = ctx.Event()\n"
+        "    child = ctx.Process(target=stop.wait)\n"
+        "    child.start()\n"
+        "    print('returned' if end_now(0) is None else 'no', flush=True)\n"
+        "    stop.set(); child.join()\n"
+        "    end_now(7)\n"
+    )
+    got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert got.returncode == 7 and got.stdout.splitlines() == ["returned"], got

@@ -248,11 +248,11 @@ def test_summary_read_with_struct_equals_the_library_s(tmp_path, compression):
 
 def test_summary_read_with_struct_leaves_what_is_not_plain_to_the_library(tmp_path):
     """A file without a summary section is None; a damaged footer, summary or leading magic is
-    not read by `read_mcap_summary` (`_NotPlain`: the library reads it and says what is wrong),
+    not read by `read_mcap_summary` (`NotPlainSummary`: the library reads it and says what is wrong),
     and a record cut short or grown is not either."""
     import struct
 
-    from evproc.io.backends import _NotPlain, read_mcap_summary
+    from evproc.io.backends import NotPlainSummary, read_mcap_summary
 
     path = _write(tmp_path / "s.mcap", _monotonic(100, 6))
     good = path.read_bytes()
@@ -279,7 +279,7 @@ def test_summary_read_with_struct_leaves_what_is_not_plain_to_the_library(tmp_pa
     for _what, data in damaged.items():
         bad = tmp_path / "bad.mcap"
         bad.write_bytes(data)
-        with bad.open("rb") as fh, pytest.raises(_NotPlain):
+        with bad.open("rb") as fh, pytest.raises(NotPlainSummary):
             read_mcap_summary(fh)
 
 
@@ -291,7 +291,7 @@ def test_summary_read_with_struct_reads_no_data_section(tmp_path, monkeypatch):
     import struct
 
     from evproc.io import backends
-    from evproc.io.backends import _NotPlain, read_mcap_summary
+    from evproc.io.backends import NotPlainSummary, read_mcap_summary
 
     good = _write(tmp_path / "s.mcap", _monotonic(2000, 6)).read_bytes()
     footer_at = len(good) - 8 - 29
@@ -305,11 +305,11 @@ def test_summary_read_with_struct_reads_no_data_section(tmp_path, monkeypatch):
             reads.append(len(out))
             return out
 
-    with pytest.raises(_NotPlain):
+    with pytest.raises(NotPlainSummary):
         read_mcap_summary(Counting(into_data))
     assert start > 10_000 and max(reads) <= 37 and sum(reads) < 100
     monkeypatch.setattr(backends, "SUMMARY_MAX_BYTES", footer_at - start - 1)
-    with pytest.raises(_NotPlain):
+    with pytest.raises(NotPlainSummary):
         read_mcap_summary(Counting(good))
     monkeypatch.setattr(backends, "SUMMARY_MAX_BYTES", footer_at - start)
     assert read_mcap_summary(Counting(good)) is not None
