@@ -340,6 +340,37 @@ def test_shared_pass_gives_each_pipeline_its_own_results(ball_log, reader_proces
     assert any(a[0] != alone[0][0] for a in alone[1:])  # the settings differ in what they find
 
 
+@pytest.mark.fork_first
+def test_shared_pass_with_the_depth_cue_and_a_reader_process(ball_log):
+    """Two cue pipelines with different cue settings on one read with a reader process: each gets
+    the detections and 3D of its own run alone in one process (the reader's regions are made with
+    the first pipeline's settings; the other compares every frame itself)."""
+    from evproc.config import DepthCueConfig
+
+    cues = [DepthCueConfig(enabled=True), DepthCueConfig(enabled=True, min_area_px=100_000)]  # the second: none
+    alone = []
+    for cue in cues:
+        with open_log(ball_log) as L:
+            pipe = DetectionPipeline(L, CompensationConfig(read_ahead_process=False),
+                                     DetectionConfig(depth_cue=cue), "nonlinear")
+            alone.append((_cue_outputs(list(pipe)), pipe.stats.depth_cue_frames, pipe.stats.detections_depth_cue))
+    with open_log(ball_log) as L:
+        pipes = [DetectionPipeline(L, CompensationConfig(read_ahead_process=True), DetectionConfig(depth_cue=cue),
+                                   "nonlinear") for cue in cues]
+        shared = SharedPass(pipes)
+        got: list[list] = [[] for _ in pipes]
+        for i, res in shared:
+            got[i].append(res)
+        assert shared.errors == {}
+    assert pipes[0].compensation.reader_process
+    for k, pipe in enumerate(pipes):
+        assert _cue_outputs(got[k]) == alone[k][0] and pipe.stats.depth_cue_frames == alone[k][1] >= 3
+        assert pipe.stats.detections_depth_cue == alone[k][2]
+    assert alone[0][2] >= 1 and alone[1][2] == 0  # the settings differ in what the cue finds
+    # the first pipeline's cue runs in part in the reader, the second's all here
+    assert 0 < pipes[0].depth_cue.frames_compared < alone[0][1] and pipes[1].depth_cue.frames_compared == alone[1][1]
+
+
 def test_shared_pass_drops_a_failing_pipeline_and_keeps_the_others(ball_log, monkeypatch):
     from evproc import tracking
 
