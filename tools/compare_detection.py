@@ -179,6 +179,56 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def scenario_of(log_name: str) -> str:
+    """`ball_s102.mcap` → `ball` (the name before its `_s<seed>`; the stem when it has none)."""
+    stem = Path(log_name).stem
+    head, sep, seed = stem.rpartition("_s")
+    return head if sep and seed.isdigit() else stem
+
+
+def _values(rows: list[dict[str, Any]], get: Any) -> list[float]:
+    out = [get(r) for r in rows]
+    return [float(v) for v in out if v is not None and not (isinstance(v, float) and math.isnan(v))]
+
+
+def across_logs(results: list[dict[str, Any]], max_false_per_s: float = 0.5) -> str:
+    """One row per (scenario, method, threshold) over that scenario's logs, where it has several
+    (seeds): mean and range of the precision and recall within range, mean and largest false/s and
+    on how many logs it is at most `max_false_per_s`, the median of the logs' median position
+    errors, the shortest warning and the median first-detection range. "" with no such scenario."""
+    by: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        by.setdefault((scenario_of(r["log"]), r["method"], r["threshold"]), []).append(r)
+    keys = [k for k, rows in by.items() if len({r["log"] for r in rows}) > 1]
+    if not keys:
+        return ""
+
+    def mean_range(v: list[float]) -> str:
+        return "–" if not v else f"{sum(v) / len(v):.2f} ({min(v):.2f}–{max(v):.2f})"
+
+    def median(v: list[float]) -> float | None:
+        if not v:
+            return None
+        v = sorted(v)
+        return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
+
+    lines = ["## Across logs (mean (min–max) over each scenario's logs)\n",
+             f"| scenario | method | threshold | logs | P (≤12 m) | R (≤12 m) | false/s | ≤ {max_false_per_s:g} false/s "
+             "| pos. err. (m, median) | warning (s, min) | first det. (m, median) |",
+             "|" + "|".join(["---"] * 3 + ["---:"] * 8) + "|"]
+    for k in keys:
+        rows = by[k]
+        fps = _values(rows, lambda r: r["object"].get("false_per_s"))
+        warn = _values(rows, lambda r: r["warning_s"])
+        lines.append("| " + " | ".join([
+            *k, str(len(rows)), mean_range(_values(rows, lambda r: r["near"].get("precision"))),
+            mean_range(_values(rows, lambda r: r["near"].get("recall"))), mean_range(fps),
+            f"{sum(f <= max_false_per_s + 1e-9 for f in fps)} of {len(fps)}",
+            _f(median(_values(rows, lambda r: r["pos_err"]))), _f(min(warn) if warn else None),
+            _f(median(_values(rows, lambda r: r["first_range"])), 1)]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("logs", nargs="+", type=Path)
@@ -228,6 +278,9 @@ def main(argv: list[str] | None = None) -> None:
         rows = [r for r in results if r["log"] == log.name]
         dur = rows[0]["duration_s"] if rows else math.nan
         parts.append(f"## {log.name} ({dur:.1f} s)\n\n" + table(rows))
+    across = across_logs(results)
+    if across:
+        parts.append(across)
     if a.range_analysis:
         for log in a.logs:
             if "static" not in log.name:

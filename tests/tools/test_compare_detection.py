@@ -1,0 +1,50 @@
+"""tools/compare_detection.py: the across-logs table on known figures."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[2] / "tools"
+
+
+@pytest.fixture(scope="module")
+def compare():
+    spec = importlib.util.spec_from_file_location("compare_detection", TOOLS / "compare_detection.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    yield mod
+    sys.modules.pop("compare_detection", None)
+
+
+def _row(log, threshold, recall, fps, pos=None, warn=None, first=None):
+    return {"log": log, "method": "nonlinear", "threshold": threshold,
+            "near": {} if recall is None else {"precision": 1.0, "recall": recall},
+            "object": {"false_per_s": fps}, "pos_err": pos, "warning_s": warn, "first_range": first}
+
+
+def test_scenario_of(compare):
+    assert compare.scenario_of("ball_s102.mcap") == "ball"
+    assert compare.scenario_of("aggressive-ball_s7.mcap") == "aggressive-ball"
+    assert compare.scenario_of("datasets/static_s0") == "static"
+    assert compare.scenario_of("my_log.mcap") == "my_log"
+    assert compare.scenario_of("static_s0_60s.mcap") == "static_s0_60s"
+
+
+def test_across_logs(compare):
+    rows = [_row("ball_s1.mcap", "fixed", 0.1, 0.5, 0.2, 0.3, 2.0),
+            _row("ball_s2.mcap", "fixed", 0.3, 0.7, 0.1, 0.1, 3.0),
+            _row("ball_s3.mcap", "fixed", 0.2, 0.3, 0.4, None, 5.0),
+            _row("static_s1.mcap", "fixed", None, 0.9),
+            _row("static_s2.mcap", "fixed", None, 0.1),
+            _row("aggressive-ball_s1.mcap", "fixed", 0.5, 0.0)]  # one log: no row
+    text = compare.across_logs(rows)
+    lines = [ln for ln in text.splitlines() if ln.startswith("| ") and "nonlinear" in ln]
+    assert lines == [
+        "| ball | nonlinear | fixed | 3 | 1.00 (1.00–1.00) | 0.20 (0.10–0.30) | 0.50 (0.30–0.70) | 2 of 3 | 0.20 | 0.10 | 3.0 |",
+        "| static | nonlinear | fixed | 2 | – | – | 0.50 (0.10–0.90) | 1 of 2 | – | – | – |",
+    ]
+    assert compare.across_logs(rows[-1:]) == ""
