@@ -174,8 +174,9 @@ def shared_ros1_typestore() -> Typestore:
     return ros1_typestore()
 
 
-_MSG_SEPARATOR = "\n" + "=" * 80 + "\n"
-"""Between the messages of a `ros1msg`/`ros2msg` definition (rosbags' `MSGParser.Separator`)."""
+_MSG_SEPARATOR = "\n" + getattr(MSGParser, "Separator", "") + "\n"
+"""Between the messages of a `ros1msg`/`ros2msg` definition (rosbags' own `MSGParser.Separator`;
+two newlines where it has none, and then the whole text is parsed at once)."""
 
 
 @functools.lru_cache(maxsize=512)
@@ -189,7 +190,7 @@ def _types_from_msg(text: str, msgtype: str) -> dict[str, object]:
     """`get_types_from_msg(text, msgtype)`, each of its messages parsed once per process
     (`_messages_of_section`; the whole text in one parse where rosbags' internals are not as
     expected)."""
-    if MSGParser is None:
+    if MSGParser is None or _MSG_SEPARATOR == "\n\n":
         return dict(get_types_from_msg(text, msgtype))
     sections = f"MSG: {msgtype}\n{text}".split(_MSG_SEPARATOR)
     if any(not part.startswith("MSG: ") for part in sections[1:]):
