@@ -308,10 +308,11 @@ class DepthCueConfig:
 class DetectionConfig:
     """Detection (SPEC §5.1–5.5), 3D (§5.6), tracking (§5.7), collision (§5.8) and scoring.
 
-    Defaults of smoothing and min area: sweep on simulator training logs (ball seeds 7, 8 (4 s),
-    9 (10 s); static seeds 11, 12 (4 s), 13 (10 s); nonlinear): the setting with ≤ 0.5 false
-    detections/s on every static log and the most ball detections (README, detection); the
-    threshold's constants: `tools/tune_thresholds.py` by the same rule on seed 0 (`ThresholdConfig`).
+    Defaults of smoothing and min area: a hand sweep of 2026-12-12 (no script kept) on simulator
+    training logs (ball seeds 7, 8 (4 s), 9 (10 s); static seeds 11, 12 (4 s), 13 (10 s);
+    nonlinear): the setting with ≤ 0.5 false detections/s on every static log and the most ball
+    detections. The threshold's constants: `tools/tune_thresholds.py` by the same rule on seed 0
+    (`ThresholdConfig`).
     """
 
     smoothing_sigma_px: float = 2.5

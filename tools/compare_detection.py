@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import math
 import multiprocessing
+import re
 import sys
 import time
 from pathlib import Path
@@ -72,7 +73,7 @@ def run_one(args: tuple[str, str, str, list[str]]) -> dict[str, Any]:
             for v in m.get("per_obstacle", {}).values()]
     warn = [w for w in warn if w is not None]
     return {
-        "log": Path(log_path).name, "method": pipe.method, "threshold": threshold,
+        "log": log_path, "method": pipe.method, "threshold": threshold,
         "near": m.get("object_within_range", {}), "object": m.get("object", {}),
         "event": m.get("event", {}),
         "pos_err": m.get("position_error_m", {}).get("median"),
@@ -179,32 +180,46 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+_SCENARIO_SEED = re.compile(r"(.+)_s([0-9]+)")
+
+
 def scenario_of(log_name: str) -> str:
-    """`ball_s102.mcap` → `ball` (the name before its `_s<seed>`; the stem when it has none)."""
+    """`ball_s102.mcap` → `ball` (the stem before its `_s<seed>`; the stem when it has none)."""
     stem = Path(log_name).stem
-    head, sep, seed = stem.rpartition("_s")
-    return head if sep and seed.isdigit() else stem
+    m = _SCENARIO_SEED.fullmatch(stem)
+    return m.group(1) if m else stem
+
+
+def seed_of(log_name: str) -> int | None:
+    """`ball_s102.mcap` → 102 (the seed in `evproc simulate`'s default name); None without one."""
+    m = _SCENARIO_SEED.fullmatch(Path(log_name).stem)
+    return int(m.group(2)) if m else None
 
 
 def _values(rows: list[dict[str, Any]], get: Any) -> list[float]:
     out = [get(r) for r in rows]
-    return [float(v) for v in out if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return [float(v) for v in out if v is not None and math.isfinite(float(v))]
 
 
 def across_logs(results: list[dict[str, Any]], max_false_per_s: float = 0.5) -> str:
     """One row per (scenario, method, threshold) over that scenario's logs, where it has several
     (seeds): mean and range of the precision and recall within range, mean and largest false/s and
     on how many logs it is at most `max_false_per_s`, the median of the logs' median position
-    errors, the shortest warning and the median first-detection range. "" with no such scenario."""
+    errors, the shortest warning and the median first-detection range; a cell over fewer logs than
+    the row's (a log without a warning, say) says over how many ("[2 of 3]"). Logs are told apart
+    by `r["log"]` (their path). "" with no such scenario."""
     by: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in results:
         by.setdefault((scenario_of(r["log"]), r["method"], r["threshold"]), []).append(r)
-    keys = [k for k, rows in by.items() if len({r["log"] for r in rows}) > 1]
+    keys = [k for k, rows in by.items() if len(rows) > 1]
     if not keys:
         return ""
 
     def mean_range(v: list[float]) -> str:
         return "–" if not v else f"{sum(v) / len(v):.2f} ({min(v):.2f}–{max(v):.2f})"
+
+    def over(text: str, v: list[float], n: int) -> str:
+        return text if not v or len(v) == n else f"{text} [{len(v)} of {n}]"
 
     def median(v: list[float]) -> float | None:
         if not v:
@@ -217,15 +232,18 @@ def across_logs(results: list[dict[str, Any]], max_false_per_s: float = 0.5) -> 
              "| pos. err. (m, median) | warning (s, min) | first det. (m, median) |",
              "|" + "|".join(["---"] * 3 + ["---:"] * 8) + "|"]
     for k in keys:
-        rows = by[k]
+        rows, n = by[k], len(by[k])
+        prec = _values(rows, lambda r: r["near"].get("precision"))
+        rec = _values(rows, lambda r: r["near"].get("recall"))
         fps = _values(rows, lambda r: r["object"].get("false_per_s"))
+        pos = _values(rows, lambda r: r["pos_err"])
         warn = _values(rows, lambda r: r["warning_s"])
+        first = _values(rows, lambda r: r["first_range"])
         lines.append("| " + " | ".join([
-            *k, str(len(rows)), mean_range(_values(rows, lambda r: r["near"].get("precision"))),
-            mean_range(_values(rows, lambda r: r["near"].get("recall"))), mean_range(fps),
-            f"{sum(f <= max_false_per_s + 1e-9 for f in fps)} of {len(fps)}",
-            _f(median(_values(rows, lambda r: r["pos_err"]))), _f(min(warn) if warn else None),
-            _f(median(_values(rows, lambda r: r["first_range"])), 1)]) + " |")
+            *k, str(n), over(mean_range(prec), prec, n), over(mean_range(rec), rec, n),
+            over(mean_range(fps), fps, n), f"{sum(f <= max_false_per_s + 1e-9 for f in fps)} of {n}",
+            over(_f(median(pos)), pos, n), over(_f(min(warn) if warn else None), warn, n),
+            over(_f(median(first), 1), first, n)]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -241,6 +259,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="Also tabulate, per obstacle range bin, events and ρ on the obstacle vs the "
                          "background (first method of --methods, logs with obstacles).")
     a = ap.parse_args(argv)
+    a.logs = list(dict.fromkeys(a.logs))  # a log given twice is run once
     methods = [m for m in a.methods.split(",") if m]
     thresholds = [t for t in a.thresholds.split(",") if t]
     for m in methods:
@@ -275,7 +294,7 @@ def main(argv: list[str] | None = None) -> None:
         "detection, 3D, tracking, scoring).\n"),
     ]
     for log in a.logs:
-        rows = [r for r in results if r["log"] == log.name]
+        rows = [r for r in results if r["log"] == str(log)]
         dur = rows[0]["duration_s"] if rows else math.nan
         parts.append(f"## {log.name} ({dur:.1f} s)\n\n" + table(rows))
     across = across_logs(results)

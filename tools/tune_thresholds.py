@@ -9,7 +9,8 @@ constants on the given `ball` and `static` training logs and picks, by one rule 
 - among those, the most detections matched to the ball over the ball logs (object level, every
   window; the rate of the recall within 12 m moves with it, in steps too small to rank on);
 - ties: fewer false detections per second on the ball logs, then on the static logs, then the
-  higher threshold (the grid's later entry).
+  grid's later entry (for `fixed` and `falanga` the higher threshold; for `adaptive` the higher
+  `tau_min`, then `bias`, then `k_sigma`, the grid's order).
 
 Grids (the constants not listed keep their defaults):
 - fixed: `fixed_b` 0.06–0.30 in steps of 0.02;
@@ -18,7 +19,8 @@ Grids (the constants not listed keep their defaults):
 - adaptive: `k_sigma` 0.5–2.5 in steps of 0.5 × `bias` {0, 0.05, 0.1} × `tau_min` 0.08–0.14 in steps
   of 0.02 (`k_omega_s_rad`, `k_v_s_m`, `tau_max` as the paper's form has them: not tuned).
 
-Never give it evaluation logs (the README's comparison is on seed 101). Writes a markdown report
+Never give it evaluation logs (the README's comparison is on seeds 100–105: it warns for a
+seed ≥ 100 in a log's name). Writes a markdown report
 (every grid point's figures and the choice) to `--out` and prints the chosen constants as
 `--set` arguments. Usage, on seed 0 (`evproc simulate --scenario ball --seed 0 --out
 datasets/ball_s0.mcap`, the same for static):
@@ -30,6 +32,7 @@ datasets/ball_s0.mcap`, the same for static):
 from __future__ import annotations
 
 import argparse
+import math
 import multiprocessing
 import sys
 import time
@@ -39,7 +42,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from compare_detection import resolve_config, run_one  # noqa: E402
+from compare_detection import resolve_config, run_one, seed_of  # noqa: E402
 
 Point = tuple[tuple[str, float], ...]
 """One grid point: ((dotted key suffix under detection.threshold, value), ...)."""
@@ -59,17 +62,31 @@ def grids() -> dict[str, list[Point]]:
     return {"fixed": fixed, "falanga": falanga, "adaptive": adaptive}
 
 
+def figures_of(ball: Sequence[Mapping[str, Any]], static: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """One grid point's figures from its runs (`compare_detection.run_one`'s answers):
+    `ball_matched` (sum over the ball logs), `ball_false_per_s` (mean over them),
+    `static_false_per_s` (the largest over the static logs). ValueError naming the log when a run
+    has no false detection rate (a log without ground truth)."""
+    for r in [*ball, *static]:
+        if r["object"].get("false_per_s") is None:
+            raise ValueError(f"{r['log']}: no false detection rate (a log without ground truth labels?)")
+    return {"ball_matched": float(sum(r["object"].get("matched", 0) for r in ball)),
+            "ball_false_per_s": sum(r["object"]["false_per_s"] for r in ball) / len(ball),
+            "static_false_per_s": max(r["object"]["false_per_s"] for r in static)}
+
+
 def choose(points: Sequence[Point], figures: Mapping[Point, Mapping[str, float]], max_false_per_s: float) -> Point | None:
-    """The rule of the module doc. `figures[p]`: `ball_matched` (sum over the ball logs),
-    `ball_false_per_s`, `static_false_per_s` (the largest over the static logs; mean over the
-    ball logs). None when no point is feasible. Ties go to the later point in `points`."""
+    """The rule of the module doc. `figures[p]`: `figures_of`'s. None when no point is feasible
+    (a NaN false rate is not feasible; a NaN ball false rate ranks last). Ties go to the later
+    point in `points`."""
     best: Point | None = None
     best_key: tuple[float, float, float, int] | None = None
     for i, p in enumerate(points):
         f = figures[p]
         if not f["static_false_per_s"] <= max_false_per_s:
             continue
-        key = (f["ball_matched"], -f["ball_false_per_s"], -f["static_false_per_s"], i)
+        ball_fps = f["ball_false_per_s"]
+        key = (f["ball_matched"], -ball_fps if ball_fps == ball_fps else -math.inf, -f["static_false_per_s"], i)
         if best_key is None or key > best_key:
             best, best_key = p, key
     return best
@@ -97,10 +114,13 @@ def main(argv: list[str] | None = None) -> None:
     for log in [*a.ball, *a.static]:
         if not log.is_file():
             ap.error(f"{log}: no such file")
-        if "101" in log.stem:
-            print(f"warning: {log} looks like an evaluation log (seed 101)", file=sys.stderr)
+        seed = seed_of(log.name)
+        if seed is not None and seed >= 100:
+            print(f"warning: {log} looks like an evaluation log (seed {seed})", file=sys.stderr)
     all_grids = grids()
     thresholds = [t for t in a.thresholds.split(",") if t]
+    if not thresholds:
+        ap.error("--thresholds: none given")
     for t in thresholds:
         if t not in all_grids:
             ap.error(f"unknown threshold {t} (choose from {', '.join(all_grids)})")
@@ -123,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
              f"Command: `.venv/bin/python tools/tune_thresholds.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n",
              (f"Compensation `{a.method}`. Rule (tools/tune_thresholds.py): at most {a.max_false_per_s:g} false "
               "detections/s on every static log, then the most detections matched to the ball, then fewer false "
-              "detections/s on ball, then on static, then the higher threshold. Ball logs: "
+              "detections/s on ball, then on static, then the later grid entry (higher τ_min, bias, k_σ). Ball logs: "
               f"{', '.join(p.name for p in a.ball)}; static logs: {', '.join(p.name for p in a.static)}.\n")]
     chosen: dict[str, Point | None] = {}
     for t in thresholds:
@@ -133,9 +153,10 @@ def main(argv: list[str] | None = None) -> None:
         for p in all_grids[t]:
             runs_p = per[(t, p)]
             ball, static = runs_p["ball"], runs_p["static"]
-            f = {"ball_matched": float(sum(r["object"].get("matched", 0) for r in ball)),
-                 "ball_false_per_s": sum(r["object"].get("false_per_s", 0.0) for r in ball) / len(ball),
-                 "static_false_per_s": max(r["object"].get("false_per_s", 0.0) for r in static)}
+            try:
+                f = figures_of(ball, static)
+            except ValueError as exc:
+                raise SystemExit(f"tune_thresholds: {exc}") from None
             figures[p] = f
             recall = [r["near"].get("recall") for r in ball]
             rtxt = " / ".join("–" if v is None else f"{v:.2f}" for v in recall)

@@ -32,6 +32,19 @@ def test_scenario_of(compare):
     assert compare.scenario_of("datasets/static_s0") == "static"
     assert compare.scenario_of("my_log.mcap") == "my_log"
     assert compare.scenario_of("static_s0_60s.mcap") == "static_s0_60s"
+    assert compare.scenario_of("_s1.mcap") == "_s1" and compare.scenario_of("ball_s\u00b2.mcap") == "ball_s\u00b2"
+    assert compare.seed_of("datasets/ball_s102.mcap") == 102 and compare.seed_of("my_log.mcap") is None
+
+
+def test_across_logs_says_over_how_many_logs_a_cell_is(compare):
+    """A missing or NaN value (numpy's too) is left out and the cell says over how many logs."""
+    import numpy as np
+
+    rows = [_row("a/ball_s1.mcap", "fixed", 0.1, 0.5, np.float32("nan"), 1.0),
+            _row("b/ball_s1.mcap", "fixed", 0.3, None, 0.2, None)]  # the same name, another log
+    line = [ln for ln in compare.across_logs(rows).splitlines() if ln.startswith("| ball")]
+    assert line == ["| ball | nonlinear | fixed | 2 | 1.00 (1.00–1.00) | 0.20 (0.10–0.30) | 0.50 (0.50–0.50) [1 of 2] "
+                    "| 1 of 2 | 0.20 [1 of 2] | 1.00 [1 of 2] | – |"]
 
 
 def test_across_logs(compare):
@@ -44,7 +57,8 @@ def test_across_logs(compare):
     text = compare.across_logs(rows)
     lines = [ln for ln in text.splitlines() if ln.startswith("| ") and "nonlinear" in ln]
     assert lines == [
-        "| ball | nonlinear | fixed | 3 | 1.00 (1.00–1.00) | 0.20 (0.10–0.30) | 0.50 (0.30–0.70) | 2 of 3 | 0.20 | 0.10 | 3.0 |",
+        "| ball | nonlinear | fixed | 3 | 1.00 (1.00–1.00) | 0.20 (0.10–0.30) | 0.50 (0.30–0.70) | 2 of 3 | 0.20 "
+        "| 0.10 [2 of 3] | 3.0 |",
         "| static | nonlinear | fixed | 2 | – | – | 0.50 (0.10–0.90) | 1 of 2 | – | – | – |",
     ]
     assert compare.across_logs(rows[-1:]) == ""

@@ -59,6 +59,25 @@ def test_choose_rule(tune):
     assert tune.choose([pts[5], pts[0]], {pts[5]: fig[pts[5]], pts[0]: nan}, 0.5) == pts[5]  # NaN: not feasible
 
 
+def test_choose_ranks_ball_false_detections_before_static_ones(tune):
+    a, b = (("b", 0.0),), (("b", 1.0),)
+    fig = {a: {"ball_matched": 5, "ball_false_per_s": 0.1, "static_false_per_s": 0.4},
+           b: {"ball_matched": 5, "ball_false_per_s": 0.2, "static_false_per_s": 0.0}}
+    assert tune.choose([a, b], fig, 0.5) == a and tune.choose([b, a], fig, 0.5) == a
+    nan = {a: {**fig[a], "ball_false_per_s": float("nan")}, b: fig[b]}
+    assert tune.choose([a, b], nan, 0.5) == b and tune.choose([b, a], nan, 0.5) == b  # NaN ranks last
+
+
+def test_figures_of(tune):
+    def run(log, matched, fps):
+        return {"log": log, "object": {"matched": matched, "false_per_s": fps}}
+
+    f = tune.figures_of([run("b1", 10, 0.2), run("b2", 4, 0.6)], [run("s1", 0, 0.3), run("s2", 0, 0.7)])
+    assert f == pytest.approx({"ball_matched": 14, "ball_false_per_s": 0.4, "static_false_per_s": 0.7})
+    with pytest.raises(ValueError, match="s3: no false detection rate"):
+        tune.figures_of([run("b1", 1, 0.0)], [{"log": "s3", "object": {}}])
+
+
 def test_run_on_a_synthetic_log(tune, tmp_path, capsys):
     """The whole tool, `fixed` only, the ball log as both training logs: the report's choice is
     the feasible row with the most matched detections (ties: the higher b)."""
