@@ -52,11 +52,12 @@ def ball_world(t_ns: int) -> np.ndarray:
 
 
 def write_ball_log(path: Path, *, labels: bool = True, imu: bool = True, depth: bool = True,
-                   seed: int = 0) -> Path:
+                   seed: int = 0, odometry: bool = True, depth_transform: bool = True) -> Path:
     """`N_WIN` windows of 10 ms: a still camera over a static texture (3,000 events/window on
     1,500 fixed pixels, uniform in time) and a ball (3,000 events/window on its disc at their time).
     1 kHz zero-rate IMU, depth of the ball before a 15 m wall every 10 ms, still odometry,
-    obstacles and event labels (ball = id 3)."""
+    obstacles and event labels (ball = id 3). `odometry`, `depth_transform`: leave out the
+    odometry messages, the depth camera's transform in /tf_static."""
     rng = np.random.default_rng(seed)
     tex_x = rng.integers(0, W, 1500)
     tex_y = rng.integers(0, H, 1500)
@@ -92,12 +93,13 @@ def write_ball_log(path: Path, *, labels: bool = True, imu: bool = True, depth: 
             d = sphere_depth_image(K, W, H, ball_cam(t), BALL_R_M)
             items.append((t, 2, "depth", DepthFrame(t, "depth_optical", d)))
     for t in range(T0 - 20 * MS, end + 20 * MS + 1, 5 * MS):
-        items.append((t, 3, "odom", Odometry(t, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))))
+        if odometry:
+            items.append((t, 3, "odom", Odometry(t, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))))
         items.append((t, 4, "obs", ObstacleSet(t, (Obstacle(3, ball_world(t), BALL_R_M),))))
     with LogWriter(path, "mcap") as wr:
         wr.write_tf_static(T0 - 30 * MS, [
             Transform("base_link", "dvs_optical", R_BASE_OPTICAL, T_BASE_CAM),
-            Transform("base_link", "depth_optical", R_BASE_OPTICAL, T_BASE_CAM),
+            *([Transform("base_link", "depth_optical", R_BASE_OPTICAL, T_BASE_CAM)] if depth_transform else []),
             Transform("base_link", "imu_link", np.eye(3), np.zeros(3)),
         ])
         wr.write_camera_info("/dvs/camera_info", T0 - 30 * MS, CAM)

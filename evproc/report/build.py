@@ -261,7 +261,7 @@ def _depth_cue_config(log_path: Path, cfg: Config) -> Config | None:
     if cfg.detection.depth_cue.enabled:
         return None
     with open_log(log_path, cfg.io) as L:
-        if not {"depth", "odometry"} <= set(L.streams) or L.depth_camera is None:
+        if L.streams.get("depth") is None or L.streams.get("odometry") is None or L.depth_camera is None:
             return None
     det = dataclasses.replace(cfg.detection, depth_cue=dataclasses.replace(cfg.detection.depth_cue, enabled=True))
     return dataclasses.replace(cfg, detection=det)

@@ -80,6 +80,39 @@ def test_report_compares_the_paper_s_detection_with_the_depth_cue(tmp_path):
     assert f"{len(sources['detect_depth_cue'])} detections ({sources['detect_depth_cue'].count('depth')} from depth)" in md
 
 
+def test_depth_cue_run_only_on_logs_with_its_streams(tmp_path):
+    """No second run without odometry (every stream kind is a key of `Log.streams`, a missing one
+    None) or with the cue configured already."""
+    import dataclasses
+
+    from evproc.config import Config
+    from evproc.report.build import _depth_cue_config
+    from tests.test_detect_pipeline import write_ball_log
+
+    cfg = Config()
+    full = _depth_cue_config(write_ball_log(tmp_path / "ball.mcap"), cfg)
+    assert full is not None and full.detection.depth_cue.enabled
+    assert _depth_cue_config(write_ball_log(tmp_path / "no_odom.mcap", odometry=False), cfg) is None
+    assert _depth_cue_config(write_ball_log(tmp_path / "no_depth.mcap", depth=False), cfg) is None
+    on = dataclasses.replace(cfg, detection=full.detection)
+    assert _depth_cue_config(tmp_path / "ball.mcap", on) is None
+
+
+def test_report_says_when_the_depth_cue_could_not_run(tmp_path):
+    """Depth, its calibration and odometry but no depth transform: the cue's run says it could not
+    run, with no table or figure of its own."""
+    from tests.test_detect_pipeline import write_ball_log
+
+    report_dir = tmp_path / "rep"
+    log = write_ball_log(tmp_path / "ball.mcap", depth_transform=False)
+    code, _, err = run("report", log, "--out", report_dir, "--plan-seeds", "0")
+    assert code == 0, err
+    md = (report_dir / "index.md").read_text()
+    assert "## Detection with the depth-motion cue" in md
+    assert "The depth-motion cue could not run on this log (depth cue: needs a usable depth stream" in md
+    assert "| with the depth-motion cue" not in md and not (report_dir / "fig_detections_depth_cue.png").exists()
+
+
 def test_all_logs_table_goes_log_by_log_and_names_the_configured_cue():
     """The all-logs detection table: each log's runs together, in the logs' order; the first run
     is called the paper's only when the configuration leaves the cue off."""
