@@ -425,12 +425,15 @@ def read_mcap_summary(handle: Any) -> McapSummary | None:
     footer_at = size - 8 - _FOOTER.size
     if not 8 <= start <= footer_at or footer_at - start > SUMMARY_MAX_BYTES:
         raise NotPlainSummary
+    summary = McapSummary({}, {}, [], None)
+    if start == footer_at:
+        return summary  # (an empty summary section)
     handle.seek(start)
     head = handle.read(_RECORD_HEAD.size)
-    if start < footer_at and (len(head) < _RECORD_HEAD.size or head[0] not in _SUMMARY_OPCODES):
-        raise NotPlainSummary  # (not a summary record where the footer says: checked before reading on)
+    if (len(head) < _RECORD_HEAD.size or head[0] not in _SUMMARY_OPCODES
+            or start + _RECORD_HEAD.size + _RECORD_HEAD.unpack(head)[1] > footer_at):
+        raise NotPlainSummary  # (no summary record that fits where the footer says: checked before reading on)
     buf = memoryview(head + handle.read(footer_at - start - len(head)))
-    summary = McapSummary({}, {}, [], None)
     pos = 0
     while pos < len(buf):
         opcode, length = _RECORD_HEAD.unpack_from(buf, pos) if pos + 9 <= len(buf) else (None, 0)

@@ -284,9 +284,10 @@ def test_summary_read_with_struct_leaves_what_is_not_plain_to_the_library(tmp_pa
 
 
 def test_summary_read_with_struct_reads_no_data_section(tmp_path, monkeypatch):
-    """A footer whose summary start points into the data section (a flipped bit) is refused after
-    the first record's head, not after reading everything up to the footer; a summary larger
-    than `SUMMARY_MAX_BYTES` is left to the library too."""
+    """A footer whose summary start points into the data section (a flipped bit), or at a record
+    longer than what is left before the footer, is refused after the first record's head, not
+    after reading everything up to the footer; an empty summary section is read as one; a summary
+    larger than `SUMMARY_MAX_BYTES` is left to the library too."""
     import io
     import struct
 
@@ -308,6 +309,16 @@ def test_summary_read_with_struct_reads_no_data_section(tmp_path, monkeypatch):
     with pytest.raises(NotPlainSummary):
         read_mcap_summary(Counting(into_data))
     assert start > 10_000 and max(reads) <= 37 and sum(reads) < 100
+    reads.clear()  # a first record longer than what is left before the footer: refused at its head
+    too_long = good[:start + 1] + struct.pack("<Q", footer_at - start - 8) + good[start + 9:]
+    with pytest.raises(NotPlainSummary):
+        read_mcap_summary(Counting(too_long))
+    assert sum(reads) < 100
+    reads.clear()  # an empty summary section (its start is the footer): read as one, not as damage
+    empty = good[:footer_at + 9] + struct.pack("<Q", footer_at) + good[footer_at + 17:]
+    got = read_mcap_summary(Counting(empty))
+    assert got is not None and (got.schemas, got.channels, got.chunk_indexes, got.statistics) == ({}, {}, [], None)
+    assert sum(reads) < 100
     monkeypatch.setattr(backends, "SUMMARY_MAX_BYTES", footer_at - start - 1)
     with pytest.raises(NotPlainSummary):
         read_mcap_summary(Counting(good))
