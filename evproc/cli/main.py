@@ -138,7 +138,9 @@ def end_now(code: object) -> None:
     """End the process with `code` (as `SystemExit` would: None 0, a text on stderr and 1) at once,
     without the interpreter's teardown of its modules and objects (the command's outputs are all
     written and moved into place by then): stdout, stderr and the logging handlers are flushed
-    first (stdout that cannot be flushed: status 120, as the interpreter gives). Returns, for the
+    first (stdout that cannot be flushed, a broken pipe say, turns status 0 into 120 as the
+    interpreter's exit does; a non-zero status is kept, and a stdout closed already is no
+    failure). Returns, for the
     usual exit, where another thread or a child process still runs (a Dask cluster, say), which
     the teardown may have to wait for."""
     import threading
@@ -160,7 +162,9 @@ def end_now(code: object) -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said there
+        except ValueError:  # closed already: nothing to flush
+            pass
+        except OSError:  # a broken pipe or a full disk: nothing more can be said there
             if stream is sys.stdout and status == 0:
                 status = 120  # as the interpreter's exit when it cannot flush stdout
     os._exit(status)

@@ -76,27 +76,36 @@ def test_the_console_script_ends_without_teardown_with_its_output_and_code(tmp_p
 def test_main_itself_leaves_the_process_to_its_caller(tmp_path) -> None:
     """`main` (a caller's own program, a notebook) ends in `SystemExit` and the interpreter's
     usual exit: its atexit handlers run; only the console script's `console_main` ends at once.
-    Output that `end_now` cannot flush (stdout a closed pipe) gives status 120, not 0; a command
-    that meets the closed pipe itself exits 1 (`BrokenPipeError`)."""
+    Output that `end_now` cannot flush (stdout a closed pipe) gives status 120, not 0 (a non-zero
+    status is kept); a stdout closed already, 0; a command that meets the closed pipe itself exits
+    1 (`BrokenPipeError`)."""
     import os
 
-    probe = ("import atexit; atexit.register(lambda: print('teardown', flush=True))\n"
-             "from evproc.cli.main import main\n"
-             "try:\n    main(['--version'])\nexcept SystemExit as e:\n    print('exit', e.code)\n")
-    got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
-    assert got.returncode == 0 and got.stdout.splitlines()[-2:] == ["exit 0", "teardown"], got
+    for call in ("main(['--version'])", "main()"):  # main() reads sys.argv, as the console script does
+        probe = ("import atexit, sys; atexit.register(lambda: print('teardown', flush=True))\n"
+                 "sys.argv = ['evproc', '--version']\n"
+                 "from evproc.cli.main import main\n"
+                 f"try:\n    {call}\nexcept SystemExit as e:\n    print('exit', e.code)\n")
+        got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+        assert got.returncode == 0 and got.stdout.splitlines()[-2:] == ["exit 0", "teardown"], (call, got)
     read_end, write_end = os.pipe()
     os.close(read_end)
     try:
         unflushed = subprocess.run([sys.executable, "-c", "import sys; sys.stdout.write('x'); "
                                     "from evproc.cli.main import end_now; end_now(0)"], stdout=write_end,
                                    env={k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"})
+        kept = subprocess.run([sys.executable, "-c", "import sys; sys.stdout.write('x'); "
+                               "from evproc.cli.main import end_now; end_now(3)"], stdout=write_end,
+                              env={k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"})
         command = subprocess.run([sys.executable, "-c", CONSOLE, "--version"], stdout=write_end,
                                  stderr=subprocess.PIPE, text=True)
     finally:
         os.close(write_end)
-    assert unflushed.returncode == 120
+    assert unflushed.returncode == 120 and kept.returncode == 3  # (a non-zero status is kept)
     assert command.returncode == 1, command.stderr
+    closed = subprocess.run([sys.executable, "-c", "import sys; sys.stdout.close(); "
+                             "from evproc.cli.main import end_now; end_now(0)"], capture_output=True)
+    assert closed.returncode == 0  # a stdout closed already is no failure, as for the interpreter
 
 
 def test_end_now_leaves_the_exit_to_python_while_another_thread_runs() -> None:
