@@ -119,6 +119,13 @@ _IN_BATCH = ("in_batch", None)
 """A group decoder's answer for a message whose item is in the batch item at the group's first."""
 
 
+
+def _labels_items(decoded: list[Any]) -> list[Any]:
+    """`decode_labels_many`'s answer as group items: `("event_labels", EventLabels)` each, None
+    where a message did not decode (it is then decoded alone)."""
+    return [None if d is None else ("event_labels", EventLabels(d[0], d[2])) for d in decoded]
+
+
 class Log:
     """An opened log. Use `open_log`; close it (or use it as a context manager)."""
 
@@ -658,8 +665,7 @@ class Log:
         return [(kind, got), *[_IN_BATCH] * (len(raws) - 1)]
 
     def _labels_group(self, raws: list[Any]) -> list[Any]:
-        return [None if d is None else ("event_labels", EventLabels(d[0], d[2]))
-                for d in event_codecs.decode_labels_many(raws, self.cdr)]
+        return _labels_items(event_codecs.decode_labels_many(raws, self.cdr))
 
     def _labels_batch_group(self, raws: list[Any]) -> list[Any]:
         """`_labels_group` as one `("event_labels_batch", LabelsBatch)` at the first message, the
@@ -669,7 +675,7 @@ class Log:
         got = event_codecs.decode_labels_many(raws, self.cdr)
         if (len(got) < 2 or any(d is None for d in got)
                 or any(a[0] >= b[0] for a, b in zip(got, got[1:]))):  # type: ignore[index]
-            return [None if d is None else ("event_labels", EventLabels(d[0], d[2])) for d in got]
+            return _labels_items(got)
         offsets = (0, *itertools.accumulate(d[2].shape[0] for d in got))
         batch = LabelsBatch(tuple(d[0] for d in got), offsets, np.concatenate([d[2] for d in got]))
         return [("event_labels_batch", batch), *[_IN_BATCH] * (len(raws) - 1)]

@@ -255,7 +255,7 @@ def test_the_console_script_with_the_depth_cue_equals_one_process(ball_log, tmp_
     console = "from evproc.cli.main import console_main; console_main()"
     two = tmp_path / "two"
     got = subprocess.run([sys.executable, "-c", console, "detect", str(ball_log), "--depth-cue", "--out", str(two)],
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, timeout=120)  # (a process that never ends fails)
     assert got.returncode == 0, got.stderr
     one = tmp_path / "one"
     code, _, err = run("detect", ball_log, "--depth-cue", "--out", one, "--config", _no_reader_process(tmp_path))
