@@ -497,6 +497,8 @@ class DetectionStats:
     """Detections from the depth-motion cue (`detection.depth_cue`), included in `detections`."""
     depth_cue_frames: int = 0
     """Depth frames the cue compared with an older one."""
+    depth_cue_frames_in_reader: int = 0
+    """Of `depth_cue_frames`, those compared in the reader process (`_cue_in_reader`)."""
     detections_3d: int = 0
     """Detections with a 3D position (depth mode found, pose known)."""
     detections_merged: int = 0
@@ -645,6 +647,7 @@ class DetectionPipeline:
         got = w.from_reader
         if got is not None and got[0] == "depth_cue" and got[1] == self._cue_key and got[2] is not None:
             self.stats.depth_cue_frames += got[3]
+            self.stats.depth_cue_frames_in_reader += got[3]
             return cue.regions(frame, found=got[2])
         before = cue.frames_compared
         regions = cue.regions(frame)

@@ -271,6 +271,8 @@ def test_depth_cue_shares_its_frames_with_the_reader_process(ball_log):
     assert got == expected
     assert split.stats.depth_cue_frames == here.stats.depth_cue_frames == here.depth_cue.frames_compared >= 3
     assert 0 < split.depth_cue.frames_compared < split.stats.depth_cue_frames  # the rest: there
+    assert split.stats.depth_cue_frames_in_reader == split.stats.depth_cue_frames - split.depth_cue.frames_compared
+    assert here.stats.depth_cue_frames_in_reader == 0
 
 
 def test_depth_cue_regions_made_with_other_settings_are_not_used(ball_log):

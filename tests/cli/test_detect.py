@@ -264,5 +264,8 @@ def test_the_console_script_with_the_depth_cue_equals_one_process(ball_log, tmp_
         assert (two / name).read_bytes() == (one / name).read_bytes(), name
     s_two, s_one = (json.loads((d / "summary.json").read_text()) for d in (two, one))
     assert s_two["reader_process"] and not s_one["reader_process"]
+    in_reader = s_two["detection"].pop("depth_cue_frames_in_reader")
+    assert s_one["detection"].pop("depth_cue_frames_in_reader") == 0
+    assert 0 < in_reader < s_one["detection"]["depth_cue_frames"]  # the cue's work split over both processes
     assert s_two["detection"] == s_one["detection"] and s_one["detection"]["depth_cue_frames"] > 0
     assert s_one["detection"]["detections_depth_cue"] > 0
