@@ -52,12 +52,14 @@ def ball_world(t_ns: int) -> np.ndarray:
 
 
 def write_ball_log(path: Path, *, labels: bool = True, imu: bool = True, depth: bool = True,
-                   seed: int = 0, odometry: bool = True, depth_transform: bool = True) -> Path:
+                   seed: int = 0, odometry: bool = True, depth_transform: bool = True,
+                   depth_cropped_every: int = 0) -> Path:
     """`N_WIN` windows of 10 ms: a still camera over a static texture (3,000 events/window on
     1,500 fixed pixels, uniform in time) and a ball (3,000 events/window on its disc at their time).
     1 kHz zero-rate IMU, depth of the ball before a 15 m wall every 10 ms, still odometry,
     obstacles and event labels (ball = id 3). `odometry`, `depth_transform`: leave out the
-    odometry messages, the depth camera's transform in /tf_static."""
+    odometry messages, the depth camera's transform in /tf_static; `depth_cropped_every` n: every
+    n-th depth frame 2 px smaller than its calibration (from the n-th on)."""
     rng = np.random.default_rng(seed)
     tex_x = rng.integers(0, W, 1500)
     tex_y = rng.integers(0, H, 1500)
@@ -89,8 +91,10 @@ def write_ball_log(path: Path, *, labels: bool = True, imu: bool = True, depth: 
         for t in range(T0 - 20 * MS, end + 20 * MS + 1, MS):
             items.append((t, 1, "imu", ImuSample(t, "imu_link", np.zeros(3), np.array([0.0, 0.0, 9.81]))))
     if depth:
-        for t in range(T0, end + 20 * MS, 10 * MS):
+        for i, t in enumerate(range(T0, end + 20 * MS, 10 * MS)):
             d = sphere_depth_image(K, W, H, ball_cam(t), BALL_R_M)
+            if depth_cropped_every and i % depth_cropped_every == depth_cropped_every - 1:
+                d = np.ascontiguousarray(d[1:-1, 1:-1])
             items.append((t, 2, "depth", DepthFrame(t, "depth_optical", d)))
     for t in range(T0 - 20 * MS, end + 20 * MS + 1, 5 * MS):
         if odometry:
@@ -273,6 +277,27 @@ def test_depth_cue_shares_its_frames_with_the_reader_process(ball_log):
     assert 0 < split.depth_cue.frames_compared < split.stats.depth_cue_frames  # the rest: there
     assert split.stats.depth_cue_frames_in_reader == split.stats.depth_cue_frames - split.depth_cue.frames_compared
     assert here.stats.depth_cue_frames_in_reader == 0
+
+
+def test_depth_cue_in_the_reader_skips_depth_frames_of_the_wrong_size(tmp_path):
+    """The reader's share of the cue (`_cue_in_reader`) leaves alone the depth frames the
+    iteration drops for their size (`CompensationPipeline.depth_fits`), and the split run gives
+    what one process gives."""
+    log = write_ball_log(tmp_path / "crop.mcap", depth_cropped_every=3)
+    with open_log(log) as L:
+        pipe = _cue_pipeline(L, read_ahead_process=False)
+        windows = list(pipe.compensation.synchronised())
+        bad = [w for w in windows if w.depth is not None and not pipe.compensation.depth_fits(w)]
+        good = [w for w in windows if w.depth is not None and pipe.compensation.depth_fits(w)]
+        assert bad and good
+        assert all(pipe._cue_in_reader(w) is None for w in bad)
+        assert all(pipe._cue_in_reader(w) is not None for w in good)
+    outcomes = []
+    for reader in (False, True):
+        with open_log(log) as L:
+            p = _cue_pipeline(L, read_ahead_process=reader)
+            outcomes.append((_cue_outputs(list(p)), p.stats.depth_cue_frames, p.compensation.stats.depth_frames_bad_size))
+    assert outcomes[0] == outcomes[1] and outcomes[0][2] >= 1
 
 
 def test_depth_cue_regions_made_with_other_settings_are_not_used(ball_log):
