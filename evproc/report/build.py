@@ -47,6 +47,17 @@ class LogSection:
     metrics_depth_cue: dict[str, Any] | None = None
     """Metrics of the second detection run, with the depth-motion cue (`_depth_cue_config`)."""
     notes: list[str] = field(default_factory=list)
+    cue_unused: bool = False
+    """The configuration turns the cue on, and the first detection run says it could not run."""
+
+
+def _cue_unused_note(summary_path: Path) -> str | None:
+    """The detection run's note that the depth-motion cue could not run (its `summary.json`), or
+    None."""
+    import json
+
+    notes = json.loads(summary_path.read_text()).get("notes", []) if summary_path.exists() else []
+    return next((n for n in notes if n.startswith("depth cue:") and "not used" in n), None)
 
 
 def _save(fig: Any, path: Path) -> None:
@@ -211,6 +222,7 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
         dets = _read_csv(base / "detect" / "detections.csv")
         tracks = _read_csv(base / "detect" / "tracks.csv")
         metrics_path = base / "detect" / "metrics.json"
+        sec.cue_unused = cfg.detection.depth_cue.enabled and _cue_unused_note(base / "detect" / "summary.json") is not None
         doc.heading(2, "Detection and tracking")
         doc.para(f"{len(dets)} detections, {len({r['track_id'] for r in tracks})} tracks ({DETECT_METHOD} "
                  f"compensation, {cfg.detection.threshold.method} threshold).")
@@ -289,10 +301,9 @@ def _depth_cue_section(log_path: Path, cfg: Config, base: Path, rel: str, sec: L
     out = base / "detect_depth_cue"
     _timed(sec.timings, "detect (depth cue)", lambda: detect_cli.run_detect(log_path, cfg, DETECT_METHOD, out, True, stdout=False))
     doc.heading(2, "Detection with the depth-motion cue")
-    unused = [n for n in json.loads((out / "summary.json").read_text()).get("notes", [])
-              if n.startswith("depth cue:") and "not used" in n]
-    if unused:  # (the run is the first one again: no table, no figure)
-        doc.para(f"The depth-motion cue could not run on this log ({unused[0]}).")
+    unused = _cue_unused_note(out / "summary.json")
+    if unused is not None:  # (the run is the first one again: no table, no figure)
+        doc.para(f"The depth-motion cue could not run on this log ({unused}).")
         return
     dets, tracks = _read_csv(out / "detections.csv"), _read_csv(out / "tracks.csv")
     n_depth = sum(r.get("source") == "depth" for r in dets)
@@ -402,9 +413,11 @@ def _combined(doc: Document, sections: list[LogSection], methods: list[str], cue
             rows.append([s.name, r.get("segment"), *[r.get(m, "") for m in methods]])
     doc.table(["log", "segment", *methods], rows)
     keys = ["object.precision", "object.recall", "object.false_per_s", "position_error_m.median"]
-    first = "with the depth-motion cue (configured)" if cue_configured else "the paper's"
     rows = []
     for s in sections:
+        first = "the paper's" if not cue_configured else (
+            "with the depth-motion cue (configured; it could not run on this log)" if s.cue_unused
+            else "with the depth-motion cue (configured)")
         for label, m in ((first, s.metrics), ("with the depth-motion cue", s.metrics_depth_cue)):
             if m:
                 rows.append([s.name, label, *[_flatten(m).get(k) for k in keys]])

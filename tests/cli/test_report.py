@@ -132,6 +132,28 @@ def test_all_logs_table_goes_log_by_log_and_names_the_configured_cue():
         assert [(r[0], r[1], r[2]) for r in table[2]] == [
             ("a", first, 0.1), ("a", "with the depth-motion cue", 0.2), ("b", first, 0.3),
             ("b", "with the depth-motion cue", 0.4), ("c", first, 0.5)]
+    sections[2].cue_unused = True  # configured, but the log lacks what the cue needs
+    doc = Document("t")
+    _combined(doc, sections, ["none"], True)
+    table = [b for b in doc.blocks if b[0] == "table" and "detection" in b[1]][0]
+    assert table[2][-1][1] == "with the depth-motion cue (configured; it could not run on this log)"
+
+
+def test_report_with_the_cue_configured_says_where_it_could_not_run(tmp_path):
+    """`--config` turning the cue on, a log without the depth transform: the all-logs table says
+    the configured cue could not run there."""
+    from tests.test_detect_pipeline import write_ball_log
+
+    cfg = tmp_path / "cue.yaml"
+    cfg.write_text("detection:\n  depth_cue:\n    enabled: true\n")
+    logs = [write_ball_log(tmp_path / "a.mcap"), write_ball_log(tmp_path / "b.mcap", depth_transform=False)]
+    report_dir = tmp_path / "rep"
+    code, _, err = run("report", *logs, "--out", report_dir, "--plan-seeds", "0", "--config", cfg)
+    assert code == 0, err
+    rows = [ln for ln in (report_dir / "index.md").read_text().splitlines() if ln.startswith(("| a ", "| b "))]
+    labels = [ln.split("|")[2].strip() for ln in rows if "depth-motion cue" in ln]
+    assert labels == ["with the depth-motion cue (configured)",
+                      "with the depth-motion cue (configured; it could not run on this log)"]
 
 
 def test_html_is_self_contained(report_dir):
