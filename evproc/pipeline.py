@@ -751,6 +751,8 @@ class DetectionPipeline:
                          "nothing compared (detection.depth_cue.baseline_ms)")
         out["notes"] = list(out["notes"]) + notes  # type: ignore[arg-type]
         out["detection"] = dataclasses.asdict(self.stats)
+        out["depth_cue"] = ("off" if not self.det_cfg.depth_cue.enabled
+                            else "on" if self.depth_cue is not None else "not usable")
         out["tracks_alive_at_end"] = len(self._alive)
         out["ground_truth"] = self.ground_truth
         return out

@@ -100,15 +100,19 @@ class EventsBatch:
     """Consecutive events messages of one topic as one item (`Log.iter_streams(..., batches=True)`):
     their events joined (`events`, sorted by time across the messages too, every event inside the
     sensor: nothing dropped or reordered), message i's being `events[offsets[i]:offsets[i + 1]]`,
-    its header stamp `stamps_ns[i]` (increasing). `stamp_ns`: the first message's."""
+    its header stamp `stamps_ns[i]` (increasing)."""
 
-    stamp_ns: int
     stamps_ns: tuple[int, ...]
     offsets: tuple[int, ...]
     frame_id: str
     width: int
     height: int
     events: Events
+
+    @property
+    def stamp_ns(self) -> int:
+        """The first message's header stamp."""
+        return self.stamps_ns[0]
 
     def chunks(self) -> list[EventChunk]:
         """One `EventChunk` per message (views of `events`)."""

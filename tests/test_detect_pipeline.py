@@ -232,6 +232,9 @@ def test_depth_cue_without_depth_says_so(tmp_path):
     _, pipe = run(log, depth_cue=DepthCueConfig(enabled=True))
     assert pipe.depth_cue is None
     assert any("depth cue: needs a usable depth stream and odometry" in n for n in pipe.summary()["notes"])
+    assert pipe.summary()["depth_cue"] == "not usable"
+    assert run(log)[1].summary()["depth_cue"] == "off"
+    assert run(write_ball_log(tmp_path / "ball.mcap"), depth_cue=DepthCueConfig(enabled=True))[1].summary()["depth_cue"] == "on"
 
 
 def test_depth_cue_keeps_its_history_through_windows_skipped_for_an_imu_gap(ball_log):

@@ -312,7 +312,7 @@ def _batched(stream, group: int):
                     ends = tuple(np.cumsum([0] + [len(c.events) for c in chunks]).tolist())
                     joint = Events.concat([c.events for c in chunks])
                     assert not (np.diff(joint.t_ns) < 0).any()  # (what the reader batches)
-                    out.append(("events_batch", EventsBatch(chunks[0].stamp_ns, tuple(c.stamp_ns for c in chunks),
+                    out.append(("events_batch", EventsBatch(tuple(c.stamp_ns for c in chunks),
                                                             ends, "dvs", 240, 180, joint)))
                 continue
             if kind == "event_labels" and len(labs) > 1:

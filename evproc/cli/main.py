@@ -140,9 +140,8 @@ def end_now(code: object) -> None:
     written and moved into place by then): stdout, stderr and the logging handlers are flushed
     first (stdout that cannot be flushed, a broken pipe say, turns status 0 into 120 as the
     interpreter's exit does; a non-zero status is kept, and a stdout closed already is no
-    failure). Returns, for the
-    usual exit, where another thread or a child process still runs (a Dask cluster, say), which
-    the teardown may have to wait for."""
+    failure). Returns, for the usual exit, where another thread or a child process still runs (a
+    Dask cluster, say), which the teardown may have to wait for."""
     import threading
 
     mp = sys.modules.get("multiprocessing")

@@ -119,7 +119,6 @@ _IN_BATCH = ("in_batch", None)
 """A group decoder's answer for a message whose item is in the batch item at the group's first."""
 
 
-
 def _labels_items(decoded: list[Any]) -> list[Any]:
     """`decode_labels_many`'s answer as group items: `("event_labels", EventLabels)` each, None
     where a message did not decode (it is then decoded alone)."""
@@ -705,7 +704,7 @@ class Log:
         st.events += len(joint)
         if self.io_config.polarity_inverted:
             joint = Events(joint.t_ns, joint.x, joint.y, (-joint.p).astype(np.int8))
-        batch = EventsBatch(h0.stamp_ns, stamps, (0, *itertools.accumulate(counts)), h0.frame_id, h0.width,
+        batch = EventsBatch(stamps, (0, *itertools.accumulate(counts)), h0.frame_id, h0.width,
                             h0.height, joint)
         return [("events_batch", batch), *[_IN_BATCH] * (len(raws) - 1)]
 

@@ -52,12 +52,14 @@ class LogSection:
 
 
 def _cue_unused_note(summary_path: Path) -> str | None:
-    """The detection run's note that the depth-motion cue could not run (its `summary.json`), or
-    None."""
+    """Why the depth-motion cue, turned on, could not run in a detection run (its `summary.json`
+    says `"depth_cue": "not usable"`; the reason from its notes), or None."""
     import json
 
-    notes = json.loads(summary_path.read_text()).get("notes", []) if summary_path.exists() else []
-    return next((n for n in notes if n.startswith("depth cue:") and "not used" in n), None)
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    if summary.get("depth_cue") != "not usable":
+        return None
+    return next((n for n in summary.get("notes", []) if n.startswith("depth cue:")), "depth cue: not usable")
 
 
 def _save(fig: Any, path: Path) -> None:
@@ -222,7 +224,7 @@ def _log_section(log_path: Path, cfg: Config, root: Path, folder: str, doc: Docu
         dets = _read_csv(base / "detect" / "detections.csv")
         tracks = _read_csv(base / "detect" / "tracks.csv")
         metrics_path = base / "detect" / "metrics.json"
-        sec.cue_unused = cfg.detection.depth_cue.enabled and _cue_unused_note(base / "detect" / "summary.json") is not None
+        sec.cue_unused = _cue_unused_note(base / "detect" / "summary.json") is not None
         doc.heading(2, "Detection and tracking")
         doc.para(f"{len(dets)} detections, {len({r['track_id'] for r in tracks})} tracks ({DETECT_METHOD} "
                  f"compensation, {cfg.detection.threshold.method} threshold).")
