@@ -52,6 +52,32 @@ def resolve_config(sets: list[str]) -> Config:
     return from_dict(Config, data)
 
 
+def write_report(path: Path, text: str) -> None:
+    """`text` into `path` atomically (a report of an earlier run is replaced, never half-written);
+    SystemExit with one line where it cannot be written."""
+    from evproc.errors import EvprocError
+    from evproc.io.atomic import atomic_output
+
+    try:
+        with atomic_output(path, overwrite=True) as tmp:
+            tmp.write_text(text)
+    except EvprocError as exc:
+        raise SystemExit(f"{Path(sys.argv[0]).name}: {exc}") from None
+
+
+def check_report_path(path: Path | None, logs: list[Path]) -> None:
+    """Fail at once (one line) where `--out` could not be written or is one of `logs`, before the
+    runs."""
+    from evproc.errors import EvprocError
+    from evproc.io.atomic import check_writable
+
+    if path is not None:
+        try:
+            check_writable(path, overwrite=True, inputs=logs)
+        except EvprocError as exc:
+            raise SystemExit(f"{Path(sys.argv[0]).name}: {exc}") from None
+
+
 def run_one(args: tuple[str, str, str, list[str]]) -> dict[str, Any]:
     """One pipeline run → the table's figures (and the full metrics)."""
     from evproc.io.reader import open_log
@@ -260,6 +286,10 @@ def main(argv: list[str] | None = None) -> None:
                          "background (first method of --methods, logs with obstacles).")
     a = ap.parse_args(argv)
     a.logs = list(dict.fromkeys(a.logs))  # a log given twice is run once
+    for log in a.logs:
+        if not log.exists():
+            ap.error(f"{log}: no such file or folder")
+    check_report_path(a.out, a.logs)
     methods = [m for m in a.methods.split(",") if m]
     thresholds = [t for t in a.thresholds.split(",") if t]
     for m in methods:
@@ -308,7 +338,7 @@ def main(argv: list[str] | None = None) -> None:
     print(text)
     print(f"({len(jobs)} runs in {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     if a.out is not None:
-        a.out.write_text(text)
+        write_report(a.out, text)
 
 
 if __name__ == "__main__":

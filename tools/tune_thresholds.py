@@ -42,7 +42,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from compare_detection import resolve_config, run_one, seed_of  # noqa: E402
+from compare_detection import check_report_path, resolve_config, run_one, seed_of, write_report  # noqa: E402
 
 Point = tuple[tuple[str, float], ...]
 """One grid point: ((dotted key suffix under detection.threshold, value), ...)."""
@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> None:
         if t not in all_grids:
             ap.error(f"unknown threshold {t} (choose from {', '.join(all_grids)})")
     resolve_config(_sets(thresholds[0], all_grids[thresholds[0]][0]))  # fail early on a bad key
+    check_report_path(a.out, [*a.ball, *a.static])
     jobs = [(str(log), a.method, t, _sets(t, p), t, p, kind)
             for t in thresholds for p in all_grids[t]
             for kind, logs in (("ball", a.ball), ("static", a.static)) for log in logs]
@@ -182,7 +183,7 @@ def main(argv: list[str] | None = None) -> None:
             print(" ".join(f"--set {s}" for s in _sets(t, chosen[t])[1:]), file=sys.stderr)
     print(f"({len(jobs)} runs in {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     if a.out is not None:
-        a.out.write_text(text)
+        write_report(a.out, text)
 
 
 if __name__ == "__main__":

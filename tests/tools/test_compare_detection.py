@@ -62,3 +62,22 @@ def test_across_logs(compare):
         "| static | nonlinear | fixed | 2 | – | – | 0.50 (0.10–0.90) | 1 of 2 | – | – | – |",
     ]
     assert compare.across_logs(rows[-1:]) == ""
+
+
+def test_bad_input_is_one_line_and_writes_nothing(compare, tmp_path, capsys):
+    """A missing log: usage error (2) naming it; `--out` on a log: one line (1), the log kept; a
+    report replaces an older one whole."""
+    with pytest.raises(SystemExit) as e:
+        compare.main([str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "r.md")])
+    assert e.value.code == 2 and "missing.mcap: no such file or folder" in capsys.readouterr().err
+    log = tmp_path / "log.mcap"
+    log.write_bytes(b"not read")
+    with pytest.raises(SystemExit) as e:
+        compare.main([str(log), "--out", str(log)])
+    assert "log.mcap" in str(e.value.code) and "\n" not in str(e.value.code) and log.read_bytes() == b"not read"
+    assert not (tmp_path / "r.md").exists()
+    report = tmp_path / "r.md"
+    report.write_text("old")
+    compare.write_report(report, "new")
+    assert report.read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.mcap", "r.md"]  # no temporary left
