@@ -36,6 +36,7 @@ import logging
 import math
 import os
 import pickle
+import signal
 import struct
 import sys
 import threading
@@ -406,6 +407,7 @@ def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer, W
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's terminate() ends it at once
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _FORK_BLOCKED)  # (blocked by `_start` until here)
     os.close(rfd)  # so that the parent's death breaks our pipe
 
     def put(msg: tuple[Any, ...]) -> None:
@@ -469,15 +471,24 @@ def _pipe() -> tuple[int, int]:
     return rfd, wfd
 
 
+_FORK_BLOCKED = {signal.SIGINT, signal.SIGTERM}
+"""Signals blocked across the fork: the child gets them only once `_reader_main` has set its own
+handlers. Before, a SIGTERM (`EarlyReader.close` right after the start) or Ctrl-C in the child's
+first moments ran the parent's handlers in the child, which then went on in the parent's code (a
+second copy of the command, or of a test run)."""
+
+
 def _start(ctx: Any, args: tuple[Any, ...], rfd: int, wfd: int) -> Any:
     """Fork the reader process (`_reader_main(*args)`), the write end then closed here."""
     proc = ctx.Process(target=_reader_main, args=args, name="evproc-reader", daemon=True)
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _FORK_BLOCKED)
     try:
         proc.start()
     except BaseException:
         os.close(rfd)
         raise
     finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         os.close(wfd)  # only the reader writes: its death is EOF here
     return proc
 

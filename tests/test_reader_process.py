@@ -179,3 +179,29 @@ def test_shared_slots_round_trip_and_refuse_what_does_not_fit():
     assert isinstance(frame, rp._SharedDepthFrame) and frame.shape == (4, 6) and frame._image is None
     again = pickle.loads(pickle.dumps(frame))  # copied out: an ordinary frame
     assert type(again) is DepthFrame and np.array_equal(again.depth_m, frame.depth_m)
+
+
+@pytest.mark.skipif(not rp.can_fork(), reason="the reader process forks")
+def test_the_reader_gets_sigterm_and_sigint_only_once_its_own_handlers_are_set(monkeypatch):
+    """`_start` forks with SIGTERM and SIGINT blocked (and unblocks them here after): a signal in
+    the child's first moments (an `EarlyReader` closed at once) waits for `_reader_main`'s own
+    handlers instead of running this process's handlers in the child, which then went on in
+    this process's code. The child sees both blocked at its start."""
+    import multiprocessing
+    import signal
+
+    def report_mask(_setup, wfd, rfd, *_rest):
+        os.close(rfd)
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+        os.write(wfd, b"".join(b"T" if s == signal.SIGTERM else b"I" if s == signal.SIGINT else b"" for s in blocked))
+        os._exit(0)
+
+    monkeypatch.setattr(rp, "_reader_main", report_mask)
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    rfd, wfd = rp._pipe()
+    proc = rp._start(multiprocessing.get_context("fork"), (None, wfd, rfd), rfd, wfd)
+    proc.join(30)
+    got = os.read(rfd, 16)
+    os.close(rfd)
+    assert sorted(got.decode()) == ["I", "T"]
+    assert signal.pthread_sigmask(signal.SIG_BLOCK, []) == before  # this process's mask as it was
