@@ -407,7 +407,7 @@ def _reader_main(setup: Callable[[], tuple[Log, tuple[str, ...], Synchronizer, W
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's terminate() ends it at once
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _FORK_BLOCKED)  # (blocked by `_start` until here)
+    child_signals()  # (blocked by `_start` until here)
     os.close(rfd)  # so that the parent's death breaks our pipe
 
     def put(msg: tuple[Any, ...]) -> None:
@@ -472,23 +472,36 @@ def _pipe() -> tuple[int, int]:
 
 
 _FORK_BLOCKED = {signal.SIGINT, signal.SIGTERM}
-"""Signals blocked across the fork: the child gets them only once `_reader_main` has set its own
-handlers. Before, a SIGTERM (`EarlyReader.close` right after the start) or Ctrl-C in the child's
+"""Signals blocked across a fork (`start_blocked`): the child gets them only once it has set its own
+handlers (`_reader_main`, the simulator's `_band_loop`). Before, a SIGTERM (`EarlyReader.close` right after the start) or Ctrl-C in the child's
 first moments ran the parent's handlers in the child, which then went on in the parent's code (a
 second copy of the command, or of a test run)."""
+
+
+def start_blocked(proc: Any) -> None:
+    """`proc.start()` (a fork) with `_FORK_BLOCKED` blocked, this thread's mask restored after: the
+    child must call `child_signals()` once it has set its own handlers."""
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _FORK_BLOCKED)
+    try:
+        proc.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+
+
+def child_signals() -> None:
+    """In a child forked by `start_blocked`: let its `_FORK_BLOCKED` signals in (its handlers set)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _FORK_BLOCKED)
 
 
 def _start(ctx: Any, args: tuple[Any, ...], rfd: int, wfd: int) -> Any:
     """Fork the reader process (`_reader_main(*args)`), the write end then closed here."""
     proc = ctx.Process(target=_reader_main, args=args, name="evproc-reader", daemon=True)
-    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, _FORK_BLOCKED)
     try:
-        proc.start()
+        start_blocked(proc)
     except BaseException:
         os.close(rfd)
         raise
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         os.close(wfd)  # only the reader writes: its death is EOF here
     return proc
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from evproc.config import SimConfig
 from evproc.errors import EvprocError, UsageError
-from evproc.reader_process import can_fork
+from evproc.reader_process import can_fork, child_signals, start_blocked
 from evproc.sim.camera import (
     DEPTH_CAM_T_BASE_M,
     EVENT_CAM_T_BASE_M,
@@ -220,6 +220,8 @@ def _band_loop(band: _Band, conn: Any) -> None:
     import signal
 
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the CLI's handler, inherited by the fork
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C: ends quietly (below)
+    child_signals()  # (blocked by `start_blocked` until here)
     try:
         while True:
             block = conn.recv()
@@ -334,7 +336,7 @@ def simulate(scenario: str, writer: Writer, duration_s: float | None = None, see
         for band in bands:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_band_loop, args=(band, child), daemon=True)
-            proc.start()
+            start_blocked(proc)  # (a SIGTERM or Ctrl-C before the band's handlers ran the CLI's there)
             child.close()
             procs.append((proc, parent))
 

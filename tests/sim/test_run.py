@@ -221,3 +221,48 @@ def test_cli_lists_scenarios() -> None:
     assert res.exit_code == 0
     names = [line.split()[0] for line in res.output.splitlines()]
     assert names == ["sequences", "ball", "two-balls", "static", "aggressive-ball"]
+
+
+@pytest.mark.fork_first
+def test_band_processes_start_with_sigterm_and_sigint_blocked(monkeypatch) -> None:
+    """A band is forked with SIGTERM and SIGINT blocked (before, a signal in its first moments ran
+    the CLI's handler there) and lets them in once its own handlers are set; this process's mask is
+    restored. Each band writes its mask at entry and in its first block to a pipe."""
+    import os
+    import signal
+
+    import evproc.sim.run as run
+
+    rfd, wfd = os.pipe()
+
+    def code() -> bytes:
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+        return b"".join(b"T" if s == signal.SIGTERM else b"I" if s == signal.SIGINT else b"" for s in sorted(blocked))
+
+    band_loop, band_run = run._band_loop, run._Band.run
+    first: list[bool] = []
+
+    def loop(band, conn):
+        os.write(wfd, b"<" + code() + b">")
+        band_loop(band, conn)
+
+    def run_block(self, block):
+        if not first:
+            first.append(True)
+            os.write(wfd, b"[" + code() + b"]")
+        return band_run(self, block)
+
+    monkeypatch.setattr(run, "_band_loop", loop)
+    monkeypatch.setattr(run._Band, "run", run_block)
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    try:
+        assert _digest(1, 2) == _digest(1, 0)
+    finally:
+        os.close(wfd)
+    got = b""
+    while chunk := os.read(rfd, 1024):
+        got += chunk
+    os.close(rfd)
+    n_bands = run.N_BANDS
+    assert got.count(b"<IT>") == n_bands and got.count(b"[]") == n_bands + 1  # (+1: the run here)
+    assert signal.pthread_sigmask(signal.SIG_BLOCK, []) == before
