@@ -105,6 +105,35 @@ def test_without_imu_says_which_method_cannot_run(tmp_path):
     assert len(read_csv(out / "tracks.csv")) > 0
 
 
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "event_camera_py"
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="shared recordings not present")
+@pytest.mark.parametrize(
+    ("name", "size", "events", "windows"),
+    [("test_events_1.bag", (640, 480), 218_291 + 125_183, 208), ("test_events_2", (346, 260), 360_223 + 211_043, 100)],
+)
+def test_real_recordings_without_imu_or_depth(tmp_path, name, size, events, windows):
+    """Real event-only recordings (a ROS 1 bag of evt3 packets, a ROS 2 bag of libcaer_cmp ones) with
+    a calibration file: every event in the windows (upstream's counts), `none` since there is no
+    IMU, 2D detections inside the image, no 3D, no tracks, no metrics, each said."""
+    w, h = size
+    cam = tmp_path / "camera.yaml"
+    cam.write_text(f"width: {w}\nheight: {h}\nK: [{0.8 * w}, 0, {w / 2}, 0, {0.8 * w}, {h / 2}, 0, 0, 1]\nD: [0, 0, 0, 0]\n")
+    out = tmp_path / "out"
+    code, _, err = run("detect", SHARED / name, "--camera", cam, "--out", out)
+    assert code == 0, err
+    assert "skipped method nonlinear: no IMU stream" in err and "no depth stream" in err and "no ground truth" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "none"
+    assert summary["pipeline"]["events"] == events and summary["pipeline"]["windows"] == windows
+    dets = read_csv(out / "detections.csv")
+    assert all(0 <= float(d["cx_px"]) < w and 0 <= float(d["cy_px"]) < h and d["depth_m"] == "" and d["x_w_m"] == ""
+               for d in dets)
+    assert summary["detection"]["detections"] == len(dets)
+    assert read_csv(out / "tracks.csv") == [] and not (out / "metrics.json").exists()
+
+
 def test_existing_output_needs_force(ball_log, tmp_path):
     out = tmp_path / "o"
     assert run("detect", ball_log, "--out", out)[0] == 0
