@@ -696,8 +696,8 @@ class DetectionPipeline:
                 R_wc, p_wc = self._camera_pose(odo)
                 p_uav = odo.p_world_m
                 v_uav = odo.v_world_m_s if odo.v_world_m_s is not None else np.zeros(3)
-            else:
-                R_wc, p_wc, p_uav, v_uav = np.eye(3), None, np.zeros(3), np.zeros(3)
+            else:  # no pose: no 3D, the tracks coast, no collision test
+                R_wc, p_wc, p_uav, v_uav = np.eye(3), None, None, None
                 st.windows_without_pose += self.has_pose
             if odo is not None and w.depth is not None and self._maps is not None:
                 depth: Callable[[], np.ndarray | None] | None = functools.partial(self._depth_on_grid, w)

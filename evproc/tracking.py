@@ -57,18 +57,21 @@ def depth_on_undistorted_grid(
 def _depth_mode(
     depths_m: np.ndarray, cfg: DepthLookupConfig
 ) -> tuple[float, float, np.ndarray] | None:
-    """(lower, upper bound (m), member depths) of the nearest significant depth mode."""
+    """(lower, upper bound (m), member depths) of the nearest significant depth mode: a bin and its
+    two neighbours (the mode's members) holding enough of the depths. A bin alone was tested
+    before: a ball's surface often spans two bins, each too small, and the wall behind won."""
     d = depths_m[(depths_m >= cfg.min_m) & (depths_m <= cfg.max_m)]  # NaN compares False
     if d.size < cfg.mode_min_pixels:
         return None
     bins = ((d - cfg.min_m) * (1.0 / cfg.bin_m)).astype(np.int64)
     hist = np.bincount(bins)
+    mode = np.convolve(hist, np.ones(3, dtype=np.int64))[1:-1]  # mode[k] = hist[k-1] + hist[k] + hist[k+1]
     need = max(cfg.mode_min_pixels, cfg.mode_min_fraction * d.size)
-    significant = np.flatnonzero(hist >= need)
+    significant = np.flatnonzero(mode >= need)
     if significant.size == 0:
         return None
     k = int(significant[0])
-    while k + 1 < hist.size and hist[k + 1] > hist[k]:
+    while k + 1 < mode.size and mode[k + 1] > mode[k]:
         k += 1
     lo = cfg.min_m + (k - 1) * cfg.bin_m
     hi = cfg.min_m + (k + 2) * cfg.bin_m
@@ -454,6 +457,10 @@ class CollisionPrediction:
     collision: bool
 
 
+NO_COLLISION_TEST = CollisionPrediction(math.nan, math.nan, False)
+"""A track's prediction in a window without the UAV's pose: not tested."""
+
+
 def predict_collision(
     p_obstacle_m: np.ndarray,
     v_obstacle_m_s: np.ndarray,
@@ -574,15 +581,16 @@ class Perception:
         depth_m: np.ndarray | Callable[[], np.ndarray | None] | None,
         R_world_cam: np.ndarray,
         p_world_cam: np.ndarray,
-        p_uav_world_m: np.ndarray,
-        v_uav_world_m_s: np.ndarray,
+        p_uav_world_m: np.ndarray | None,
+        v_uav_world_m_s: np.ndarray | None,
         extra: Sequence[tuple[Detection, Located | None]] = (),
     ) -> WindowPerception:
         """One window. `x, y, t_ns`: compensated events (undistorted px); `depth_m`: z-depth on
         the undistorted grid, or a function returning it (called only when there are detections:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
-        in W for the collision test. `extra`: detections found elsewhere (the depth-motion cue's)
+        in W for the collision test (None: no pose in this window, so no test: t* and the miss
+        distance NaN, no flag; the origin of W stood in for the UAV before). `extra`: detections found elsewhere (the depth-motion cue's)
         with their 3D (`locate_points`), appended to the event detections for merging and tracking.
         """
         result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
@@ -600,8 +608,11 @@ class Perception:
         inputs, duplicate_of = merge_duplicates(result.detections, located)
         tracks = self.tracker.update(
             t_end_ns, [(located[i].p_world_m, located[i].radius_m) for i in inputs])
-        collisions = [predict_collision(s.position_m, s.velocity_m_s, s.radius_m, p_uav_world_m,
-                                        v_uav_world_m_s, self.cfg.collision) for s in tracks]
+        if p_uav_world_m is None or v_uav_world_m_s is None:
+            collisions = [NO_COLLISION_TEST] * len(tracks)
+        else:
+            collisions = [predict_collision(s.position_m, s.velocity_m_s, s.radius_m, p_uav_world_m,
+                                            v_uav_world_m_s, self.cfg.collision) for s in tracks]
         return WindowPerception(window, int(t_end_ns), result, located, tracks, collisions,
                                 inputs, duplicate_of, n_events)
 

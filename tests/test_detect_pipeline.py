@@ -173,6 +173,38 @@ def test_scores_against_ground_truth(ball_log):
     assert m["windows"] == N_WIN
 
 
+def test_windows_without_a_pose_have_no_collision_test(ball_log):
+    """Windows whose pose is missing (a gap in the odometry) keep their tracks coasting but test no
+    collision: t* and the miss distance NaN, no flag (the origin of W stood in for the UAV; here
+    the UAV sits at the origin, so it gave the same numbers as the pose)."""
+    import math
+
+    with open_log(ball_log) as L:
+        pipe = DetectionPipeline(L, CompensationConfig(read_ahead_process=False), DetectionConfig(), "nonlinear")
+        inner = pipe.compensation
+
+        class Gap:  # the last three windows lose their pose
+            def __getattr__(self, name):
+                return getattr(inner, name)
+
+            def __iter__(self):
+                for res in inner:
+                    if res.window.index >= N_WIN - 3:
+                        res = dataclasses.replace(res, window=dataclasses.replace(res.window, odometry=None))
+                    yield res
+
+        pipe.compensation = Gap()
+        results = list(pipe)
+    before, gap = results[N_WIN - 4].perception, [r.perception for r in results[N_WIN - 3:]]
+    assert before.tracks and all(math.isfinite(c.t_closest_s) for c in before.collisions)
+    assert all(o.tracks for o in gap)  # coasting
+    for o in gap:
+        assert all(math.isnan(c.t_closest_s) and math.isnan(c.miss_distance_m) and not c.collision
+                   for c in o.collisions)
+        assert all(loc is None for loc in o.located)
+    assert pipe.stats.windows_without_pose == 3
+
+
 def test_depth_is_registered_only_for_detection_when_the_method_does_not_use_it(ball_log):
     with open_log(ball_log) as L:
         s = build_setup(L, CompensationConfig(methods=("nonlinear",)), with_depth=True, odometry=True,

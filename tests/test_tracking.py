@@ -84,6 +84,28 @@ def test_locate_sphere_centre_from_depth():
         np.testing.assert_allclose(loc.p_world_m, loc.p_cam_m)
 
 
+def test_locate_a_sphere_whose_depth_spans_two_bins_at_every_range():
+    """A ball's surface depth usually spans two 0.2 m bins, each under 10 % of the enlarged
+    rectangle (the ball fills ~20 % of it): the mode's significance is that of the bins it takes
+    its members from (the bin and its two neighbours), else the wall behind was taken (a 0.3 m ball
+    at 8.1 m came out at 15.4 m; off by > 0.5 m at 30 of 106 ranges, reviewer's sweep). Up to
+    10 m: beyond, the 0.12 m ball (a 16 px disc in a 13×13 px rectangle) is under 10 % of it, by
+    design not significant (`mode_min_fraction`)."""
+    cfg = DepthLookupConfig()
+    worst = 0.0
+    for radius in (0.12, 0.2, 0.3):
+        for z in np.arange(1.5, 10.0, 0.1):
+            centre = (0.3, 0.1, float(z))
+            det = _disc_detection(centre, radius)
+            loc = locate(det, _sphere_depth(centre, radius), K, np.eye(3), np.zeros(3), cfg)
+            assert loc is not None, (radius, z)
+            worst = max(worst, float(np.linalg.norm(loc.p_cam_m - np.asarray(centre))))
+    assert worst < 0.1
+    c = (0.3, 0.1, 8.1)
+    loc = locate(_disc_detection(c, 0.3), _sphere_depth(c, 0.3), K, np.eye(3), np.zeros(3), cfg)
+    assert np.linalg.norm(loc.p_cam_m - np.asarray(c)) < 0.05
+
+
 def test_locate_a_near_sphere_from_its_angular_radius():
     """Close up, the silhouette is set by the distance to the centre, not to the surface: a
     0.5 m ball 2 m away came out 18 % small and 6 cm near with r = z·r_px/f."""
