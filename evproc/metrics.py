@@ -16,9 +16,12 @@ collision predictions. `GroundTruthScorer.result()` gives `metrics.json`.
   between the track's position and that obstacle's centre at the same time (the window end: the
   sync interpolates the ground truth there); speed error = |‖v_track‖ − ‖v_obstacle‖| with the
   obstacle's velocity from the ground truth around the window end (else from consecutive windows).
-- first detection: the first window where a confirmed track is assigned to the obstacle; range
-  from the camera and time before the closest approach (minimum camera–obstacle distance over the
+- first detection: the first confirmed window of a track assigned to the obstacle (assigned by
+  the matches of its detections, which may come a few windows after its confirmation); range from
+  the camera and time before the closest approach (minimum camera–obstacle distance over the
   windows scored); likewise the first collision warning of such a track.
+- labels lost (unknown): a window whose every label is unknown is not scored at object level; in
+  one partly lost, a detection whose events all have unknown labels is left out.
 """
 
 from __future__ import annotations
@@ -67,6 +70,24 @@ def present_obstacles(labels: np.ndarray, min_events: int) -> dict[int, int]:
         return {}
     counts = np.bincount(labels[obstacle])  # obstacle ids are small integers (uint16 labels)
     return {int(i): int(counts[i]) for i in np.flatnonzero(counts >= max(min_events, 1))}
+
+
+def unscored_detections(
+    x: np.ndarray, y: np.ndarray, labels: np.ndarray, detections: Sequence[Detection]
+) -> list[bool]:
+    """For each detection, whether every event inside its rectangle has an unknown label (its
+    labels message was lost): it cannot be scored (a rectangle without events still can: false)."""
+    labels = np.asarray(labels)
+    missing = labels == LABEL_MISSING
+    if not detections or not missing.any():
+        return [False] * len(detections)
+    xr = np.rint(np.asarray(x, dtype=np.float64))
+    yr = np.rint(np.asarray(y, dtype=np.float64))
+    out = []
+    for det in detections:
+        inside = det.contains(xr, yr)
+        out.append(bool(inside.any()) and bool(missing[inside].all()))
+    return out
 
 
 def match_detections(
@@ -182,6 +203,10 @@ class GroundTruthScorer:
         self._det_err: list[float] = []
         self._votes: dict[int, dict[int, int]] = {}
         self._obstacles: dict[int, _ObstacleHistory] = {}
+        self._track_first: dict[int, tuple[int, dict[int, float]]] = {}
+        """Track id → its first confirmed window's end and the camera's ranges to the obstacles then."""
+        self._track_warned: dict[int, int] = {}
+        """Track id → the end of its first window with a collision flag."""
 
     def _track_obstacle(self, track_id: int) -> int | None:
         votes = self._votes.get(track_id)
@@ -223,6 +248,11 @@ class GroundTruthScorer:
         present = present_obstacles(labels, cfg.presence_min_events) if tp + fn else {}  # no obstacle event: none
         detected = {m for m in matches if m is not None}
         n_matched = sum(m is not None for m in matches)
+        lab = np.asarray(labels)
+        # a window whose every label was lost is not scored at object level; in one partly lost,
+        # the detections whose events all lost theirs are left out (they were false positives)
+        scored_window = not (lab.size and bool((lab == LABEL_MISSING).all()))
+        n_scored = len(detections) - sum(unscored_detections(x, y, lab, detections)) if scored_window else 0
 
         centres = {o.id: np.asarray(o.centre_world_m, dtype=np.float64) for o in obstacles}
         ranges: dict[int, float] = {}
@@ -230,18 +260,18 @@ class GroundTruthScorer:
             pc = np.asarray(p_world_cam, dtype=np.float64)
             ranges = {k: norm(c - pc) for k, c in centres.items()}
 
-        groups = [self._all]
+        groups = [self._all] if scored_window else []
         near_ids = {k for k, r in ranges.items() if r <= cfg.range_m}
-        if near_ids:
+        if near_ids and scored_window:
             groups.append(self._near)
         for g in groups:
             g.windows += 1
             g.duration_ns += int(duration_ns)
-            g.detections += len(detections)
+            g.detections += n_scored
             g.matched += n_matched
         self._all.present += len(present)
         self._all.detected += len(detected & set(present))
-        if near_ids:
+        if near_ids and scored_window:
             near_present = set(present) & near_ids
             self._near.present += len(near_present)
             self._near.detected += len(detected & near_present)
@@ -267,6 +297,11 @@ class GroundTruthScorer:
                 tracker_inputs = ([i for i, loc in enumerate(located) if loc is not None]
                                   if located is not None else list(range(len(detections))))
             for n, tr in enumerate(tracks):
+                # a track's first window and first warning count from its confirmation, also when
+                # its first detections matched no obstacle (too few labelled events: the vote came later)
+                self._track_first.setdefault(tr.track_id, (int(t_end_ns), ranges))
+                if collisions is not None and collisions[n].collision:
+                    self._track_warned.setdefault(tr.track_id, int(t_end_ns))
                 if tr.detection_index is not None:
                     m = matches[tracker_inputs[tr.detection_index]]
                     if m is not None:
@@ -280,21 +315,19 @@ class GroundTruthScorer:
                 if h.velocity is not None:
                     self._speed_err.append(abs(norm(tr.velocity_m_s) - norm(h.velocity)))
                     self._vel_err.append(norm(tr.velocity_m_s - h.velocity))
-                if h.first_track_t_ns is None:
-                    h.first_track_t_ns = int(t_end_ns)
-                    h.first_track_range_m = ranges.get(k)
-                if (collisions is not None and collisions[n].collision
-                        and h.first_warning_t_ns is None):
-                    h.first_warning_t_ns = int(t_end_ns)
+                t_first, ranges_first = self._track_first[tr.track_id]
+                if h.first_track_t_ns is None or t_first < h.first_track_t_ns:
+                    h.first_track_t_ns, h.first_track_range_m = t_first, ranges_first.get(k)
+                t_warned = self._track_warned.get(tr.track_id)
+                if t_warned is not None and (h.first_warning_t_ns is None or t_warned < h.first_warning_t_ns):
+                    h.first_warning_t_ns = t_warned
         return WindowScore(matches, present, tp, fp, fn)
 
     def result(self) -> dict[str, object]:
         """`metrics.json` (SPEC §8): JSON-ready, None where a figure is undefined."""
         precision = _ratio(self._tp, self._tp + self._fp)
         recall = _ratio(self._tp, self._tp + self._fn)
-        f1 = (2 * precision * recall / (precision + recall)
-              if precision is not None and recall is not None and precision + recall > 0
-              else None)
+        f1 = _ratio(2 * self._tp, 2 * self._tp + self._fp + self._fn)  # 0 when P = R = 0, as sklearn
         per_obstacle: dict[str, dict[str, object]] = {}
         for k in sorted(self._obstacles):
             h = self._obstacles[k]

@@ -568,7 +568,8 @@ class DetectionPipeline:
         if not self.ground_truth:
             self.notes.append("no ground truth (/ground_truth/event_labels): no metrics.json")
         elif "obstacles" not in setup.kinds:
-            self.notes.append("no /ground_truth/obstacles: every detection is scored as a false positive")
+            self.notes.append(("no /ground_truth/obstacles: detections are matched by the labels alone; no 3D errors, "
+                               "ranges or warning times"))
         self._alive: set[int] = set()
         self.depth_cue: DepthMotionCue | None = None
         self._cue_key: tuple[Any, ...] | None = None

@@ -183,3 +183,67 @@ def test_events_of_unknown_label_are_not_scored():
     lab = np.array([1, LABEL_MISSING, NOISE, 1, LABEL_MISSING], np.uint16)
     assert event_confusion(x, y, lab, dyn) == (1, 0, 1)  # the unknown and noise events count nowhere
     assert present_obstacles(np.array([LABEL_MISSING] * 30 + [4] * 20, np.uint16), 20) == {4: 20}
+
+
+def test_detections_on_events_whose_labels_were_lost_are_not_scored():
+    """A lost labels message (unknown labels): a window with every label unknown is not scored at
+    object level, and in a partly lost one a detection whose events all lost theirs is left out
+    (both counted as false positives before). A rectangle without any event stays false."""
+    from evproc.types import LABEL_MISSING
+
+    sc = GroundTruthScorer(ScoringConfig())
+    dyn = np.zeros((100, 100), bool)
+    ball = [Obstacle(1, np.array([0.0, 5.0, 0.0]), 0.2)]
+    x, y = np.full(40, 50.0), np.full(40, 50.0)
+    known = np.ones(40, np.uint16)
+    lost = np.full(40, LABEL_MISSING, np.uint16)
+    on_ball = _det(50, 50, 10, 10)
+    args = dict(duration_ns=10 * MS, dynamic=dyn, obstacles=ball, p_world_cam=np.zeros(3))
+    sc.add_window(t_end_ns=10 * MS, x=x, y=y, labels=known, detections=[on_ball], **args)
+    sc.add_window(t_end_ns=20 * MS, x=x, y=y, labels=lost, detections=[on_ball], **args)
+    # partly lost: 40 known ball events at (50, 50), 10 unknown at (20, 20); a detection on each,
+    # and one on no event at all
+    x3, y3 = np.r_[x, np.full(10, 20.0)], np.r_[y, np.full(10, 20.0)]
+    lab3 = np.r_[known, np.full(10, LABEL_MISSING, np.uint16)]
+    sc.add_window(t_end_ns=30 * MS, x=x3, y=y3, labels=lab3,
+                  detections=[on_ball, _det(20, 20, 4, 4), _det(80, 80, 4, 4)], **args)
+    o = sc.result()["object"]
+    assert o["windows"] == 2 and (o["detections"], o["matched"]) == (3, 2)
+    assert o["precision"] == pytest.approx(2 / 3) and o["false_per_s"] == pytest.approx(1 / 0.02)
+
+
+def test_event_f1_is_zero_when_precision_and_recall_are():
+    """F1 = 2TP / (2TP + FP + FN): 0, not undefined, with predictions and obstacle events but no hit."""
+    sc = GroundTruthScorer(ScoringConfig())
+    dyn = np.zeros((10, 10), bool)
+    dyn[2, 2] = True
+    sc.add_window(t_end_ns=10 * MS, duration_ns=10 * MS, x=np.array([2.0, 7.0]), y=np.array([2.0, 7.0]),
+                  labels=np.array([0, 1], np.uint16), dynamic=dyn, detections=[], obstacles=[])
+    e = sc.result()["event"]
+    assert (e["precision"], e["recall"], e["f1"]) == (0.0, 0.0, 0.0)
+    assert GroundTruthScorer(ScoringConfig()).result()["event"]["f1"] is None  # nothing at all
+
+
+def test_first_detection_and_warning_count_from_the_tracks_confirmation():
+    """A track confirmed (and warning) in w0 whose detection there matched nothing (the ball's
+    events only 43 % of its rectangle), matched in w1: the ball was first detected and warned of in
+    w0, at its range then (before, both came from w1)."""
+    sc = GroundTruthScorer(ScoringConfig())
+    det = _det(50, 50, 10, 10)
+    ranges = []
+    for k, (n_ball, n_static) in enumerate([(30, 40), (30, 10), (30, 10)]):
+        t = (k + 1) * 10 * MS
+        c = np.array([0.0, 15.0 - 0.13 * k, 0.0])
+        ranges.append(float(np.linalg.norm(c)))
+        x = np.full(n_ball + n_static, 50.0)
+        lab = np.r_[np.ones(n_ball), np.zeros(n_static)].astype(np.uint16)
+        sc.add_window(t_end_ns=t, duration_ns=10 * MS, x=x, y=x.copy(), labels=lab,
+                      dynamic=np.zeros((100, 100), bool), detections=[det], obstacles=[Obstacle(1, c, 0.2)],
+                      p_world_cam=np.zeros(3), located=[Located(15.0, 0.2, np.zeros(3), c)],
+                      tracks=[_track(1, c, [0.0, -13.0, 0.0], 0)], tracker_inputs=[0],
+                      collisions=[CollisionPrediction(1.0, 0.1, k == 0)])
+    r = sc.result()
+    ob = r["per_obstacle"]["1"]  # closest approach: w2 (0.03 s)
+    assert r["first_detection_range_m"] == pytest.approx(ranges[0])
+    assert ob["first_detection_time_before_closest_approach_s"] == pytest.approx(0.02)
+    assert ob["collision_warning_time_before_closest_approach_s"] == pytest.approx(0.02)
