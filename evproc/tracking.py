@@ -57,9 +57,11 @@ def depth_on_undistorted_grid(
 def _depth_mode(
     depths_m: np.ndarray, cfg: DepthLookupConfig
 ) -> tuple[float, float, np.ndarray] | None:
-    """(lower, upper bound (m), member depths) of the nearest significant depth mode: a bin and its
-    two neighbours (the mode's members) holding enough of the depths. A bin alone was tested
-    before: a ball's surface often spans two bins, each too small, and the wall behind won."""
+    """(lower, upper bound (m), member depths) of the nearest significant depth mode: the nearest
+    bin that with its two neighbours (a mode's members) holds enough of the depths, followed uphill
+    bin by bin to its peak. A bin alone was tested before: a ball's surface often spans two bins,
+    each too small, and the wall behind won. (Followed uphill by the three-bin sums instead, a
+    wall just behind the ball pulls the peak toward it.)"""
     d = depths_m[(depths_m >= cfg.min_m) & (depths_m <= cfg.max_m)]  # NaN compares False
     if d.size < cfg.mode_min_pixels:
         return None
@@ -71,7 +73,7 @@ def _depth_mode(
     if significant.size == 0:
         return None
     k = int(significant[0])
-    while k + 1 < mode.size and mode[k + 1] > mode[k]:
+    while k + 1 < hist.size and hist[k + 1] > hist[k]:
         k += 1
     lo = cfg.min_m + (k - 1) * cfg.bin_m
     hi = cfg.min_m + (k + 2) * cfg.bin_m

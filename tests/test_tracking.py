@@ -106,6 +106,26 @@ def test_locate_a_sphere_whose_depth_spans_two_bins_at_every_range():
     assert np.linalg.norm(loc.p_cam_m - np.asarray(c)) < 0.05
 
 
+def test_locate_a_crescent_of_a_sphere_just_in_front_of_a_wall():
+    """A wall 0.2 m behind the ball's back, the detection its leading crescent: the mode is
+    followed uphill bin by bin, so the wall's large bins next to the ball's do not pull it (by
+    the three-bin sums, 6 of these 150 cases were > 0.1 m off)."""
+    cfg = DepthLookupConfig()
+    ys, xs = np.mgrid[0:H, 0:W]
+    worst = 0.0
+    for radius in (0.12, 0.2, 0.3):
+        for z in np.arange(1.0, 6.0, 0.1):
+            c = np.array([0.3, 0.1, float(z)])
+            u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
+            r_px = K[0, 0] * radius / c[2]
+            crescent = (((xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2) & (xs > u + 0.4 * r_px)).astype(np.uint8)
+            _, dets = components(crescent, 1, 5)
+            depth = _sphere_depth(c, radius, background_m=z + radius + 0.2)
+            loc = locate(dets[0], depth, K, np.eye(3), np.zeros(3), cfg)
+            worst = max(worst, float(np.linalg.norm(loc.p_cam_m - c)))
+    assert worst < 0.1
+
+
 def test_locate_a_near_sphere_from_its_angular_radius():
     """Close up, the silhouette is set by the distance to the centre, not to the surface: a
     0.5 m ball 2 m away came out 18 % small and 6 cm near with r = z·r_px/f."""
