@@ -217,7 +217,9 @@ def _around(items: Iterable[Any], t: int) -> tuple[Any, Any]:
 
 
 def interpolate_odometry(a: Odometry, b: Odometry, t_ns: int) -> Odometry:
-    """Pose at `t_ns` between `a` and `b`: position and velocities linear, rotation slerp."""
+    """Pose at `t_ns` between `a` and `b`: position and velocities linear, rotation slerp. Poses
+    without a velocity (`geometry_msgs/PoseStamped`) get the finite difference between them (m/s,
+    W): the adaptive threshold's speed term and the collision test need it (they took 0 before)."""
     span = b.t_ns - a.t_ns
     s = 0.0 if span <= 0 else (t_ns - a.t_ns) / span
 
@@ -226,11 +228,14 @@ def interpolate_odometry(a: Odometry, b: Odometry, t_ns: int) -> Odometry:
             return u if v is None else (v if u is None else None)
         return (1.0 - s) * np.asarray(u, float) + s * np.asarray(v, float)
 
+    v = lerp(a.v_world_m_s, b.v_world_m_s)
+    if v is None and span > 0:
+        v = (np.asarray(b.p_world_m, float) - np.asarray(a.p_world_m, float)) * (1e9 / span)
     return Odometry(
         t_ns=int(t_ns),
         p_world_m=lerp(a.p_world_m, b.p_world_m),
         R_world_body=slerp(np.asarray(a.R_world_body, float), np.asarray(b.R_world_body, float), s),
-        v_world_m_s=lerp(a.v_world_m_s, b.v_world_m_s),
+        v_world_m_s=v,
         omega_body=lerp(a.omega_body, b.omega_body),
     )
 

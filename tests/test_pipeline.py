@@ -496,3 +496,48 @@ def test_shared_pass_of_compensation_pipelines_gives_each_its_own_results(spin_l
     # the settings differ where they should: η moves the nonlinear density only
     d = [[row["density"] for r in res for row in r.rows() if row["method"] == "nonlinear"] for res in got[:2]]
     assert d[0] != d[1]
+
+
+def test_poses_without_velocity_get_it_from_consecutive_poses(tmp_path):
+    """A log whose pose stream is `geometry_msgs/PoseStamped` (written by rosbags, 200 Hz, the UAV
+    flying +y at 3 m/s): each window's speed is the finite difference of the poses around its end
+    (NaN before: the adaptive threshold's speed term and the collision test took 0)."""
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Rosbag2Writer
+
+    from evproc.io import messages
+    from evproc.io.typestore import ros2_typestore
+    from tests.synthetic_logs import CAMERA, T0
+
+    store = ros2_typestore()
+    P, Pose, Point, Quat = (store.types[f"geometry_msgs/msg/{n}"] for n in ("PoseStamped", "Pose", "Point", "Quaternion"))
+    path = tmp_path / "pose_bag"
+    rng = np.random.default_rng(3)
+    with Rosbag2Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {}
+
+        def put(topic, msgtype, msg, t_ns):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
+            w.write(conns[topic], t_ns, bytes(store.serialize_cdr(msg, msgtype)))
+
+        put("/dvs/camera_info", "sensor_msgs/msg/CameraInfo", messages.camera_to_msg(store, T0, CAMERA), T0)
+        for k in range(0, 101):
+            t = T0 + k * 5 * MS
+            pose = Pose(position=Point(x=0.0, y=3.0 * k * 5e-3, z=1.0), orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0))
+            put("/pose", "geometry_msgs/msg/PoseStamped", P(header=messages.header(store, t, "world"), pose=pose), t)
+        E, T = store.types["dvs_msgs/msg/Event"], store.types["builtin_interfaces/msg/Time"]
+        for k in range(1, 41):
+            stamp = T0 + k * 10 * MS
+            ts = np.sort(rng.integers(stamp - 10 * MS, stamp, 50))
+            evs = [E(x=int(rng.integers(0, CAMERA.width)), y=int(rng.integers(0, CAMERA.height)),
+                     ts=T(sec=int(t) // 10**9, nanosec=int(t) % 10**9), polarity=True) for t in ts]
+            msg = store.types["dvs_msgs/msg/EventArray"](header=messages.header(store, stamp, "dvs_optical"),
+                                                           height=CAMERA.height, width=CAMERA.width, events=evs)
+            put("/dvs/events", "dvs_msgs/msg/EventArray", msg, stamp)
+    with open_log(path) as log:
+        assert log.streams["odometry"] == "/pose"
+        pipe = CompensationPipeline(log, CompensationConfig(methods=("none",), read_ahead_process=False))
+        results = list(pipe)
+    assert len(results) >= 30
+    assert all(r.speed_m_s == pytest.approx(3.0, rel=1e-6) for r in results[1:-1])
