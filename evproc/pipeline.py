@@ -16,7 +16,7 @@ import functools
 import logging
 import math
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -42,6 +42,7 @@ from evproc.sync import Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Located,
     Perception,
+    TrackState,
     WindowPerception,
     depth_on_undistorted_grid,
     locate_points,
@@ -687,6 +688,8 @@ class DetectionPipeline:
             # the cue sees the windows `_feeds_cue` says (the reader process's share too): one place
             regions = self._cue_regions(w) if self._feeds_cue(w) else []
             if comp is None:  # not compensated (IMU gap): no detection, but the cue keeps its history
+                # and the tracks miss the window (they would outlive any gap otherwise)
+                self._count_tracks(self.perception.tracker.update(w.t_end_ns, []))
                 yield DetectionWindowResult(res, None, None, None, None, None)
                 continue
             warped = comp.results[self.method][0]
@@ -718,10 +721,7 @@ class DetectionPipeline:
             st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections
             st.detections_3d += sum(loc is not None for loc in wp.located)
             st.detections_merged += len(wp.duplicate_of)
-            ids = {s.track_id for s in wp.tracks}
-            st.tracks_born += len(ids - self._alive)
-            st.tracks_died += len(self._alive - ids)
-            self._alive = ids
+            self._count_tracks(wp.tracks)
             st.collision_windows += any(c.collision for c in wp.collisions)
             score = None
             if self.scorer is not None and w.labels is not None:
@@ -735,6 +735,13 @@ class DetectionPipeline:
                     tracker_inputs=wp.tracker_inputs, collisions=wp.collisions)
                 st.windows_scored += 1
             yield DetectionWindowResult(res, wp, x, y, p_wc, score)
+
+    def _count_tracks(self, tracks: Sequence[TrackState]) -> None:
+        """Tracks born and died since the window before (`stats`), from the confirmed ones now."""
+        ids = {s.track_id for s in tracks}
+        self.stats.tracks_born += len(ids - self._alive)
+        self.stats.tracks_died += len(self._alive - ids)
+        self._alive = ids
 
     def metrics(self) -> dict[str, object] | None:
         """`metrics.json` (SPEC §8), None without ground truth."""

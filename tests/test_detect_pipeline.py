@@ -497,3 +497,27 @@ def test_shared_pass_stops_reading_when_every_pipeline_failed(ball_log, monkeypa
         shared = SharedPass([DetectionPipeline(L, CompensationConfig(), DetectionConfig(), m) for m in ("none", "linear")])
         assert list(shared) == []
     assert set(shared.errors) == {0, 1} and read == [0]  # nothing read after the failures
+
+
+def test_tracks_miss_the_windows_skipped_for_an_imu_gap(ball_log):
+    """Windows not compensated (an IMU gap) detect nothing, and the tracks miss them: a track
+    confirmed before a gap of 5 windows dies in it (it outlived any gap before)."""
+    with open_log(ball_log) as L:
+        pipe = DetectionPipeline(L, CompensationConfig(read_ahead_process=False), DetectionConfig(), "nonlinear")
+        inner = pipe.compensation
+
+        class Gap:  # windows 3.. are skipped for an IMU gap
+            def __getattr__(self, name):
+                return getattr(inner, name)
+
+            def __iter__(self):
+                for res in inner:
+                    if res.window.index >= 3:
+                        res = dataclasses.replace(res, compensation=None, skipped="imu gap")
+                    yield res
+
+        pipe.compensation = Gap()
+        results = list(pipe)
+    assert [s.track_id for s in results[2].perception.tracks] == [1]
+    assert all(r.perception is None for r in results[3:]) and len(results) == N_WIN
+    assert pipe.stats.tracks_born == 1 and pipe.stats.tracks_died == 1
