@@ -177,7 +177,7 @@ def rotations_integrated(
     Rs[-1] = np.eye(3)
     for k in range(knots.shape[0] - 2, -1, -1):
         Rs[k] = steps[k] @ Rs[k + 1]
-    theta = so3_log(Rs)
+    theta = _unwrapped(so3_log(Rs))
     # per interval k = [knot_k, knot_k+1): Θ = c_k + s_k · (t_ref − t), linear in the event's dt
     dt_knot = -rel * 1e-9
     slope = (theta[1:] - theta[:-1]) / (dt_knot[1:] - dt_knot[:-1])[:, None]
@@ -195,6 +195,24 @@ def rotations_integrated(
         th += icpt[:, a][k]
         out.append(th)
     return EventRotations(*out)
+
+
+def _unwrapped(theta: np.ndarray) -> np.ndarray:
+    """Rotation vectors (n, 3) along a path ending at the reference (θ[-1] = 0), each replaced by
+    its equivalent θ̂(‖θ‖ + 2πm), m ∈ {−1, 0, 1}, nearest to the next one: `so3_log` keeps
+    ‖θ‖ ≤ π, and interpolating across its jump from +π to −π turned events by up to 167°."""
+    if theta.shape[0] < 2 or not bool((np.linalg.norm(np.diff(theta, axis=0), axis=1) > np.pi).any()):
+        return theta  # no jump (windows turning less than π: all but the longest)
+    out = theta.copy()
+    norms = np.linalg.norm(theta, axis=1)
+    for k in range(theta.shape[0] - 2, -1, -1):
+        a = norms[k]
+        if a < 1e-12:
+            continue
+        axis = theta[k] / a
+        cands = [axis * (a + 2.0 * np.pi * m) for m in (-1, 0, 1)]
+        out[k] = min(cands, key=lambda c: float(np.sum((c - out[k + 1]) ** 2)))
+    return out
 
 
 def event_rotations(
@@ -703,6 +721,8 @@ class Compensator:
         if odo is not None and odo.v_world_m_s is not None and cal.R_body_cam is not None:
             t_bc = cal.t_body_cam_m if cal.t_body_cam_m is not None else np.zeros(3)
             v_cam = camera_velocity(odo.R_world_body, odo.v_world_m_s, cal.R_body_cam, t_bc, omega_mean)
+            if not np.isfinite(v_cam).all():  # (the synchroniser drops such velocities; a window built elsewhere)
+                v_cam = None
         return WindowInputs(prep, rot, omega_mean, depth_event, v_cam, tuple(notes))
 
     def scale_for(self, inputs: WindowInputs, gamma: float) -> tuple[np.ndarray | None, str | None]:

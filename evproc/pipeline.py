@@ -454,6 +454,10 @@ def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[s
         lines.append(f"static-only: dropped {p['events_dropped_not_static']} events not labelled static scene")
     if sy["late_events"]:
         lines.append(f"{sy['late_events']} events arrived after their window had started (kept)")
+    if sy.get("imu_samples_not_finite"):
+        lines.append(f"{sy['imu_samples_not_finite']} IMU samples with a NaN or infinite rate dropped")
+    if sy.get("poses_not_finite"):
+        lines.append(f"{sy['poses_not_finite']} poses with a NaN or infinite position or rotation dropped")
     if sy["chunks_missing_labels"]:
         lines.append(f"{sy['chunks_missing_labels']} event messages had no labels message (events unlabelled)")
     if summary["segments_from"] == "imu":

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from collections.abc import Iterable, Iterator
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,6 +96,11 @@ class SyncStats:
     late_events: int = 0
     """Events older than the open window's start (out of order across messages), kept in it."""
     chunks_missing_labels: int = 0
+    imu_samples_not_finite: int = 0
+    """IMU samples with a NaN or infinite rate, dropped (a window missing them is an IMU gap)."""
+    poses_not_finite: int = 0
+    """Poses with a NaN or infinite position or rotation, dropped; a non-finite velocity is
+    dropped from its pose (as if not given)."""
     max_buffered_items: int = 0
     """Peak number of buffered items (event parts, IMU samples, frames, poses, pending windows)."""
 
@@ -342,22 +348,33 @@ class Synchronizer:
         elif kind == "imu":
             self._now = max(self._now, int(item.t_ns))
             self._imu_frame = item.frame_id
-            self._imu.append(int(item.t_ns), np.asarray(item.omega_imu, dtype=np.float64).reshape(3))
+            omega = np.asarray(item.omega_imu, dtype=np.float64).reshape(3)
+            if np.isfinite(omega).all():
+                self._imu.append(int(item.t_ns), omega)
+            else:
+                self.stats.imu_samples_not_finite += 1
         elif kind == "imu_batch":  # at its first sample's place in the log: that is how far it has come
             self._now = max(self._now, int(item.t_ns[0]))
             self._imu_frame = item.frame_id
-            self._imu.extend(item.t_ns, item.omega_imu)
+            t_imu, omega = item.t_ns, np.asarray(item.omega_imu, dtype=np.float64)
+            finite = np.isfinite(omega).all(axis=1)
+            if not finite.all():
+                self.stats.imu_samples_not_finite += int(np.count_nonzero(~finite))
+                t_imu, omega = t_imu[finite], omega[finite]
+            self._imu.extend(t_imu, omega)
         elif kind == "odometry_batch":
             self._now = max(self._now, int(item.t_ns[0]))
             self._seen_odometry = True
-            self._odom.extend(item.samples())
+            finite = all(bool(np.isfinite(a).all()) for a in (item.p_world_m, item.R_world_body,
+                                                               item.v_world_m_s, item.omega_body))
+            self._odom.extend(item.samples() if finite else self._finite_poses(item.samples()))
         elif kind == "depth":
             self._now = max(self._now, int(item.t_ns))
             self._depth.append(item)
         elif kind == "odometry":
             self._now = max(self._now, int(item.t_ns))
             self._seen_odometry = True
-            self._odom.append(item)
+            self._odom.extend(self._finite_poses([item]))
         elif kind == "segments":
             self._segments.append(item)
         elif kind == "obstacles":
@@ -596,6 +613,21 @@ class Synchronizer:
             if dt < best_dt:
                 best, best_dt = d, dt
         return best
+
+    def _finite_poses(self, poses: Iterable[Odometry]) -> list[Odometry]:
+        """`poses` without those whose position or rotation is not finite, and without a velocity
+        or body rate that is not (`stats.poses_not_finite`)."""
+        out = []
+        for o in poses:
+            if not (np.isfinite(o.p_world_m).all() and np.isfinite(o.R_world_body).all()):
+                self.stats.poses_not_finite += 1
+                continue
+            if o.v_world_m_s is not None and not np.isfinite(o.v_world_m_s).all():
+                o = dataclasses.replace(o, v_world_m_s=None)
+            if o.omega_body is not None and not np.isfinite(o.omega_body).all():
+                o = dataclasses.replace(o, omega_body=None)
+            out.append(o)
+        return out
 
     def _odometry_for(self, t_end: int) -> Odometry | None:
         prev, nxt = _around(self._odom, t_end)

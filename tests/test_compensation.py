@@ -222,6 +222,21 @@ def test_integrate_mode_constant_rate_equals_mean10():
         np.testing.assert_allclose(u, v, atol=1e-6)
 
 
+def test_integrate_mode_past_half_a_turn():
+    """A long window (a 15,000-event batch at a low event rate: 569 ms on `aggressive-ball_s101`)
+    turning past π: the knots' rotation vectors are unwrapped before interpolating (so3_log's jump
+    from +π to −π turned 35 events by up to 167°); equal to the constant-rate rotation."""
+    w = np.array([0.0, 0.0, 8.0])
+    t_imu = np.arange(-500, 2) * 1_000_000
+    t_ev = np.sort(np.random.default_rng(10).integers(-500_000_000, 0, 20_000))
+    dt = (-t_ev * 1e-9).astype(np.float32)
+    a = c.rotations_integrated(t_imu, np.tile(w, (t_imu.shape[0], 1)), t_ev, 0)
+    b = c.rotations_constant_rate(w, dt)
+    assert float(dt.max()) * 8.0 > np.pi  # past half a turn
+    for u, v in zip((a.x, a.y, a.z), (b.x, b.y, b.z), strict=True):
+        np.testing.assert_allclose(u, v, atol=1e-4)
+
+
 def test_integrate_mode_follows_a_varying_rate():
     """Rate changing in size and axis over the window: integrate tracks the true rotation."""
 

@@ -419,3 +419,43 @@ def test_events_and_labels_batches_give_the_windows_of_one_message_per_item(kw, 
     for a, b in zip(got, want, strict=True):
         for name in a.__dataclass_fields__:
             assert _same_value(getattr(a, name), getattr(b, name)), (a.index, name)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_imu_samples_and_poses_that_are_not_finite_are_dropped(batched):
+    """A NaN gyro sample wiped out its window (every warped event NaN, density NaN, not flagged);
+    now it is dropped and counted, and a window missing samples is an IMU gap as for any hole. A
+    pose with a NaN position is dropped; a NaN velocity is dropped from its pose."""
+    from evproc.types import ImuBatch, ImuSample, OdometryBatch
+
+    def stream():
+        rng = np.random.default_rng(9)
+        imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
+        omega = np.tile([0.1, -0.2, 0.3], (imu_t.size, 1))
+        omega[25] = np.nan  # in window 2 ([20, 30) ms): one sample
+        omega[40:55] = np.inf  # 35..49 ms lost: a 16 ms hole across windows 3 and 4
+        odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
+        p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)
+        v = np.tile([1.0, 0.0, 0.0], (odo_t.size, 1))
+        p[3] = np.nan  # one pose dropped
+        v[8] = np.nan  # one velocity dropped
+        R = np.tile(np.eye(3), (odo_t.size, 1, 1))
+        w = np.zeros((odo_t.size, 3))
+        items = [(T0 + (k + 1) * 10 * MS, 0, "events", EventChunk(
+            T0 + (k + 1) * 10 * MS, "dvs", 240, 180, random_events(rng, T0 + k * 10 * MS, T0 + (k + 1) * 10 * MS, 50)))
+            for k in range(6)]
+        if batched:  # (at its first sample's place, as the reader gives it)
+            items.append((int(imu_t[0]), 1, "imu_batch", ImuBatch(imu_t, "imu", omega, np.zeros_like(omega))))
+            items.append((int(odo_t[0]), 2, "odometry_batch", OdometryBatch(odo_t, p, R, v, w)))
+        else:
+            items += [(int(t), 1, "imu", ImuSample(int(t), "imu", om, np.zeros(3))) for t, om in zip(imu_t, omega, strict=True)]
+            items += [(int(t), 2, "odometry", Odometry(int(t), p[i], R[i], v[i], w[i])) for i, t in enumerate(odo_t)]
+        for _t, _o, kind, item in sorted(items, key=lambda i: i[:2]):
+            yield kind, item
+
+    wins, st = run(stream(), window_ns=10 * MS, imu_max_gap_ns=10 * MS)
+    assert st.imu_samples_not_finite == 16 and st.poses_not_finite == 1
+    assert all(np.isfinite(w.omega_imu).all() for w in wins)
+    assert [w.imu_gap for w in wins] == [False, False, False, True, True, False]
+    assert all(w.odometry is not None and np.isfinite(w.odometry.p_world_m).all() for w in wins)
+    np.testing.assert_allclose([w.odometry.v_world_m_s[0] for w in wins], 1.0)
