@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -475,6 +476,10 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
+_YAML11_EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+"""A number with an exponent that YAML 1.1 (PyYAML) reads as a string: `1e-3`, `5E2`."""
+
+
 def _coerce(tp: Any, value: Any, where: str) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
@@ -503,6 +508,8 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
             raise InputError(f"{where}: expected true/false, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _YAML11_EXPONENT.fullmatch(value.strip()):
+            value = float(value)  # `1e-3`: a string to YAML 1.1 (it wants `1.0e-3`), a number to anyone
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a number, got {value!r}")
         if not math.isfinite(value):
@@ -527,6 +534,33 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "CompensationConfig.depth_max_dt_ms": (">= 0", lambda v: v >= 0),
     "CompensationConfig.imu_max_gap_ms": ("> 0", lambda v: v > 0),
     "CompensationConfig.imu_mean_samples": (">= 1", lambda v: v >= 1),
+    "CompensationConfig.batch_events": (">= 1", lambda v: v >= 1),
+    "CompensationConfig.eta": ("> 0", lambda v: v > 0),
+    "CompensationConfig.depth_min_m": ("> 0", lambda v: v > 0),
+    "CompensationConfig.odometry_max_gap_ms": ("> 0", lambda v: v > 0),
+    "CompensationConfig.lookahead_ms": (">= 0", lambda v: v >= 0),
+    "CompensationConfig.methods": ("one or more of none, linear, nonlinear, rigid",
+                                   lambda v: len(v) >= 1 and set(v) <= {"none", "linear", "nonlinear", "rigid"}),
+    "CompensationConfig.imu_mode": ("mean10 or integrate", lambda v: v in ("mean10", "integrate")),
+    "ThresholdConfig.method": ("adaptive, fixed or falanga", lambda v: v in ("adaptive", "fixed", "falanga")),
+    "DetectionConfig.open_px": (">= 0", lambda v: v >= 0),
+    "DetectionConfig.close_px": (">= 0", lambda v: v >= 0),
+    "DetectionConfig.min_area_px": (">= 1", lambda v: v >= 1),
+    "DetectionConfig.max_detections": (">= 1", lambda v: v >= 1),
+    "TrackerConfig.meas_sigma_m": ("> 0", lambda v: v > 0),
+    "TrackerConfig.accel_sigma_m_s2": ("> 0", lambda v: v > 0),
+    "TrackerConfig.init_speed_sigma_m_s": ("> 0", lambda v: v > 0),
+    "TrackerConfig.gate_chi2": ("> 0", lambda v: v > 0),
+    "TrackerConfig.gate_max_m": ("> 0", lambda v: v > 0),
+    "TrackerConfig.birth_hits": (">= 1", lambda v: v >= 1),
+    "TrackerConfig.tentative_max_misses": (">= 0", lambda v: v >= 0),
+    "TrackerConfig.death_misses": (">= 1", lambda v: v >= 1),
+    "CollisionConfig.uav_radius_m": (">= 0", lambda v: v >= 0),
+    "CollisionConfig.margin_m": (">= 0", lambda v: v >= 0),
+    "CollisionConfig.horizon_s": (">= 0", lambda v: v >= 0),
+    "ScoringConfig.presence_min_events": (">= 1", lambda v: v >= 1),
+    "ScoringConfig.majority_fraction": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "ScoringConfig.range_m": ("> 0", lambda v: v > 0),
     "DepthLookupConfig.bin_m": ("> 0", lambda v: v > 0),
     "DepthLookupConfig.centre_offset_factor": ("in [0, 1]", lambda v: 0 <= v <= 1),
     "DetectionConfig.smoothing_sigma_px": ("in [0, 20] px", lambda v: 0 <= v <= 20),
@@ -554,6 +588,13 @@ kernel would divide by zero, hang or exhaust the memory instead of failing with 
 core classes check what they need again (they are usable without a file), but only here does the
 message name the file."""
 
+_ORDERED: dict[str, tuple[str, str]] = {
+    "CompensationConfig": ("depth_min_m", "depth_max_m"),
+    "ThresholdConfig": ("tau_min", "tau_max"),
+    "DepthLookupConfig": ("min_m", "max_m"),
+}
+"""Pairs of keys that must come in this order (lower < upper), checked as `_RANGES`."""
+
 
 def from_dict(cls: type, data: Any, where: str = "config") -> Any:
     """Plain dict → dataclass `cls`, checking names, types and `_RANGES`; missing keys keep their defaults."""
@@ -569,7 +610,12 @@ def from_dict(cls: type, data: Any, where: str = "config") -> Any:
         rule = _RANGES.get(f"{cls.__name__}.{k}")
         if rule is not None and v is not None and not rule[1](v):
             raise InputError(f"{where}.{k}: must be {rule[0]}, got {v!r}")
-    return cls(**kwargs)
+    out = cls(**kwargs)
+    pair = _ORDERED.get(cls.__name__)
+    if pair is not None and not getattr(out, pair[0]) < getattr(out, pair[1]):
+        lo, hi = pair
+        raise InputError(f"{where}: {lo} must be below {hi}, got {getattr(out, lo)!r} and {getattr(out, hi)!r}")
+    return out
 
 
 def dump_yaml(config: Any) -> str:

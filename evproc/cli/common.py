@@ -45,6 +45,20 @@ def io_config_from(kwargs: dict[str, Any]) -> IoConfig:
     )
 
 
+def with_io_options(cfg_io: IoConfig, given: IoConfig) -> IoConfig:
+    """The configuration's `io` section with the options given on the command line (those set:
+    each replaces its own key, not the whole section), and the camera file as an absolute path,
+    so that the `config.yaml` written reproduces the run from any folder."""
+    import dataclasses
+    from pathlib import Path
+
+    over = {k: v for k, v in vars(given).items() if v is not None and v is not False}
+    io = dataclasses.replace(cfg_io, **over)
+    if io.camera_file:
+        io = dataclasses.replace(io, camera_file=str(Path(io.camera_file).expanduser().resolve()))
+    return io
+
+
 def read_report(log: Any) -> list[str]:
     """Lines saying what the reader dropped, repaired or could not read (empty when nothing)."""
     st = log.stats

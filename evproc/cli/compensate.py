@@ -16,7 +16,7 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text
+from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text, with_io_options
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -89,10 +89,8 @@ def compensate_settings(log: Path, methods: str | None, window_ms: float | None,
 
     from evproc.config import Config, load_yaml
 
-    io_config = io_config_from(io_kwargs)
     cfg = load_yaml(config_path) if config_path is not None else Config()
-    if any(v for v in vars(io_config).values()):
-        cfg.io = io_config
+    cfg.io = with_io_options(cfg.io, io_config_from(io_kwargs))
     over: dict[str, Any] = {}
     if window_ms is not None and batch_events is not None:
         raise UsageError("give --window-ms or --batch-events, not both")

@@ -17,11 +17,12 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text
+from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text, with_io_options
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
 THRESHOLD_NAMES = ("adaptive", "fixed", "falanga")
+DEFAULT_METHOD = "nonlinear"
 LOG_SUFFIXES = (".mcap", ".bag", ".db3")
 
 
@@ -45,8 +46,10 @@ def _fmt(v: object) -> object:
 
 @click.command("detect")
 @click.argument("log", type=click.Path(path_type=Path))
-@click.option("--method", default="nonlinear", show_default=True,
-              help="Ego-motion compensation before detection: none, linear, nonlinear or rigid.")
+@click.option("--method", default=None,
+              help="Ego-motion compensation before detection: none, linear, nonlinear or rigid (default: "
+                   "the config's `compensation.methods` when it names one, as a detect run's config.yaml "
+                   "does; else nonlinear).")
 @click.option("--threshold", "threshold", default=None,
               help="Threshold on the mean-timestamp image: adaptive, fixed or falanga (default from the "
                    "config: adaptive).")
@@ -72,7 +75,7 @@ def detect(log: Path, force: bool, **options: Any) -> None:
     run_detect(log, cfg, method, out, force)
 
 
-def detect_settings(log: Path, method: str, threshold: str | None, window_ms: float | None,
+def detect_settings(log: Path, method: str | None, threshold: str | None, window_ms: float | None,
                     batch_events: int | None, imu_to_camera: str | None, out: Path | None, config_path: Path | None,
                     depth_cue: bool | None, **io_kwargs: Any) -> tuple[Any, str, Path]:
     """The command's options (but `--force`) → (resolved `Config`, method, output folder); bad ones
@@ -82,16 +85,19 @@ def detect_settings(log: Path, method: str, threshold: str | None, window_ms: fl
     from evproc.config import Config, load_yaml
 
     io_config = io_config_from(io_kwargs)
-    method = method.strip().lower()
-    if method not in METHOD_NAMES:
-        raise UsageError(f"--method: unknown method {method!r} (choose from {', '.join(METHOD_NAMES)})")
+    if method is not None:
+        method = method.strip().lower()
+        if method not in METHOD_NAMES:
+            raise UsageError(f"--method: unknown method {method!r} (choose from {', '.join(METHOD_NAMES)})")
     if threshold is not None:
         threshold = threshold.strip().lower()
         if threshold not in THRESHOLD_NAMES:
             raise UsageError(f"--threshold: unknown threshold {threshold!r} (choose from {', '.join(THRESHOLD_NAMES)})")
     cfg = load_yaml(config_path) if config_path is not None else Config()
-    if any(v for v in vars(io_config).values()):
-        cfg.io = io_config
+    cfg.io = with_io_options(cfg.io, io_config)
+    if method is None:  # a config with one method (a detect run's config.yaml) names it
+        methods = cfg.compensation.methods
+        method = methods[0] if len(methods) == 1 else DEFAULT_METHOD
     over: dict[str, Any] = {}
     if window_ms is not None and batch_events is not None:
         raise UsageError("give --window-ms or --batch-events, not both")

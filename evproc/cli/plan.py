@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from evproc.cli.common import io_config_from, io_options
+from evproc.cli.common import io_config_from, io_options, with_io_options
 from evproc.errors import InputError, UsageError
 from evproc.planning import PLANNERS, SCENARIOS
 
@@ -138,9 +138,8 @@ def plan(log: Path | None, tracks: Path | None, goal: str | None, planner: str |
     """APF planner with rotational force: open-loop replay on LOG, or the closed-loop benchmark."""
     from evproc.config import Config, dump_yaml, load_yaml
 
-    io_config = io_config_from(io_kwargs)
     cfg = load_yaml(config_path) if config_path is not None else Config()
-    cfg.io = io_config if any(v for v in vars(io_config).values()) else cfg.io
+    cfg.io = with_io_options(cfg.io, io_config_from(io_kwargs))
     if (log is None) == (scenario is None):
         raise UsageError("give either LOG --tracks FILE (open-loop replay) or --scenario NAME (closed loop)")
     if scenario is not None:

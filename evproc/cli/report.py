@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from evproc.cli.common import io_config_from, io_options
+from evproc.cli.common import io_config_from, io_options, with_io_options
 
 
 def load_config(config_path: Path | None, io_kwargs: dict, methods: str | None):
@@ -14,9 +14,7 @@ def load_config(config_path: Path | None, io_kwargs: dict, methods: str | None):
     from evproc.config import Config, load_yaml
 
     cfg = load_yaml(config_path) if config_path is not None else Config()
-    io_config = io_config_from(io_kwargs)
-    if any(v for v in vars(io_config).values()):
-        cfg.io = io_config
+    cfg.io = with_io_options(cfg.io, io_config_from(io_kwargs))
     if methods:
         from evproc.errors import UsageError
 

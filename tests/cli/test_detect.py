@@ -134,6 +134,19 @@ def test_real_recordings_without_imu_or_depth(tmp_path, name, size, events, wind
     assert read_csv(out / "tracks.csv") == [] and not (out / "metrics.json").exists()
 
 
+def test_the_config_yaml_written_reproduces_the_run(ball_log, tmp_path):
+    """`--config <out>/config.yaml` alone reruns the run, its method too (`--method` defaulted to
+    nonlinear, which the config then lost to: review)."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    code, _, err = run("detect", ball_log, "--method", "none", "--threshold", "falanga", "--out", a)
+    assert code == 0, err
+    code, _, err = run("detect", ball_log, "--config", a / "config.yaml", "--out", b)
+    assert code == 0, err
+    assert json.loads((b / "summary.json").read_text())["method"] == "none"
+    for name in ("detections.csv", "tracks.csv", "metrics.json", "config.yaml"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
 def test_existing_output_needs_force(ball_log, tmp_path):
     out = tmp_path / "o"
     assert run("detect", ball_log, "--out", out)[0] == 0
