@@ -15,6 +15,7 @@ import heapq
 import logging
 import sqlite3
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from operator import itemgetter
@@ -259,7 +260,7 @@ def _mcap_chunk_records(record: bytes, zstd: Any) -> bytes:
     """The decompressed records of an MCAP chunk record (opcode, length and body), `zstd` a
     `zstandard.ZstdDecompressor`; damage raises `ValueError`, `struct.error` or a decompressor's
     error (not `InputError`: the reader records it as damage)."""
-    _start, _end, size, _crc, clen = _CHUNK_HEAD.unpack_from(record, 9)
+    _start, _end, size, crc, clen = _CHUNK_HEAD.unpack_from(record, 9)
     pos = 9 + _CHUNK_HEAD.size
     compression = record[pos : pos + clen].decode()
     (dlen,) = struct.unpack_from("<Q", record, pos + clen)
@@ -267,15 +268,18 @@ def _mcap_chunk_records(record: bytes, zstd: Any) -> bytes:
     if pos + dlen > len(record):
         raise ValueError(f"MCAP chunk truncated ({len(record) - pos} of {dlen} bytes)")
     if compression == "":
-        return record[pos : pos + dlen]
-    data = memoryview(record)[pos : pos + dlen]
-    if compression == "zstd":
-        return zstd.decompress(data, max_output_size=size)
-    if compression == "lz4":
+        out = record[pos : pos + dlen]
+    elif compression == "zstd":
+        out = zstd.decompress(memoryview(record)[pos : pos + dlen], max_output_size=size)
+    elif compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(data)
-    raise ValueError(f"unsupported MCAP chunk compression {compression!r}")
+        out = lz4.frame.decompress(memoryview(record)[pos : pos + dlen])
+    else:
+        raise ValueError(f"unsupported MCAP chunk compression {compression!r}")
+    if crc and zlib.crc32(out) != crc:  # (0: not computed by the writer)
+        raise ValueError("MCAP chunk CRC mismatch (its bytes were damaged)")
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -465,6 +469,11 @@ def read_mcap_summary(handle: Any) -> McapSummary | None:
     return summary
 
 
+class DamageAtEnd(ValueError):
+    """Damage a backend found and read past (`Log._raw_messages` says so without "the rest is not
+    read"): raised once its readable messages have all been given."""
+
+
 class _IndexedMcap:
     """An MCAP file with a summary section: topics from the summary, messages in log-time order."""
 
@@ -515,31 +524,43 @@ class _IndexedMcap:
         record_head, message_head = _RECORD_HEAD, _MESSAGE_HEAD
         zstd = zstandard.ZstdDecompressor()
         found = dict.fromkeys(wanted, 0)
+        skipped: list[str] = []  # damaged chunks: the others are read (each is independent)
         for k, ci in enumerate(chunks):
-            if ci.chunk_start_offset + ci.chunk_length > self.size:
-                raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} beyond the end of the file")
-            self.handle.seek(ci.chunk_start_offset)
-            record = self.handle.read(ci.chunk_length)
-            if len(record) < ci.chunk_length:
-                raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} truncated")
-            buf = memoryview(_mcap_chunk_records(record, zstd))  # messages are views: no copy each
-            offset, pos, end, index = ci.chunk_start_offset, 0, len(buf), 0
-            while pos < end:
-                opcode, length = record_head.unpack_from(buf, pos)
-                pos += 9
-                stop = pos + length
-                if stop > end:
-                    raise ValueError(f"MCAP record overruns its chunk at {offset}")
-                if opcode == 0x05:
-                    if length < 22:
-                        raise ValueError(f"MCAP message record too short in the chunk at {offset}")
-                    channel_id, _seq, log_time, _pub = message_head.unpack_from(buf, pos)
-                    topic = wanted.get(channel_id)
-                    if topic is not None:
-                        pending.append((log_time, offset, index, topic, buf[pos + 22 : stop]))
-                        found[channel_id] += 1
-                pos = stop
-                index += 1
+            before = len(pending)
+            in_chunk = dict.fromkeys(wanted, 0)
+            try:
+                if ci.chunk_start_offset + ci.chunk_length > self.size:
+                    raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} beyond the end of the file")
+                self.handle.seek(ci.chunk_start_offset)
+                record = self.handle.read(ci.chunk_length)
+                if len(record) < ci.chunk_length:
+                    raise ValueError(f"MCAP chunk at {ci.chunk_start_offset} truncated")
+                buf = memoryview(_mcap_chunk_records(record, zstd))  # messages are views: no copy each
+                offset, pos, end, index = ci.chunk_start_offset, 0, len(buf), 0
+                while pos < end:
+                    opcode, length = record_head.unpack_from(buf, pos)
+                    pos += 9
+                    stop = pos + length
+                    if stop > end:
+                        raise ValueError(f"MCAP record overruns its chunk at {offset}")
+                    if opcode == 0x05:
+                        if length < 22:
+                            raise ValueError(f"MCAP message record too short in the chunk at {offset}")
+                        channel_id, _seq, log_time, _pub = message_head.unpack_from(buf, pos)
+                        topic = wanted.get(channel_id)
+                        if topic is not None:
+                            pending.append((log_time, offset, index, topic, buf[pos + 22 : stop]))
+                            in_chunk[channel_id] += 1
+                    pos = stop
+                    index += 1
+            except (ValueError, struct.error, zstandard.ZstdError) as exc:
+                del pending[before:]  # none of a damaged chunk's messages
+                t0 = self.span[0] if self.span else ci.message_start_time
+                skipped.append(f"{(ci.message_start_time - t0) * 1e-9:.3f}–{(ci.message_end_time - t0) * 1e-9:.3f} s "
+                               f"into the log (the chunk at byte {ci.chunk_start_offset}: {exc})")
+                continue
+            for c, n in in_chunk.items():
+                found[c] += n
             pending.sort()
             cut = len(pending)
             if k + 1 < len(chunks):
@@ -550,9 +571,13 @@ class _IndexedMcap:
         # a chunk whose bytes were damaged may parse as fewer (or no) messages: the summary counts them
         listed = self.summary.statistics.channel_message_counts if self.summary.statistics else {}
         lost = {wanted[c]: int(listed[c]) - n for c, n in found.items() if c in listed and int(listed[c]) > n}
-        if lost:
-            raise ValueError("messages listed in the summary are missing from their chunks (damaged): "
+        if skipped or lost:
+            parts = [f"skipped {len(skipped)} damaged chunk(s), the others read: {', '.join(skipped[:3])}"
+                     + ("; ..." if len(skipped) > 3 else "")] if skipped else []
+            if lost:
+                parts.append("messages listed in the summary are missing from their chunks: "
                              + ", ".join(f"{n} on {t}" for t, n in sorted(lost.items())))
+            raise DamageAtEnd("; ".join(parts))
 
     def _library_messages(self, topics: list[str]) -> Iterator[RawMessage]:
         for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):

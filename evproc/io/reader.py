@@ -23,7 +23,7 @@ import numpy as np
 from evproc.config import IoConfig
 from evproc.errors import InputError, StreamMissingError
 from evproc.io import event_codecs, messages, std_codecs
-from evproc.io.backends import Backend, TopicInfo, open_backend
+from evproc.io.backends import Backend, DamageAtEnd, TopicInfo, open_backend
 from evproc.io.errors import DecodeError, LogFormatError
 from evproc.io.packet_codecs import PACKET_TYPES, EventPacketMsg, PacketDecoder, parse_event_packet
 from evproc.io.typestore import (
@@ -812,6 +812,10 @@ class Log:
                 return
             except InputError:
                 raise
+            except DamageAtEnd as exc:  # read past: every readable message was given
+                logger.warning("%s: damaged data: %s", self.path, exc)
+                self.damage = "; ".join(filter(None, [self.damage, f"damaged data: {exc}"]))
+                return
             except Exception as exc:  # container libraries raise many classes on damaged data
                 # where: the log time of the last message read (a count would depend on the topics read)
                 where = f"{(last_ns - self.start_ns) * 1e-9:.3f} s into the log"

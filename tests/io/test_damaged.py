@@ -119,19 +119,25 @@ def test_zeroed_runs_in_a_ros1_index_are_damage_not_a_crash(tmp_path, content, k
             pass
 
 
-def test_a_damaged_chunk_is_placed_by_log_time_whatever_the_topics_read(tmp_path, content):
+def test_a_damaged_chunk_is_skipped_and_placed_by_log_time_whatever_the_topics_read(tmp_path, content):
+    """Zeros inside a chunk in the middle: that chunk is skipped and the later ones read (the rest
+    was lost before), and the damage is placed by the chunk's log time, the same whatever the
+    topics read."""
     path = write_with_evproc(tmp_path / "l.mcap", "mcap", content)
     data = bytearray(path.read_bytes())
     half = len(data) // 2
-    data[half: half + 2000] = bytes(2000)  # zeros inside a chunk in the middle
+    data[half: half + 2000] = bytes(2000)
     path.write_bytes(bytes(data))
     texts = []
+    duration_s = (int(content.all_events.t_ns[-1]) - int(content.all_events.t_ns[0])) * 1e-9
     for kinds in (["events"], ["events", "imu", "odometry", "depth"]):
         with open_log(path) as log:
-            part = [c.events.t_ns for k, c in log.iter_streams(kinds) if k == "events"]
+            part = np.concatenate([c.events.t_ns for k, c in log.iter_streams(kinds) if k == "events"])
             texts.append(log.damage)
-        assert part and log.damage
-    seconds = [float(t.split("damaged data after ")[1].split(" s into the log")[0]) for t in texts]
-    duration_s = (int(content.all_events.t_ns[-1]) - int(content.all_events.t_ns[0])) * 1e-9
-    assert 0.1 * duration_s < seconds[0] < 0.9 * duration_s
-    assert abs(seconds[0] - seconds[1]) < 0.2 * duration_s  # at most a chunk apart
+        assert log.damage and "skipped 1 damaged chunk(s), the others read" in log.damage
+        assert 0 < part.size < content.all_events.t_ns.size
+        assert (int(part[-1]) - int(content.all_events.t_ns[0])) * 1e-9 > 0.9 * duration_s  # read to the end
+    spans = [t.split("the others read: ")[1].split(" s into the log")[0] for t in texts]
+    assert spans[0] == spans[1]
+    start_s = float(spans[0].split("–")[0])
+    assert 0.1 * duration_s < start_s < 0.9 * duration_s

@@ -11,7 +11,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from evproc.io.backends import _IndexedMcap
+from evproc.io.backends import DamageAtEnd, _IndexedMcap
 
 TOPICS = ["/a", "/b", "/c", "/d"]
 
@@ -122,23 +122,30 @@ def test_damaged_chunk_raises(tmp_path: Path, compression: CompressionType) -> N
     assert 0 < len(got) < 400
 
 
-def test_a_chunk_that_parses_as_fewer_messages_is_damage(tmp_path: Path) -> None:
+@pytest.mark.parametrize("crc", [True, False])
+def test_a_chunk_that_parses_as_fewer_messages_is_damage(tmp_path: Path, crc: bool) -> None:
     """Uncompressed chunk whose first message record's opcode is zeroed: it parses as an unknown
-    record, so the chunk silently lacks a message; the summary's counts show it."""
+    record. With its CRC the chunk is found damaged and skipped whole (its 5 messages), the others
+    read; without one (a CRC of 0: not computed) it silently lacks a message, which the summary's
+    counts show. Either is said once every readable message was given."""
     path = _write(tmp_path / "z.mcap", _monotonic(400, 9), CompressionType.NONE)
     with path.open("rb") as fh:
         chunks = make_reader(fh).get_summary().chunk_indexes  # type: ignore[union-attr]
     target = chunks[len(chunks) // 2]
     data = bytearray(path.read_bytes())
-    body = target.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + len(target.compression) + 8
+    head = target.chunk_start_offset + 9
+    body = head + 8 + 8 + 8 + 4 + 4 + len(target.compression) + 8
     assert data[body] == 0x05
     data[body] = 0x00  # no longer a message record
+    if not crc:
+        data[head + 24: head + 28] = bytes(4)
     path.write_bytes(bytes(data))
     got: list[tuple[str, int, bytes]] = []
-    with path.open("rb") as fh, pytest.raises(ValueError, match="missing from their chunks"):
+    with path.open("rb") as fh, pytest.raises(DamageAtEnd, match="missing from their chunks") as err:
         for message in _IndexedMcap(path, fh).messages(TOPICS):
             got.append(message)
-    assert len(got) == 399  # all the others, before the damage is said
+    assert len(got) == (395 if crc else 399)  # all the others
+    assert ("CRC mismatch" in str(err.value)) == crc and ("skipped 1 damaged chunk" in str(err.value)) == crc
 
 
 def test_truncated_chunk_raises(tmp_path: Path) -> None:
