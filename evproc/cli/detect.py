@@ -195,7 +195,7 @@ def _report_lines(log_path: Path, cfg: Any, pipe: Any, summary: dict[str, Any], 
             f"{summary['elapsed_s']:.1f} s ({summary['real_time_factor']}x real time{shared_note(summary)})")
     lines = [head, *(ln for ln in summary_lines(summary, pipe.cfg)
                      if not ln.startswith("no /ground_truth/segment"))]  # segments: compensate's tables
-    if st.windows_without_depth:
+    if st.windows_without_depth and "depth" in pipe.compensation.setup.kinds:  # (else a note says there is none)
         lines.append(f"{st.windows_without_depth} of {st.windows_detected} windows had no depth frame "
                      "(no 3D there, tracks coasted)")
     if st.windows_without_pose:

@@ -920,8 +920,11 @@ def _open_rosbag2(folder: Path) -> Backend:
 
 
 def is_mcap_file(path: Path) -> bool:
-    """Does `path` name a file that starts as an MCAP file does (False for anything else)?"""
+    """Does `path` name a file that starts as an MCAP file does (False for anything else, a FIFO
+    too: opening one waits for a writer)?"""
     try:
+        if not path.is_file():
+            return False
         with path.open("rb") as fh:
             return fh.read(8) == _MCAP_MAGIC
     except OSError:
@@ -936,6 +939,8 @@ def open_backend(path: Path) -> Backend:
         if not (path / "metadata.yaml").exists():
             raise LogFormatError("folder is not a ROS 2 bag (no metadata.yaml)", path)
         return _open_rosbag2(path)
+    if not path.is_file():  # a FIFO, socket or device: reading one would hang or never end
+        raise LogFormatError("not a regular file (a pipe, socket or device)", path)
     try:
         with path.open("rb") as fh:
             magic = fh.read(13)

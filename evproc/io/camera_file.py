@@ -39,9 +39,11 @@ def camera_from_dict(data: Any, frame_id: str = "") -> CameraModel:
     except (TypeError, ValueError) as exc:
         raise InputError(f"camera file has a malformed value: {exc}") from None
     if K.size != 9 or not np.all(np.isfinite(K)):
-        raise InputError(f"camera K must have 9 finite numbers, has {K.size}")
+        raise InputError(f"camera K must have 9 finite numbers, has {K.size} of which "
+                         f"{int(np.count_nonzero(np.isfinite(K)))} finite")
     if D.ndim != 1 or D.size not in (0, 4, 5, 8) or not np.all(np.isfinite(D)):
-        raise InputError(f"camera D must have 4, 5 or 8 finite numbers (plumb_bob / rational), has {D.size}")
+        raise InputError(f"camera D must have 4, 5 or 8 finite numbers (plumb_bob / rational), has {D.size} of "
+                         f"which {int(np.count_nonzero(np.isfinite(D)))} finite")
     K = K.reshape(3, 3)
     if not (8 <= width <= 4096 and 8 <= height <= 4096):
         raise InputError(f"camera size {width}x{height} is out of range 8..4096")

@@ -90,6 +90,7 @@ def test_log_without_ground_truth_or_depth(tmp_path):
     assert code == 0, err
     assert not (out / "metrics.json").exists()
     assert "no ground truth" in err and "no depth stream" in err
+    assert "tracks coasted" not in err  # (it said both "no tracks" and "tracks coasted")
     dets = read_csv(out / "detections.csv")
     assert len(dets) >= N_WIN - 1 and all(d["depth_m"] == "" for d in dets)
     assert read_csv(out / "tracks.csv") == []
@@ -173,6 +174,16 @@ def test_bad_options_are_one_line_errors(ball_log, tmp_path, args, code, words):
     assert got == code and words in err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_a_fifo_as_log_is_refused_not_waited_on(tmp_path):
+    """Opening a FIFO for reading blocks until a writer comes: it hung until killed."""
+    import os
+
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    code, _, err = run("detect", fifo, "--out", tmp_path / "out")
+    assert code == 3 and "not a regular file" in err and len(err.strip().splitlines()) == 1
 
 
 def test_bad_logs_are_one_line_errors(tmp_path):
