@@ -102,6 +102,9 @@ class DepthMode:
     n_pixels: int = 0
     u_px: float | None = None
     v_px: float | None = None
+    cut: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """For a silhouette cut by the image's edge: its pixels (u, v, px) and z-depths (m), from which
+    `locate` finds the distance to the centre (the median depth is not the whole disc's then)."""
 
 
 def _silhouette(
@@ -140,8 +143,36 @@ def _silhouette(
     n = int(xs.size)
     if np.sqrt(n / np.pi) > f_px * cfg.max_obstacle_radius_m / z:
         return None
-    return DepthMode(float(np.median(win[ys, xs])), n, float(xs.mean() + sx0),
-                     float(ys.mean() + sy0))
+    median = float(np.median(win[ys, xs]))
+    if bx0 == 0 or by0 == 0 or bx1 == w or by1 == h:  # cut by the image's edge: the centroid is not the centre
+        disc = _disc_of_cut_silhouette(member, (sx0, sy0), (w, h))
+        if disc is not None:
+            u, v, r_px = disc
+            return DepthMode(median, max(n, round(np.pi * r_px * r_px)), u, v,
+                             (xs + sx0, ys + sy0, win[ys, xs].astype(np.float64)))
+    return DepthMode(median, n, float(xs.mean() + sx0), float(ys.mean() + sy0))
+
+
+def _disc_of_cut_silhouette(member: np.ndarray, origin: tuple[int, int], size: tuple[int, int]
+                            ) -> tuple[float, float, float] | None:
+    """(centre u, v, radius, px) of the disc whose part inside the image is `member` (uint8, its
+    window at `origin` in an image of `size`): a least-squares circle through its outline, the
+    image's edge left out. None when too little outline is left. (A ball passing the camera leaves
+    through the image's side: its clipped silhouette's centroid put it 0.12 m inward at 1.5 m.)"""
+    edge = member & ~cv2.erode(member, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    ys, xs = np.nonzero(edge)
+    x, y = xs + origin[0], ys + origin[1]
+    keep = (x > 0) & (y > 0) & (x < size[0] - 1) & (y < size[1] - 1)
+    x, y = x[keep].astype(np.float64), y[keep].astype(np.float64)
+    if x.size < 8:
+        return None
+    # x² + y² + a·x + b·y + c = 0 (Kåsa's fit); centre (−a/2, −b/2), r² = a²/4 + b²/4 − c
+    A = np.column_stack([x, y, np.ones_like(x)])
+    (a, b, c), *_ = np.linalg.lstsq(A, -(x * x + y * y), rcond=None)
+    r2 = 0.25 * (a * a + b * b) - c
+    if not np.isfinite(r2) or r2 <= 1.0:
+        return None
+    return float(-0.5 * a), float(-0.5 * b), float(np.sqrt(r2))
 
 
 def _roi_mask(
@@ -244,9 +275,38 @@ def locate(
     ray = bearing(u, v, K)
     tan_a = r_px / f
     sin_a = tan_a / math.sqrt(1.0 + tan_a * tan_a)
+    if mode.cut is not None:
+        d_centre = _distance_from_cut_silhouette(mode.cut, ray, sin_a, K)
+        if d_centre is not None:
+            b = ray / np.linalg.norm(ray)
+            p_cam = d_centre * b
+            p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam, dtype=np.float64)
+            return Located(float(p_cam[2] - d_centre * sin_a * b[2]), d_centre * sin_a, p_cam, p_world)
     range_s = z * float(np.linalg.norm(ray))
     d_centre = range_s * (1.0 + 0.5 * tan_a * tan_a) / (1.0 - cfg.centre_offset_factor * sin_a)  # k ≤ 1
     return _centre(z, ray, d_centre * sin_a, R_world_cam, p_world_cam, cfg, offset_m=d_centre - range_s)
+
+
+def _distance_from_cut_silhouette(cut: tuple[np.ndarray, np.ndarray, np.ndarray], ray_c: np.ndarray,
+                                  sin_a: float, K: np.ndarray) -> float | None:
+    """Distance D (m) to the centre of a sphere of angular radius α (sin α) seen along `ray_c`
+    from its silhouette's pixels and depths: a pixel θ off the centre ray meets the surface at
+    R = D·(cos θ − √(sin²α − sin²θ)), so each gives D; the median of those in the inner half of
+    the disc's area (the limb's are ill-conditioned), else of all. None without any."""
+    u, v, z = cut
+    yn = (v - K[1, 2]) / K[1, 1]
+    rays = np.column_stack([(u - K[0, 2] - K[0, 1] * yn) / K[0, 0], yn, np.ones_like(yn)])
+    norms = np.linalg.norm(rays, axis=1)
+    cos_t = rays @ (ray_c / np.linalg.norm(ray_c)) / norms
+    sin2_t = np.clip(1.0 - cos_t * cos_t, 0.0, None)
+    s2a = sin_a * sin_a
+    ok = sin2_t <= 0.5 * s2a
+    if np.count_nonzero(ok) < 3:
+        ok = sin2_t < s2a
+    if not ok.any():
+        return None
+    d = z[ok] * norms[ok] / (cos_t[ok] - np.sqrt(s2a - sin2_t[ok]))
+    return float(np.median(d))
 
 
 def _centre(z: float, ray: np.ndarray, radius: float, R_world_cam: np.ndarray, p_world_cam: np.ndarray,

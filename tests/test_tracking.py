@@ -106,6 +106,28 @@ def test_locate_a_sphere_whose_depth_spans_two_bins_at_every_range():
     assert np.linalg.norm(loc.p_cam_m - np.asarray(c)) < 0.05
 
 
+def test_locate_a_sphere_cut_by_the_image_edge():
+    """A ball passing the camera leaves through the image's side: its silhouette's centroid and
+    area put it 0.12–0.15 m inward at 1.5 m (the tracks' lateral velocity 3 m/s off on
+    `ball_s101`, review). The disc is fitted to the silhouette's outline, the image's edge left
+    out, and the distance to the centre found from the surface depths. (A thinner sliver, under
+    10 % of the enlarged rectangle, has no significant depth mode: the wall behind is taken.)"""
+    cfg = DepthLookupConfig()
+    ys, xs = np.mgrid[0:H, 0:W]
+    worst = worst_lateral = 0.0
+    for z, radius in ((0.8, 0.12), (1.0, 0.2), (1.5, 0.3), (2.0, 0.3), (3.0, 0.2)):
+        for u_target in (-5.0, 10.0, 220.0, 238.0, 245.0):  # centre off the image at -5 and 245
+            c = np.array([(u_target - K[0, 2]) / K[0, 0] * z, 0.1, z])
+            u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
+            r_px = K[0, 0] * radius / c[2]
+            disc = ((xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2).astype(np.uint8)
+            _, dets = components(disc, 1, 5)
+            loc = locate(dets[0], _sphere_depth(c, radius), K, np.eye(3), np.zeros(3), cfg)
+            worst = max(worst, float(np.linalg.norm(loc.p_cam_m - c)))
+            worst_lateral = max(worst_lateral, abs(float(loc.p_cam_m[0] - c[0])))
+    assert worst_lateral < 0.03 and worst < 0.09
+
+
 def test_locate_a_crescent_of_a_sphere_just_in_front_of_a_wall():
     """A wall 0.2 m behind the ball's back, the detection its leading crescent: the mode is
     followed uphill bin by bin, so the wall's large bins next to the ball's do not pull it (by
