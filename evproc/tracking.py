@@ -277,11 +277,10 @@ def locate(
     sin_a = tan_a / math.sqrt(1.0 + tan_a * tan_a)
     if mode.cut is not None:
         d_centre = _distance_from_cut_silhouette(mode.cut, ray, sin_a, K)
-        if d_centre is not None:
-            b = ray / np.linalg.norm(ray)
-            p_cam = d_centre * b
-            p_world = np.asarray(R_world_cam, dtype=np.float64) @ p_cam + np.asarray(p_world_cam, dtype=np.float64)
-            return Located(float(p_cam[2] - d_centre * sin_a * b[2]), d_centre * sin_a, p_cam, p_world)
+        if d_centre is not None:  # the surface on the centre ray is r before the centre (z-depth: /‖ray‖)
+            r = d_centre * sin_a
+            return _centre((d_centre - r) / float(np.linalg.norm(ray)), ray, r, R_world_cam, p_world_cam, cfg,
+                           offset_m=r)
     range_s = z * float(np.linalg.norm(ray))
     d_centre = range_s * (1.0 + 0.5 * tan_a * tan_a) / (1.0 - cfg.centre_offset_factor * sin_a)  # k ≤ 1
     return _centre(z, ray, d_centre * sin_a, R_world_cam, p_world_cam, cfg, offset_m=d_centre - range_s)
@@ -652,8 +651,9 @@ class Perception:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
         in W for the collision test (None: no pose in this window, so no test: t* and the miss
-        distance NaN, no flag; the origin of W stood in for the UAV before). `extra`: detections found elsewhere (the depth-motion cue's)
-        with their 3D (`locate_points`), appended to the event detections for merging and tracking.
+        distance NaN, no flag; the origin of W stood in for the UAV before). `extra`: detections
+        found elsewhere (the depth-motion cue's) with their 3D (`locate_points`), appended to the
+        event detections for merging and tracking.
         """
         result = detect(x, y, t_ns, t_start_ns, t_end_ns, width, height, omega_norm_rad_s,
                         v_norm_m_s, self.cfg)
