@@ -73,12 +73,11 @@ def present_obstacles(labels: np.ndarray, min_events: int) -> dict[int, int]:
 
 
 def unscored_detections(
-    x: np.ndarray, y: np.ndarray, labels: np.ndarray, detections: Sequence[Detection]
+    x: np.ndarray, y: np.ndarray, missing: np.ndarray, detections: Sequence[Detection]
 ) -> list[bool]:
     """For each detection, whether every event inside its rectangle has an unknown label (its
-    labels message was lost): it cannot be scored (a rectangle without events still can: false)."""
-    labels = np.asarray(labels)
-    missing = labels == LABEL_MISSING
+    labels message was lost; `missing`: per event): it cannot be scored (a rectangle without
+    events still can: false)."""
     if not detections or not missing.any():
         return [False] * len(detections)
     xr = np.rint(np.asarray(x, dtype=np.float64))
@@ -248,11 +247,15 @@ class GroundTruthScorer:
         present = present_obstacles(labels, cfg.presence_min_events) if tp + fn else {}  # no obstacle event: none
         detected = {m for m in matches if m is not None}
         n_matched = sum(m is not None for m in matches)
-        lab = np.asarray(labels)
         # a window whose every label was lost is not scored at object level; in one partly lost,
         # the detections whose events all lost theirs are left out (they were false positives)
-        scored_window = not (lab.size and bool((lab == LABEL_MISSING).all()))
-        n_scored = len(detections) - sum(unscored_detections(x, y, lab, detections)) if scored_window else 0
+        scored_window, n_scored = True, len(detections)
+        if detections or tp + fn == 0:  # (a window with obstacle events has known labels)
+            missing = np.asarray(labels) == LABEL_MISSING
+            if missing.any():
+                scored_window = not bool(missing.all())
+                n_scored = (len(detections) - sum(unscored_detections(x, y, missing, detections))
+                            if scored_window else 0)
 
         centres = {o.id: np.asarray(o.centre_world_m, dtype=np.float64) for o in obstacles}
         ranges: dict[int, float] = {}
