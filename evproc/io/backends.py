@@ -15,7 +15,6 @@ import heapq
 import logging
 import sqlite3
 import struct
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from operator import itemgetter
@@ -25,6 +24,11 @@ from typing import Any
 import yaml
 
 from evproc.io.errors import LogFormatError
+
+try:  # the MCAP chunk CRC (IEEE): zlib-ng's is SIMD, 11 GB/s against zlib's 3.4 here (218 MB a 10 s log)
+    from zlib_ng.zlib_ng import crc32 as _crc32
+except ImportError:  # (a platform without its wheel)
+    from zlib import crc32 as _crc32
 
 logger = logging.getLogger(__name__)
 
@@ -277,7 +281,7 @@ def _mcap_chunk_records(record: bytes, zstd: Any) -> bytes:
         out = lz4.frame.decompress(memoryview(record)[pos : pos + dlen])
     else:
         raise ValueError(f"unsupported MCAP chunk compression {compression!r}")
-    if crc and zlib.crc32(out) != crc:  # (0: not computed by the writer)
+    if crc and _crc32(out) != crc:  # (0: not computed by the writer)
         raise ValueError("MCAP chunk CRC mismatch (its bytes were damaged)")
     return out
 

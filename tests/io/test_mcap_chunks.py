@@ -331,3 +331,13 @@ def test_summary_read_with_struct_reads_no_data_section(tmp_path, monkeypatch):
         read_mcap_summary(Counting(good))
     monkeypatch.setattr(backends, "SUMMARY_MAX_BYTES", footer_at - start)
     assert read_mcap_summary(Counting(good)) is not None
+
+
+def test_the_chunk_crc_is_the_ieee_crc32():
+    """The CRC the chunks are checked with (zlib-ng's where installed) is zlib's CRC-32."""
+    import zlib
+
+    from evproc.io.backends import _crc32
+
+    data = np.random.default_rng(0).integers(0, 256, 100_003, dtype=np.uint8).tobytes()
+    assert _crc32(data) == zlib.crc32(data) and _crc32(b"") == 0
