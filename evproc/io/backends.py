@@ -557,7 +557,7 @@ class _IndexedMcap:
                             in_chunk[channel_id] += 1
                     pos = stop
                     index += 1
-            except (ValueError, struct.error, zstandard.ZstdError) as exc:
+            except (ValueError, RuntimeError, struct.error, zstandard.ZstdError) as exc:  # (lz4: RuntimeError)
                 del pending[before:]  # none of a damaged chunk's messages
                 t0 = self.span[0] if self.span else ci.message_start_time
                 skipped.append(f"{(ci.message_start_time - t0) * 1e-9:.3f}–{(ci.message_end_time - t0) * 1e-9:.3f} s "
@@ -572,6 +572,8 @@ class _IndexedMcap:
             for log_time, _off, _i, topic, data in pending[:cut]:
                 yield topic, log_time, data
             del pending[:cut]
+        for log_time, _off, _i, topic, data in pending:  # (waiting for a last chunk that was damaged)
+            yield topic, log_time, data
         # a chunk whose bytes were damaged may parse as fewer (or no) messages: the summary counts them
         listed = self.summary.statistics.channel_message_counts if self.summary.statistics else {}
         lost = {wanted[c]: int(listed[c]) - n for c, n in found.items() if c in listed and int(listed[c]) > n}
@@ -717,8 +719,20 @@ class McapBackend(Backend):
         wanted = [t for t in topics if t in self.topics]
         if not wanted:
             return
-        streams = [source.messages(wanted) for source in self._sources]
-        yield from streams[0] if len(streams) == 1 else heapq.merge(*streams, key=lambda m: m[1])
+        if len(self._sources) == 1:
+            yield from self._sources[0].messages(wanted)
+            return
+        damage: list[str] = []  # a file's damage read past must not end the other files' streams
+
+        def until_damage(source: Any) -> Iterator[RawMessage]:
+            try:
+                yield from source.messages(wanted)
+            except DamageAtEnd as exc:
+                damage.append(f"{source.path.name}: {exc}")
+
+        yield from heapq.merge(*(until_damage(s) for s in self._sources), key=lambda m: m[1])
+        if damage:
+            raise DamageAtEnd("; ".join(damage))
 
     def close(self) -> None:
         for handle in self._files:

@@ -341,3 +341,52 @@ def test_the_chunk_crc_is_the_ieee_crc32():
 
     data = np.random.default_rng(0).integers(0, 256, 100_003, dtype=np.uint8).tobytes()
     assert _crc32(data) == zlib.crc32(data) and _crc32(b"") == 0
+
+
+def _zero_chunk(path: Path, k: int) -> None:
+    """Zero 8 bytes in the middle of chunk `k`'s data (its CRC then fails)."""
+    with path.open("rb") as fh:
+        ci = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)[k]  # type: ignore[union-attr]
+    data = bytearray(path.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length // 2
+    data[mid: mid + 8] = bytes(8)
+    path.write_bytes(bytes(data))
+
+
+def test_a_damaged_last_chunk_loses_only_its_own_messages(tmp_path: Path) -> None:
+    """The messages of good chunks that wait for a later chunk's log times (chunks overlapping in
+    time) are given even when that later chunk is damaged (they were dropped, unsaid: review)."""
+    times = _monotonic(300, 12) + [("/a", 1_500)]  # a late-written early message overlaps the chunks
+    path = _write(tmp_path / "l.mcap", times, CompressionType.NONE)
+    with path.open("rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes  # type: ignore[union-attr]
+    _zero_chunk(path, len(chunks) - 1)
+    with path.open("rb") as fh:
+        last = max(chunks, key=lambda c: c.chunk_start_offset)
+        fh.seek(0)
+        got: list[tuple[str, int, bytes]] = []
+        with pytest.raises(DamageAtEnd, match="skipped 1 damaged chunk"):
+            for m in _IndexedMcap(path, fh).messages(TOPICS):
+                got.append(m)
+    in_last = sum(1 for _t, t in times if last.message_start_time <= t <= last.message_end_time)
+    assert len(got) >= len(times) - in_last and [t for _x, t, _d in got] == sorted(t for _x, t, _d in got)
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4])
+def test_a_damaged_chunk_in_one_file_of_a_split_log_leaves_the_others(tmp_path: Path, compression) -> None:
+    """A split log (two MCAP files): a damaged chunk in the first ended the merged stream, the
+    second file unread; an lz4 chunk's damage (RuntimeError) ended it too (review)."""
+    from evproc.io.backends import McapBackend
+
+    a = _write(tmp_path / "a.mcap", [("/a", 1_000 + k) for k in range(200)], compression)
+    b = _write(tmp_path / "b.mcap", [("/b", 5_000 + k) for k in range(200)], compression)
+    _zero_chunk(a, 3)
+    backend = McapBackend([a, b], tmp_path)
+    got: list[tuple[str, int, bytes]] = []
+    try:
+        with pytest.raises(DamageAtEnd, match="a.mcap: skipped 1 damaged chunk"):
+            for m in backend.messages(["/a", "/b"]):
+                got.append(m)
+    finally:
+        backend.close()
+    assert sum(1 for t, _x, _d in got if t == "/b") == 200 and 150 < sum(1 for t, _x, _d in got if t == "/a") < 200
