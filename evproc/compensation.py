@@ -199,7 +199,8 @@ def rotations_integrated(
 
 def _unwrapped(theta: np.ndarray) -> np.ndarray:
     """Rotation vectors (n, 3) along a path ending at the reference (θ[-1] = 0), each replaced by
-    its equivalent θ̂(‖θ‖ + 2πm), m ∈ {−1, 0, 1}, nearest to the next one: `so3_log` keeps
+    its equivalent θ̂(‖θ‖ + 2πm) nearest to the next one (m around the next one's turn, so past
+    several turns too): `so3_log` keeps
     ‖θ‖ ≤ π, and interpolating across its jump from +π to −π turned events by up to 167°."""
     if theta.shape[0] < 2 or not bool((np.linalg.norm(np.diff(theta, axis=0), axis=1) > np.pi).any()):
         return theta  # no jump (windows turning less than π: all but the longest)
@@ -210,7 +211,8 @@ def _unwrapped(theta: np.ndarray) -> np.ndarray:
         if a < 1e-12:
             continue
         axis = theta[k] / a
-        cands = [axis * (a + 2.0 * np.pi * m) for m in (-1, 0, 1)]
+        m0 = round((float(axis @ out[k + 1]) - a) / (2.0 * np.pi))  # the turn nearest the next one
+        cands = [axis * (a + 2.0 * np.pi * m) for m in (m0 - 1, m0, m0 + 1)]
         out[k] = min(cands, key=lambda c: float(np.sum((c - out[k + 1]) ** 2)))
     return out
 

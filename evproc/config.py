@@ -566,6 +566,8 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "ScoringConfig.majority_fraction": ("in (0, 1]", lambda v: 0 < v <= 1),
     "ScoringConfig.range_m": _POSITIVE,
     "DepthLookupConfig.bin_m": _POSITIVE,
+    "DepthLookupConfig.mode_min_pixels": _AT_LEAST_ONE,
+    "DepthLookupConfig.mode_min_fraction": ("in [0, 1]", lambda v: 0 <= v <= 1),
     "DepthLookupConfig.centre_offset_factor": ("in [0, 1]", lambda v: 0 <= v <= 1),
     "DetectionConfig.smoothing_sigma_px": ("in [0, 20] px", lambda v: 0 <= v <= 20),
     "DepthCueConfig.baseline_ms": _POSITIVE,
@@ -592,12 +594,13 @@ kernel would divide by zero, hang or exhaust the memory instead of failing with 
 core classes check what they need again (they are usable without a file), but only here does the
 message name the file."""
 
-_ORDERED: dict[str, tuple[str, str]] = {
-    "CompensationConfig": ("depth_min_m", "depth_max_m"),
-    "ThresholdConfig": ("tau_min", "tau_max"),
-    "DepthLookupConfig": ("min_m", "max_m"),
+_ORDERED: dict[str, tuple[str, str, bool]] = {
+    "CompensationConfig": ("depth_min_m", "depth_max_m", False),
+    "ThresholdConfig": ("tau_min", "tau_max", True),
+    "DepthLookupConfig": ("min_m", "max_m", False),
 }
-"""Pairs of keys that must come in this order (lower < upper), checked as `_RANGES`."""
+"""Pairs of keys that must come in this order (lower < upper; or equal where the third item says
+so: τ pinned by tau_min = tau_max), checked as `_RANGES`."""
 
 
 def from_dict(cls: type, data: Any, where: str = "config") -> Any:
@@ -616,9 +619,11 @@ def from_dict(cls: type, data: Any, where: str = "config") -> Any:
             raise InputError(f"{where}.{k}: must be {rule[0]}, got {v!r}")
     out = cls(**kwargs)
     pair = _ORDERED.get(cls.__name__)
-    if pair is not None and not getattr(out, pair[0]) < getattr(out, pair[1]):
-        lo, hi = pair
-        raise InputError(f"{where}: {lo} must be below {hi}, got {getattr(out, lo)!r} and {getattr(out, hi)!r}")
+    if pair is not None:
+        lo, hi, equal_ok = pair
+        a, b = getattr(out, lo), getattr(out, hi)
+        if not (a < b or (equal_ok and a == b)):
+            raise InputError(f"{where}: {lo} must be below {hi}{' or equal' if equal_ok else ''}, got {a!r} and {b!r}")
     return out
 
 

@@ -61,20 +61,27 @@ def _depth_mode(
     bin that with its two neighbours (a mode's members) holds enough of the depths, followed uphill
     bin by bin to its peak. A bin alone was tested before: a ball's surface often spans two bins,
     each too small, and the wall behind won. (Followed uphill by the three-bin sums instead, a
-    wall just behind the ball pulls the peak toward it.)"""
+    wall just behind the ball pulls the peak toward it.) The peak's own three bins must hold
+    enough too, else the next significant bin past it is tried (two specks two bins apart passed
+    together, and the climb kept one)."""
     d = depths_m[(depths_m >= cfg.min_m) & (depths_m <= cfg.max_m)]  # NaN compares False
-    if d.size < cfg.mode_min_pixels:
+    if d.size == 0 or d.size < cfg.mode_min_pixels:
         return None
     bins = ((d - cfg.min_m) * (1.0 / cfg.bin_m)).astype(np.int64)
     hist = np.bincount(bins)
     mode = np.convolve(hist, np.ones(3, dtype=np.int64))[1:-1]  # mode[k] = hist[k-1] + hist[k] + hist[k+1]
     need = max(cfg.mode_min_pixels, cfg.mode_min_fraction * d.size)
-    significant = np.flatnonzero(mode >= need)
-    if significant.size == 0:
+    k = -1
+    for start in np.flatnonzero(mode >= need):
+        if start <= k:  # (within the last climb)
+            continue
+        k = int(start)
+        while k + 1 < hist.size and hist[k + 1] > hist[k]:
+            k += 1
+        if mode[k] >= need:
+            break
+    else:
         return None
-    k = int(significant[0])
-    while k + 1 < hist.size and hist[k + 1] > hist[k]:
-        k += 1
     lo = cfg.min_m + (k - 1) * cfg.bin_m
     hi = cfg.min_m + (k + 2) * cfg.bin_m
     return lo, hi, d[np.abs(bins - k) <= 1]
@@ -102,9 +109,10 @@ class DepthMode:
     n_pixels: int = 0
     u_px: float | None = None
     v_px: float | None = None
-    cut: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    """For a silhouette cut by the image's edge: its pixels (u, v, px) and z-depths (m), from which
-    `locate` finds the distance to the centre (the median depth is not the whole disc's then)."""
+    cut: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+    """For a silhouette cut by the image's edge: its outer outline off the edge (u, v, px) and its
+    pixels (u, v, px) with their z-depths (m), from which `locate` fits the sphere (its centroid and
+    median depth are not the whole disc's then)."""
 
 
 def _silhouette(
@@ -144,35 +152,54 @@ def _silhouette(
     if np.sqrt(n / np.pi) > f_px * cfg.max_obstacle_radius_m / z:
         return None
     median = float(np.median(win[ys, xs]))
+    mode = DepthMode(median, n, float(xs.mean() + sx0), float(ys.mean() + sy0))
     if bx0 == 0 or by0 == 0 or bx1 == w or by1 == h:  # cut by the image's edge: the centroid is not the centre
-        disc = _disc_of_cut_silhouette(member, (sx0, sy0), (w, h))
-        if disc is not None:
-            u, v, r_px = disc
-            return DepthMode(median, max(n, round(np.pi * r_px * r_px)), u, v,
-                             (xs + sx0, ys + sy0, win[ys, xs].astype(np.float64)))
-    return DepthMode(median, n, float(xs.mean() + sx0), float(ys.mean() + sy0))
+        contours, _ = cv2.findContours(member, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)  # (not holes' edges)
+        ou, ov = np.concatenate([c.reshape(-1, 2) for c in contours]).T + np.array([[sx0], [sy0]])
+        off_edge = (ou > 0) & (ov > 0) & (ou < w - 1) & (ov < h - 1)
+        if np.count_nonzero(off_edge) >= 8:
+            return dataclasses.replace(mode, cut=(ou[off_edge].astype(np.float64), ov[off_edge].astype(np.float64),
+                                                  (xs + sx0).astype(np.float64), (ys + sy0).astype(np.float64),
+                                                  win[ys, xs].astype(np.float64)))
+    return mode
 
 
-def _disc_of_cut_silhouette(member: np.ndarray, origin: tuple[int, int], size: tuple[int, int]
-                            ) -> tuple[float, float, float] | None:
-    """(centre u, v, radius, px) of the disc whose part inside the image is `member` (uint8, its
-    window at `origin` in an image of `size`): a least-squares circle through its outline, the
-    image's edge left out. None when too little outline is left. (A ball passing the camera leaves
-    through the image's side: its clipped silhouette's centroid put it 0.12 m inward at 1.5 m.)"""
-    edge = member & ~cv2.erode(member, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    ys, xs = np.nonzero(edge)
-    x, y = xs + origin[0], ys + origin[1]
-    keep = (x > 0) & (y > 0) & (x < size[0] - 1) & (y < size[1] - 1)
-    x, y = x[keep].astype(np.float64), y[keep].astype(np.float64)
-    if x.size < 8:
+def _unit_bearings(u: np.ndarray, v: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Unit bearings (n, 3) in C of undistorted pixels (K upper triangular, skew allowed)."""
+    yn = (v - K[1, 2]) / K[1, 1]
+    rays = np.column_stack([(u - K[0, 2] - K[0, 1] * yn) / K[0, 0], yn, np.ones_like(yn)])
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _sphere_of_cut_silhouette(cut: tuple[np.ndarray, ...], K: np.ndarray) -> tuple[np.ndarray, float, float] | None:
+    """(unit axis, sin α, D (m)) of the sphere whose silhouette, cut by the image's edge, is `cut`
+    (`DepthMode.cut`). Its outline's bearings b̂ lie on the cone b̂·â = cos α: b̂·n = 1 with
+    n = â/cos α (least squares, exact off the optical axis, where the sphere's image is an
+    ellipse). A pixel θ off the axis meets the surface at R = D·(cos θ − √(sin²α − sin²θ)): each
+    gives D, the median of those in the inner half of the disc's area (the limb's are
+    ill-conditioned), else of all. None when the fit is no cone in front of the camera. (A ball
+    passing the camera leaves through the image's side: its centroid put it 0.12 m inward at 1.5 m.)"""
+    ou, ov, pu, pv, z = cut
+    n_vec, *_ = np.linalg.lstsq(_unit_bearings(ou, ov, K), np.ones(ou.size), rcond=None)
+    norm_n = float(np.linalg.norm(n_vec))
+    if not (np.isfinite(norm_n) and norm_n > 1.0):
         return None
-    # x² + y² + a·x + b·y + c = 0 (Kåsa's fit); centre (−a/2, −b/2), r² = a²/4 + b²/4 − c
-    A = np.column_stack([x, y, np.ones_like(x)])
-    (a, b, c), *_ = np.linalg.lstsq(A, -(x * x + y * y), rcond=None)
-    r2 = 0.25 * (a * a + b * b) - c
-    if not np.isfinite(r2) or r2 <= 1.0:
+    axis = n_vec / norm_n
+    cos_a = 1.0 / norm_n
+    sin2_a = 1.0 - cos_a * cos_a
+    if axis[2] <= 0.0:
         return None
-    return float(-0.5 * a), float(-0.5 * b), float(np.sqrt(r2))
+    b = _unit_bearings(pu, pv, K)
+    cos_t = b @ axis
+    sin2_t = np.clip(1.0 - cos_t * cos_t, 0.0, None)
+    ok = sin2_t <= 0.5 * sin2_a
+    if np.count_nonzero(ok) < 3:
+        ok = sin2_t < sin2_a
+    if not ok.any():
+        return None
+    ranges = z[ok] / b[ok, 2]  # z-depth → range along each bearing
+    d = float(np.median(ranges / (cos_t[ok] - np.sqrt(sin2_a - sin2_t[ok]))))
+    return (axis, float(np.sqrt(sin2_a)), d) if np.isfinite(d) and d > 0 else None
 
 
 def _roi_mask(
@@ -276,36 +303,15 @@ def locate(
     tan_a = r_px / f
     sin_a = tan_a / math.sqrt(1.0 + tan_a * tan_a)
     if mode.cut is not None:
-        d_centre = _distance_from_cut_silhouette(mode.cut, ray, sin_a, K)
-        if d_centre is not None:  # the surface on the centre ray is r before the centre (z-depth: /‖ray‖)
-            r = d_centre * sin_a
-            return _centre((d_centre - r) / float(np.linalg.norm(ray)), ray, r, R_world_cam, p_world_cam, cfg,
+        sphere = _sphere_of_cut_silhouette(mode.cut, K)
+        if sphere is not None and sphere[2] * sphere[1] <= cfg.max_obstacle_radius_m:  # (else: a straight edge)
+            axis, sin_c, d_centre = sphere
+            r = d_centre * sin_c  # the surface on the axis is r before the centre (its z-depth: × axis z)
+            return _centre((d_centre - r) * float(axis[2]), axis / axis[2], r, R_world_cam, p_world_cam, cfg,
                            offset_m=r)
     range_s = z * float(np.linalg.norm(ray))
     d_centre = range_s * (1.0 + 0.5 * tan_a * tan_a) / (1.0 - cfg.centre_offset_factor * sin_a)  # k ≤ 1
     return _centre(z, ray, d_centre * sin_a, R_world_cam, p_world_cam, cfg, offset_m=d_centre - range_s)
-
-
-def _distance_from_cut_silhouette(cut: tuple[np.ndarray, np.ndarray, np.ndarray], ray_c: np.ndarray,
-                                  sin_a: float, K: np.ndarray) -> float | None:
-    """Distance D (m) to the centre of a sphere of angular radius α (sin α) seen along `ray_c`
-    from its silhouette's pixels and depths: a pixel θ off the centre ray meets the surface at
-    R = D·(cos θ − √(sin²α − sin²θ)), so each gives D; the median of those in the inner half of
-    the disc's area (the limb's are ill-conditioned), else of all. None without any."""
-    u, v, z = cut
-    yn = (v - K[1, 2]) / K[1, 1]
-    rays = np.column_stack([(u - K[0, 2] - K[0, 1] * yn) / K[0, 0], yn, np.ones_like(yn)])
-    norms = np.linalg.norm(rays, axis=1)
-    cos_t = rays @ (ray_c / np.linalg.norm(ray_c)) / norms
-    sin2_t = np.clip(1.0 - cos_t * cos_t, 0.0, None)
-    s2a = sin_a * sin_a
-    ok = sin2_t <= 0.5 * s2a
-    if np.count_nonzero(ok) < 3:
-        ok = sin2_t < s2a
-    if not ok.any():
-        return None
-    d = z[ok] * norms[ok] / (cos_t[ok] - np.sqrt(s2a - sin2_t[ok]))
-    return float(np.median(d))
 
 
 def _centre(z: float, ray: np.ndarray, radius: float, R_world_cam: np.ndarray, p_world_cam: np.ndarray,

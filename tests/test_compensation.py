@@ -235,6 +235,13 @@ def test_integrate_mode_past_half_a_turn():
     assert float(dt.max()) * 8.0 > np.pi  # past half a turn
     for u, v in zip((a.x, a.y, a.z), (b.x, b.y, b.z), strict=True):
         np.testing.assert_allclose(u, v, atol=1e-4)
+    # past several turns (10 rad/s for 1.6 s: 2.5 turns; only one was unwrapped at first)
+    w = np.array([0.0, 0.0, 10.0])
+    t_imu = np.arange(-1600, 2) * 1_000_000
+    t_ev = np.sort(np.random.default_rng(11).integers(-1_600_000_000, 0, 20_000))
+    dt = (-t_ev * 1e-9).astype(np.float32)
+    a = c.rotations_integrated(t_imu, np.tile(w, (t_imu.shape[0], 1)), t_ev, 0)
+    np.testing.assert_allclose(a.z, c.rotations_constant_rate(w, dt).z, atol=2e-3)
 
 
 def test_integrate_mode_follows_a_varying_rate():

@@ -68,6 +68,7 @@ def test_every_range_rule_names_a_field_and_accepts_its_default():
     ("compensation: {imu_mode: foo}", "compensation.imu_mode: must be mean10 or integrate"),
     ("compensation: {methods: [foo]}", "compensation.methods: must be one or more of"),
     ("compensation: {depth_min_m: 20}", "compensation: depth_min_m must be below depth_max_m"),
+    ("detection: {depth: {mode_min_pixels: 0}}", "detection.depth.mode_min_pixels: must be >= 1"),
 ])
 def test_bad_values_are_refused_naming_the_key_and_the_file(tmp_path, yaml_text, message):
     path = tmp_path / "c.yaml"
@@ -87,6 +88,12 @@ def test_a_binary_config_file_is_an_input_error(tmp_path):
 def test_good_values_load():
     cfg = config.from_dict(Config, {"detection": {"smoothing_sigma_px": 0}, "compensation": {"window_ms": 30}})
     assert cfg.detection.smoothing_sigma_px == 0 and cfg.compensation.window_ms == 30
+
+
+def test_tau_may_be_pinned():
+    """tau_min = tau_max pins the adaptive τ (refused by the first ordering rule)."""
+    cfg = config.from_dict(Config, {"detection": {"threshold": {"tau_min": 0.2, "tau_max": 0.2}}})
+    assert cfg.detection.threshold.tau_min == cfg.detection.threshold.tau_max == 0.2
 
 
 def test_a_number_with_an_exponent_is_a_number(tmp_path):

@@ -62,6 +62,10 @@ def test_nearest_depth_mode_ignores_background_and_specks():
     assert nearest_depth_mode(wall, cfg) == pytest.approx(12.0, abs=0.03)
     assert nearest_depth_mode(np.array([np.nan, np.nan]), cfg) is None
     assert nearest_depth_mode(np.full(50, 25.0), cfg) is None  # out of range
+    # two specks two bins apart pass the three-bin test together, but neither is a mode: the wall
+    specks2 = np.concatenate([np.full(6, 1.3), np.full(5, 1.7), rng.normal(5.0, 0.03, 80)])
+    assert nearest_depth_mode(specks2, cfg) == pytest.approx(5.0, abs=0.05)
+    assert nearest_depth_mode(np.array([], np.float64), dataclasses.replace(cfg, mode_min_pixels=0)) is None
 
 
 def test_locate_sphere_centre_from_depth():
@@ -110,22 +114,36 @@ def test_locate_a_sphere_cut_by_the_image_edge():
     """A ball passing the camera leaves through the image's side: its silhouette's centroid and
     area put it 0.12–0.15 m inward at 1.5 m (the tracks' lateral velocity 3 m/s off on
     `ball_s101`, review). The disc is fitted to the silhouette's outline, the image's edge left
-    out, and the distance to the centre found from the surface depths. (A thinner sliver, under
-    10 % of the enlarged rectangle, has no significant depth mode: the wall behind is taken.)"""
+    out, and the distance to the centre found from the surface depths: a cone fitted to the
+    outline's bearings (a circle fitted in pixels was 2.5-8.6 cm off off-axis, and the edges of
+    depth holes pulled it inward). With 1 % of the depths invalid too. A straight edge (a pole at
+    the image's side) gives no sphere larger than `max_obstacle_radius_m`. (A thinner sliver,
+    under 10 % of the enlarged rectangle, has no significant depth mode: the wall is taken.)"""
     cfg = DepthLookupConfig()
     ys, xs = np.mgrid[0:H, 0:W]
-    worst = worst_lateral = 0.0
-    for z, radius in ((0.8, 0.12), (1.0, 0.2), (1.5, 0.3), (2.0, 0.3), (3.0, 0.2)):
-        for u_target in (-5.0, 10.0, 220.0, 238.0, 245.0):  # centre off the image at -5 and 245
-            c = np.array([(u_target - K[0, 2]) / K[0, 0] * z, 0.1, z])
-            u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
-            r_px = K[0, 0] * radius / c[2]
-            disc = ((xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2).astype(np.uint8)
-            _, dets = components(disc, 1, 5)
-            loc = locate(dets[0], _sphere_depth(c, radius), K, np.eye(3), np.zeros(3), cfg)
-            worst = max(worst, float(np.linalg.norm(loc.p_cam_m - c)))
-            worst_lateral = max(worst_lateral, abs(float(loc.p_cam_m[0] - c[0])))
-    assert worst_lateral < 0.03 and worst < 0.09
+    rng = np.random.default_rng(4)
+    for holes in (0.0, 0.01):
+        worst = worst_lateral = 0.0
+        for z, radius in ((0.8, 0.12), (1.0, 0.2), (1.5, 0.3), (2.0, 0.3), (3.0, 0.2)):
+            for u_target in (-5.0, 10.0, 220.0, 238.0, 245.0):  # centre off the image at -5 and 245
+                c = np.array([(u_target - K[0, 2]) / K[0, 0] * z, 0.1, z])
+                u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
+                r_px = K[0, 0] * radius / c[2]
+                disc = ((xs - u) ** 2 + (ys - v) ** 2 <= r_px ** 2).astype(np.uint8)
+                _, dets = components(disc, 1, 5)
+                depth = _sphere_depth(c, radius)
+                depth[rng.random(depth.shape) < holes] = np.nan
+                loc = locate(dets[0], depth, K, np.eye(3), np.zeros(3), cfg)
+                worst = max(worst, float(np.linalg.norm(loc.p_cam_m - c)))
+                worst_lateral = max(worst_lateral, abs(float(loc.p_cam_m[0] - c[0])))
+        assert worst_lateral < 0.03 and worst < 0.04, holes
+    pole = np.full((H, W), 15.0, np.float32)
+    pole[:, :20] = 3.0
+    mask = np.zeros((H, W), np.uint8)
+    mask[40:60, 0:20] = 1
+    _, dets = components(mask, 1, 5)
+    loc = locate(dets[0], pole, K, np.eye(3), np.zeros(3), cfg)
+    assert loc is not None and loc.radius_m <= cfg.max_obstacle_radius_m and loc.p_cam_m[2] < 5.0
 
 
 def test_locate_a_crescent_of_a_sphere_just_in_front_of_a_wall():
