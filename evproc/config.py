@@ -273,6 +273,10 @@ class ScoringConfig:
     """A detection matches the obstacle owning at least this share of the events in its rectangle."""
     range_m: float = 12.0
     """Object precision/recall are also reported over the windows with an obstacle this close (m)."""
+    backdate_within_m: float = 1.0
+    """A track's first detection (and first warning) of an obstacle goes back from its first matched
+    detection over the unbroken run of windows before, in which the track stayed this close to
+    the obstacle's centre (m): its first detections may match nothing (too few labelled events)."""
 
 
 @dataclass
@@ -565,6 +569,7 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "ScoringConfig.presence_min_events": _AT_LEAST_ONE,
     "ScoringConfig.majority_fraction": ("in (0, 1]", lambda v: 0 < v <= 1),
     "ScoringConfig.range_m": _POSITIVE,
+    "ScoringConfig.backdate_within_m": _NON_NEGATIVE,
     "DepthLookupConfig.bin_m": _POSITIVE,
     "DepthLookupConfig.mode_min_pixels": _AT_LEAST_ONE,
     "DepthLookupConfig.mode_min_fraction": ("in [0, 1]", lambda v: 0 <= v <= 1),

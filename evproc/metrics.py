@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -202,10 +203,10 @@ class GroundTruthScorer:
         self._det_err: list[float] = []
         self._votes: dict[int, dict[int, int]] = {}
         self._obstacles: dict[int, _ObstacleHistory] = {}
-        self._track_first: dict[int, tuple[int, dict[int, float]]] = {}
-        """Track id → its first confirmed window's end and the camera's ranges to the obstacles then."""
-        self._track_warned: dict[int, int] = {}
-        """Track id → the end of its first window with a collision flag."""
+        self._following: dict[int, dict[int, list[Any]]] = {}
+        """Track id → obstacle id → [start (window end, ns), the camera's range to the obstacle
+        then (m), the first collision flag since (ns) or None] of the unbroken run of windows in
+        which the track has stayed within `backdate_within_m` of the obstacle's centre."""
 
     def _track_obstacle(self, track_id: int) -> int | None:
         votes = self._votes.get(track_id)
@@ -300,11 +301,17 @@ class GroundTruthScorer:
                 tracker_inputs = ([i for i, loc in enumerate(located) if loc is not None]
                                   if located is not None else list(range(len(detections))))
             for n, tr in enumerate(tracks):
-                # a track's first window and first warning count from its confirmation, also when
-                # its first detections matched no obstacle (too few labelled events: the vote came later)
-                self._track_first.setdefault(tr.track_id, (int(t_end_ns), ranges))
-                if collisions is not None and collisions[n].collision:
-                    self._track_warned.setdefault(tr.track_id, int(t_end_ns))
+                # a track's first detection and warning of an obstacle go back over the windows it
+                # has followed it before its first match (its first detections may match nothing)
+                flagged = collisions is not None and collisions[n].collision
+                runs = self._following.setdefault(tr.track_id, {})
+                for k, c in centres.items():
+                    if norm(tr.position_m - c) > cfg.backdate_within_m:
+                        runs.pop(k, None)
+                    elif k not in runs:
+                        runs[k] = [int(t_end_ns), ranges.get(k), int(t_end_ns) if flagged else None]
+                    elif flagged and runs[k][2] is None:
+                        runs[k][2] = int(t_end_ns)
                 if tr.detection_index is not None:
                     m = matches[tracker_inputs[tr.detection_index]]
                     if m is not None:
@@ -318,10 +325,10 @@ class GroundTruthScorer:
                 if h.velocity is not None:
                     self._speed_err.append(abs(norm(tr.velocity_m_s) - norm(h.velocity)))
                     self._vel_err.append(norm(tr.velocity_m_s - h.velocity))
-                t_first, ranges_first = self._track_first[tr.track_id]
+                t_first, range_first, t_warned = runs.get(k) or (
+                    int(t_end_ns), ranges.get(k), int(t_end_ns) if flagged else None)
                 if h.first_track_t_ns is None or t_first < h.first_track_t_ns:
-                    h.first_track_t_ns, h.first_track_range_m = t_first, ranges_first.get(k)
-                t_warned = self._track_warned.get(tr.track_id)
+                    h.first_track_t_ns, h.first_track_range_m = t_first, range_first
                 if t_warned is not None and (h.first_warning_t_ns is None or t_warned < h.first_warning_t_ns):
                     h.first_warning_t_ns = t_warned
         return WindowScore(matches, present, tp, fp, fn)

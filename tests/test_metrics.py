@@ -247,3 +247,27 @@ def test_first_detection_and_warning_count_from_the_tracks_confirmation():
     assert r["first_detection_range_m"] == pytest.approx(ranges[0])
     assert ob["first_detection_time_before_closest_approach_s"] == pytest.approx(0.02)
     assert ob["collision_warning_time_before_closest_approach_s"] == pytest.approx(0.02)
+
+
+def test_a_track_that_followed_clutter_first_counts_from_when_it_followed_the_obstacle():
+    """A track confirmed on static clutter 20 m from the ball for 10 windows, then on the ball:
+    the ball's first detection is when the track came to it (it went back to the clutter's
+    confirmation, review), and a flag raised on the clutter is no warning of the ball."""
+    sc = GroundTruthScorer(ScoringConfig())
+    det = _det(50, 50, 10, 10)
+    for k in range(14):
+        t = (k + 1) * 10 * MS
+        ball = np.array([0.0, 20.0 - 0.1 * k, 0.0])
+        on_ball = k >= 10
+        tr_pos = ball if on_ball else np.array([20.0, 0.0, 0.0])
+        n_ball = 40 if on_ball and k >= 11 else 0  # matched from window 11, one window after it came
+        x = np.full(n_ball + 40, 50.0)
+        lab = np.r_[np.ones(n_ball), np.zeros(40)].astype(np.uint16)
+        sc.add_window(t_end_ns=t, duration_ns=10 * MS, x=x, y=x.copy(), labels=lab,
+                      dynamic=np.zeros((100, 100), bool), detections=[det], obstacles=[Obstacle(1, ball, 0.2)],
+                      p_world_cam=np.zeros(3), located=[Located(15.0, 0.2, np.zeros(3), tr_pos)],
+                      tracks=[_track(1, tr_pos, [0.0, -10.0, 0.0], 0)], tracker_inputs=[0],
+                      collisions=[CollisionPrediction(1.0, 0.1, k < 10)])  # flags on the clutter only
+    ob = sc.result()["per_obstacle"]["1"]
+    assert sc.result()["first_detection_range_m"] == pytest.approx(19.0)  # window 10, when it came
+    assert ob["collision_warning_time_before_closest_approach_s"] is None
