@@ -601,6 +601,7 @@ message name the file."""
 
 _ORDERED: dict[str, tuple[str, str, bool]] = {
     "CompensationConfig": ("depth_min_m", "depth_max_m", False),
+    "SimConfig": ("depth_min_m", "depth_max_m", False),
     "ThresholdConfig": ("tau_min", "tau_max", True),
     "DepthLookupConfig": ("min_m", "max_m", False),
 }

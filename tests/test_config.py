@@ -69,6 +69,7 @@ def test_every_range_rule_names_a_field_and_accepts_its_default():
     ("compensation: {methods: [foo]}", "compensation.methods: must be one or more of"),
     ("compensation: {depth_min_m: 20}", "compensation: depth_min_m must be below depth_max_m"),
     ("detection: {depth: {mode_min_pixels: 0}}", "detection.depth.mode_min_pixels: must be >= 1"),
+    ("sim: {depth_min_m: 30}", "sim: depth_min_m must be below depth_max_m"),
 ])
 def test_bad_values_are_refused_naming_the_key_and_the_file(tmp_path, yaml_text, message):
     path = tmp_path / "c.yaml"

@@ -813,18 +813,22 @@ class Log:
             except InputError:
                 raise
             except DamageAtEnd as exc:  # read past: every readable message was given
-                logger.warning("%s: damaged data: %s", self.path, exc)
-                self.damage = "; ".join(filter(None, [self.damage, f"damaged data: {exc}"]))
+                self._add_damage(f"damaged data: {exc}")
                 return
             except Exception as exc:  # container libraries raise many classes on damaged data
                 # where: the log time of the last message read (a count would depend on the topics read)
                 where = f"{(last_ns - self.start_ns) * 1e-9:.3f} s into the log"
-                text = f"damaged data after {where} ({type(exc).__name__}: {exc}); the rest is not read"
-                logger.warning("%s: %s", self.path, text)
-                self.damage = "; ".join(filter(None, [self.damage, text]))
+                self._add_damage(f"damaged data after {where} ({type(exc).__name__}: {exc}); the rest is not read")
                 return
             last_ns = message[1]
             yield message
+
+    def _add_damage(self, text: str) -> None:
+        """Say damage found while reading (a warning) and keep it in `damage`, once: a log read
+        again (several passes, other topics) finds the same."""
+        if text not in (self.damage or ""):
+            logger.warning("%s: %s", self.path, text)
+            self.damage = "; ".join(filter(None, [self.damage, text]))
 
     def require(self, *kinds: str) -> None:
         """Raise `StreamMissingError` naming the first missing stream (with the fix)."""

@@ -141,3 +141,17 @@ def test_a_damaged_chunk_is_skipped_and_placed_by_log_time_whatever_the_topics_r
     assert spans[0] == spans[1]
     start_s = float(spans[0].split("–")[0])
     assert 0.1 * duration_s < start_s < 0.9 * duration_s
+
+
+def test_damage_found_again_is_said_once(tmp_path, content):
+    """A damaged log read twice (two passes, or other topics) kept the same damage twice."""
+    path = write_with_evproc(tmp_path / "l.mcap", "mcap", content)
+    data = bytearray(path.read_bytes())
+    half = len(data) // 2
+    data[half: half + 2000] = bytes(2000)
+    path.write_bytes(bytes(data))
+    with open_log(path) as log:
+        for _ in range(2):
+            for _item in log.iter_streams(["events"]):
+                pass
+        assert log.damage and log.damage.count("skipped 1 damaged chunk") == 1
