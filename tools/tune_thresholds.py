@@ -4,8 +4,13 @@ For each threshold (`fixed`, `falanga`, `adaptive`; SPEC §5.3) it runs the real
 `tools/compare_detection.py`, the same code as `evproc detect`) over a grid of that threshold's
 constants on the given `ball` and `static` training logs and picks, by one rule for all three:
 
-- feasible: at most `--max-false-per-s` (0.5, the issue's `static` target) false detections per
-  second on every static log;
+- feasible: on every static log the rate of false detections is at most `--max-false-per-s`
+  (0.5/s, the issue's `static` target) with `--confidence` (95 %): the one-sided Poisson upper
+  bound on the rate, from the log's count of false detections and its duration, is within it. A
+  10 s log passes with at most 1 false detection (bound 0.47/s; 2 give 0.63/s). Until the sixth
+  session of 2026-12-22 the rule took the count's point estimate (3 in 10 s passed), and the
+  default chosen so missed the target on 4 of the 5 evaluation seeds 101–105: a 10 s log's count
+  is a noisy measure of the rate (README, `static`);
 - among those, the most detections matched to the ball over the ball logs (object level, every
   window; the rate of the recall within 12 m moves with it, in steps too small to rank on);
 - ties: fewer false detections per second on the ball logs, then on the static logs, then the
@@ -62,28 +67,58 @@ def grids() -> dict[str, list[Point]]:
     return {"fixed": fixed, "falanga": falanga, "adaptive": adaptive}
 
 
-def figures_of(ball: Sequence[Mapping[str, Any]], static: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+def figures_of(ball: Sequence[Mapping[str, Any]], static: Sequence[Mapping[str, Any]],
+               confidence: float = 0.95) -> dict[str, float]:
     """One grid point's figures from its runs (`compare_detection.run_one`'s answers):
     `ball_matched` (sum over the ball logs), `ball_false_per_s` (mean over them),
-    `static_false_per_s` (the largest over the static logs). ValueError naming the log when a run
-    has no false detection rate (a log without ground truth)."""
+    `static_false_per_s` (the largest over the static logs) and `static_false_bound_per_s` (the
+    largest over them of `poisson_upper_rate` at `confidence`, from each log's false detections,
+    detections − matched, and its duration). ValueError naming the log when a run has no false
+    detection rate (a log without ground truth)."""
     for r in [*ball, *static]:
         if r["object"].get("false_per_s") is None:
             raise ValueError(f"{r['log']}: no false detection rate (a log without ground truth labels?)")
+    bounds = [poisson_upper_rate(int(r["object"]["detections"]) - int(r["object"]["matched"]),
+                                 float(r["duration_s"]), confidence) for r in static]
     return {"ball_matched": float(sum(r["object"].get("matched", 0) for r in ball)),
             "ball_false_per_s": sum(r["object"]["false_per_s"] for r in ball) / len(ball),
-            "static_false_per_s": max(r["object"]["false_per_s"] for r in static)}
+            "static_false_per_s": max(r["object"]["false_per_s"] for r in static),
+            "static_false_bound_per_s": max(bounds)}
+
+
+def poisson_upper_rate(count: int, duration_s: float, confidence: float) -> float:
+    """One-sided upper confidence bound (per second) on a Poisson rate from `count` events in
+    `duration_s`: the rate λ at which P(K ≤ count) = 1 − confidence (the exact, Clopper–Pearson
+    style bound; 0 events in 10 s at 95 %: 0.300/s). Bisection on the Poisson CDF."""
+    if count < 0 or not duration_s > 0 or not 0.0 < confidence < 1.0:
+        raise ValueError(f"poisson_upper_rate: count {count}, duration {duration_s} s, confidence {confidence}")
+
+    def cdf(mu: float) -> float:
+        term = total = math.exp(-mu)
+        for i in range(1, count + 1):
+            term *= mu / i
+            total += term
+        return total
+
+    lo, hi = 0.0, count + 10.0 + 10.0 * math.sqrt(count + 1.0)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) > 1.0 - confidence:
+            lo = mid
+        else:
+            hi = mid
+    return hi / duration_s
 
 
 def choose(points: Sequence[Point], figures: Mapping[Point, Mapping[str, float]], max_false_per_s: float) -> Point | None:
-    """The rule of the module doc. `figures[p]`: `figures_of`'s. None when no point is feasible
-    (a NaN false rate is not feasible; a NaN ball false rate ranks last). Ties go to the later
-    point in `points`."""
+    """The rule of the module doc. `figures[p]`: `figures_of`'s; feasible where
+    `static_false_bound_per_s` ≤ `max_false_per_s`. None when no point is feasible (a NaN bound
+    is not feasible; a NaN ball false rate ranks last). Ties go to the later point in `points`."""
     best: Point | None = None
     best_key: tuple[float, float, float, int] | None = None
     for i, p in enumerate(points):
         f = figures[p]
-        if not f["static_false_per_s"] <= max_false_per_s:
+        if not f["static_false_bound_per_s"] <= max_false_per_s:
             continue
         ball_fps = f["ball_false_per_s"]
         key = (f["ball_matched"], -ball_fps if ball_fps == ball_fps else -math.inf, -f["static_false_per_s"], i)
@@ -108,9 +143,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--method", default="nonlinear", help="Compensation method (default nonlinear).")
     ap.add_argument("--thresholds", default="fixed,falanga,adaptive")
     ap.add_argument("--max-false-per-s", type=float, default=0.5)
+    ap.add_argument("--confidence", type=float, default=0.95,
+                    help="Confidence of the static logs' false-rate bound (default 0.95).")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None, help="Markdown report (default: stdout only).")
     a = ap.parse_args(argv)
+    if not 0.0 < a.confidence < 1.0:
+        ap.error(f"--confidence must lie in (0, 1), got {a.confidence:g}")
     for log in [*a.ball, *a.static]:
         if not log.is_file():
             ap.error(f"{log}: no such file")
@@ -143,26 +182,28 @@ def main(argv: list[str] | None = None) -> None:
     lines = ["# Detection thresholds: tuning on training logs\n",
              f"Command: `.venv/bin/python tools/tune_thresholds.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n",
              (f"Compensation `{a.method}`. Rule (tools/tune_thresholds.py): at most {a.max_false_per_s:g} false "
-              "detections/s on every static log, then the most detections matched to the ball, then fewer false "
+              f"detections/s on every static log with {a.confidence:.0%} confidence (the one-sided Poisson upper "
+              "bound from the log's count and duration), then the most detections matched to the ball, then fewer false "
               "detections/s on ball, then on static, then the later grid entry (higher τ_min, bias, k_σ). Ball logs: "
               f"{', '.join(p.name for p in a.ball)}; static logs: {', '.join(p.name for p in a.static)}.\n")]
     chosen: dict[str, Point | None] = {}
     for t in thresholds:
         figures: dict[Point, dict[str, float]] = {}
-        table = ["| constants | ball matched | ball R (≤12 m) | ball false/s | static false/s |",
-                 "|---|---:|---:|---:|---:|"]
+        table = [f"| constants | ball matched | ball R (≤12 m) | ball false/s | static false/s | "
+                 f"static bound ({a.confidence:.0%}) |",
+                 "|---|---:|---:|---:|---:|---:|"]
         for p in all_grids[t]:
             runs_p = per[(t, p)]
             ball, static = runs_p["ball"], runs_p["static"]
             try:
-                f = figures_of(ball, static)
+                f = figures_of(ball, static, a.confidence)
             except ValueError as exc:
                 raise SystemExit(f"tune_thresholds: {exc}") from None
             figures[p] = f
             recall = [r["near"].get("recall") for r in ball]
             rtxt = " / ".join("–" if v is None else f"{v:.2f}" for v in recall)
             table.append(f"| {_label(p)} | {f['ball_matched']:.0f} | {rtxt} | {f['ball_false_per_s']:.2f} | "
-                         f"{f['static_false_per_s']:.2f} |")
+                         f"{f['static_false_per_s']:.2f} | {f['static_false_bound_per_s']:.2f} |")
         chosen[t] = choose(all_grids[t], figures, a.max_false_per_s)
         pick = "none feasible" if chosen[t] is None else _label(chosen[t])
         lines += [f"## {t}\n", f"Chosen: **{pick}**\n", "\n".join(table) + "\n"]

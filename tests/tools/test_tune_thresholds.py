@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 import re
 import sys
 from pathlib import Path
@@ -44,36 +45,66 @@ def test_grids(tune):
 def test_choose_rule(tune):
     pts = [(("b", float(i)),) for i in range(6)]
     fig = {
-        pts[0]: {"ball_matched": 50, "ball_false_per_s": 0.0, "static_false_per_s": 0.9},  # infeasible
-        pts[1]: {"ball_matched": 30, "ball_false_per_s": 0.4, "static_false_per_s": 0.5},  # 0.5 is allowed
-        pts[2]: {"ball_matched": 30, "ball_false_per_s": 0.2, "static_false_per_s": 0.5},  # fewer false on ball
-        pts[3]: {"ball_matched": 30, "ball_false_per_s": 0.2, "static_false_per_s": 0.1},  # fewer on static
-        pts[4]: {"ball_matched": 30, "ball_false_per_s": 0.2, "static_false_per_s": 0.1},  # a tie: the later
-        pts[5]: {"ball_matched": 10, "ball_false_per_s": 0.0, "static_false_per_s": 0.0},
+        pts[0]: {"ball_matched": 50, "ball_false_per_s": 0.0, "static_false_per_s": 0.9, "static_false_bound_per_s": 0.9},  # infeasible
+        pts[1]: {"ball_matched": 30, "ball_false_per_s": 0.4, "static_false_per_s": 0.5, "static_false_bound_per_s": 0.5},  # 0.5 is allowed
+        pts[2]: {"ball_matched": 30, "ball_false_per_s": 0.2, "static_false_per_s": 0.5, "static_false_bound_per_s": 0.5},  # fewer false on ball
+        pts[3]: {"ball_matched": 30, "ball_false_per_s": 0.2, "static_false_per_s": 0.1, "static_false_bound_per_s": 0.1},  # fewer on static
+        pts[4]: {"ball_matched": 30, "ball_false_per_s": 0.2, "static_false_per_s": 0.1, "static_false_bound_per_s": 0.1},  # a tie: the later
+        pts[5]: {"ball_matched": 10, "ball_false_per_s": 0.0, "static_false_per_s": 0.0, "static_false_bound_per_s": 0.0},
     }
     assert tune.choose(pts, fig, 0.5) == pts[4]
     assert tune.choose(pts, fig, 1.0) == pts[0]
     assert tune.choose(pts[:3], fig, 0.5) == pts[2]
     assert tune.choose(pts[:1], fig, 0.5) is None
-    nan = {"ball_matched": 99, "ball_false_per_s": 0.0, "static_false_per_s": float("nan")}
+    nan = {"ball_matched": 99, "ball_false_per_s": 0.0, "static_false_per_s": float("nan"), "static_false_bound_per_s": float("nan")}
     assert tune.choose([pts[5], pts[0]], {pts[5]: fig[pts[5]], pts[0]: nan}, 0.5) == pts[5]  # NaN: not feasible
 
 
 def test_choose_ranks_ball_false_detections_before_static_ones(tune):
     a, b = (("b", 0.0),), (("b", 1.0),)
-    fig = {a: {"ball_matched": 5, "ball_false_per_s": 0.1, "static_false_per_s": 0.4},
-           b: {"ball_matched": 5, "ball_false_per_s": 0.2, "static_false_per_s": 0.0}}
+    fig = {a: {"ball_matched": 5, "ball_false_per_s": 0.1, "static_false_per_s": 0.4, "static_false_bound_per_s": 0.4},
+           b: {"ball_matched": 5, "ball_false_per_s": 0.2, "static_false_per_s": 0.0, "static_false_bound_per_s": 0.0}}
     assert tune.choose([a, b], fig, 0.5) == a and tune.choose([b, a], fig, 0.5) == a
     nan = {a: {**fig[a], "ball_false_per_s": float("nan")}, b: fig[b]}
     assert tune.choose([a, b], nan, 0.5) == b and tune.choose([b, a], nan, 0.5) == b  # NaN ranks last
 
 
+def test_poisson_upper_rate(tune):
+    # the exact one-sided 95 % bounds (chi-square quantiles / 2: 2.996, 4.744, 6.296, 7.754 events)
+    got = [tune.poisson_upper_rate(k, 10.0, 0.95) for k in range(4)]
+    assert got == pytest.approx([0.29957, 0.47439, 0.62958, 0.77537], abs=2e-5)
+    assert tune.poisson_upper_rate(1, 20.0, 0.95) == pytest.approx(0.47439 / 2, abs=1e-5)  # per second
+    assert tune.poisson_upper_rate(0, 10.0, 0.5) == pytest.approx(math.log(2) / 10)
+    for bad in ((-1, 10.0, 0.95), (0, 0.0, 0.95), (0, 10.0, 1.0)):
+        with pytest.raises(ValueError):
+            tune.poisson_upper_rate(*bad)
+
+
+def test_the_static_bound_decides_feasibility(tune):
+    """A 10 s static log with 1 false detection passes at 0.5/s (bound 0.47), with 2 not (0.63),
+    though 0.2/s is under 0.5: the count of one short log is a noisy measure of the rate."""
+    def run(log, detections, matched, duration_s=10.0):
+        return {"log": log, "duration_s": duration_s,
+                "object": {"detections": detections, "matched": matched, "false_per_s": (detections - matched) / duration_s}}
+
+    one, two = (("b", 0.0),), (("b", 1.0),)
+    fig = {one: tune.figures_of([run("ball", 20, 10)], [run("static", 1, 0)]),
+           two: tune.figures_of([run("ball", 30, 20)], [run("static", 2, 0)])}
+    assert fig[two]["static_false_per_s"] == pytest.approx(0.2)
+    assert fig[two]["static_false_bound_per_s"] == pytest.approx(0.62958, abs=1e-4)
+    assert tune.choose([one, two], fig, 0.5) == one  # the more matched point is not feasible
+    assert tune.choose([one, two], fig, 0.7) == two
+
+
 def test_figures_of(tune):
-    def run(log, matched, fps):
-        return {"log": log, "object": {"matched": matched, "false_per_s": fps}}
+    def run(log, matched, fps, detections=None):
+        return {"log": log, "duration_s": 10.0,
+                "object": {"matched": matched, "false_per_s": fps,
+                           "detections": matched + round(fps * 10) if detections is None else detections}}
 
     f = tune.figures_of([run("b1", 10, 0.2), run("b2", 4, 0.6)], [run("s1", 0, 0.3), run("s2", 0, 0.7)])
-    assert f == pytest.approx({"ball_matched": 14, "ball_false_per_s": 0.4, "static_false_per_s": 0.7})
+    assert f == pytest.approx({"ball_matched": 14, "ball_false_per_s": 0.4, "static_false_per_s": 0.7,
+                               "static_false_bound_per_s": tune.poisson_upper_rate(7, 10.0, 0.95)})
     with pytest.raises(ValueError, match="s3: no false detection rate"):
         tune.figures_of([run("b1", 1, 0.0)], [{"log": "s3", "object": {}}])
 
@@ -88,7 +119,7 @@ def test_run_on_a_synthetic_log(tune, tmp_path, capsys):
     tune.main(["--ball", str(log), "--static", str(log), "--thresholds", "fixed", "--max-false-per-s", "100",
                "--out", str(out)])
     text = out.read_text()
-    rows = re.findall(r"^\| fixed_b = ([0-9.]+) \| (\d+) \| [^|]+ \| ([0-9.]+) \| ([0-9.]+) \|$", text, re.M)
+    rows = re.findall(r"^\| fixed_b = ([0-9.]+) \| (\d+) \| [^|]+ \| ([0-9.]+) \| ([0-9.]+) \| [0-9.]+ \|$", text, re.M)
     assert len(rows) == 13
     matched = [int(r[1]) for r in rows]
     assert max(matched) > 0  # the ball is found at some b
