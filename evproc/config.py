@@ -177,19 +177,21 @@ class ThresholdConfig:
     k_sigma: float = 0.5
     """adaptive: weight of σ_ρ, the spatial standard deviation of ρ over active pixels. The
     adaptive constants (k_sigma, bias, tau_min) are `tools/tune_thresholds.py`'s choice on seed 0
-    (ball_s0, static_s0, nonlinear; its report: tools/tune_thresholds.md); on seeds 7–9 / 11–13 it
-    chooses the same. There τ rarely rises above tau_min: the adaptive threshold is the fixed one."""
+    (ball_s0, static_s0, nonlinear; its report: tools/tune_thresholds.md), with its rule of a
+    95 % bound on the static log's false-detection rate (tau_min 0.12 with the point estimate,
+    until the sixth session of 2026-12-22). There τ rarely rises above tau_min: the adaptive
+    threshold is the fixed one."""
     k_omega_s_rad: float = 0.05
     """adaptive: weight of the angular speed ‖ω‖, per rad/s."""
     k_v_s_m: float = 0.01
     """adaptive: weight of the UAV speed ‖v‖, per m/s."""
     bias: float = 0.05
     """adaptive: constant b added to τ."""
-    tau_min: float = 0.12
+    tau_min: float = 0.14
     """adaptive: lower clip of τ."""
     tau_max: float = 0.45
     """adaptive: upper clip of τ (ρ of a single late event is at most about 0.5)."""
-    fixed_b: float = 0.12
+    fixed_b: float = 0.14
     """fixed: τ = fixed_b (`tools/tune_thresholds.py` on seed 0, as the adaptive constants).
     Falanga's released b = 0.2 is for unsmoothed ρ and detects almost nothing after the σ = 2.5 px
     smoothing."""
