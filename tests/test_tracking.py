@@ -354,9 +354,9 @@ def test_perception_on_a_crossing_ball():
     from evproc.config import DetectionConfig, ThresholdConfig
     from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS, Perception, tum_line
 
-    # light smoothing for the synthetic windows (the tuned defaults smooth more, for real logs)
+    # light smoothing and a lower threshold for these synthetic windows (the defaults were tuned on full simulator logs)
     cfg = DetectionConfig(smoothing_sigma_px=1.0, min_area_px=10,
-                          threshold=ThresholdConfig(k_sigma=1.0))
+                          threshold=ThresholdConfig(k_sigma=1.0, tau_min=0.12))
     perc = Perception(cfg, K)
     radius, v = 0.25, np.array([10.0, 0.0, 0.0])
 
