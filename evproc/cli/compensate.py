@@ -178,7 +178,9 @@ class _CompensateOutput(RunOutput):
                        f"{', static-scene events only' if c.static_only else ''}; gains relative to linear.\n\n")
             self.md = density_table_markdown(table, methods) if table else "(no windows)\n"
             (tmp / "density_table.md").write_text(caption + self.md)
-            (tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=pipe.cfg)))
+            # the methods as asked (a log without IMU runs `none` alone: its config.yaml must not pin that)
+            compensation = dataclasses.replace(pipe.cfg, methods=tuple(self.cfg.compensation.methods))
+            (tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=compensation)))
             summary = pipe.summary()
             summary["elapsed_s"] = round(elapsed_s, 3)
             summary["events_per_s"] = round(pipe.stats.events / elapsed_s) if elapsed_s > 0 else None

@@ -127,12 +127,13 @@ def detect_settings(log: Path, method: str | None, threshold: str | None, window
 class _DetectOutput(RunOutput):
     """One detection run's output folder (`common.RunOutput`)."""
 
-    def __init__(self, log_path: Path, out: Path, force: bool, cfg: Any) -> None:
+    def __init__(self, log_path: Path, out: Path, force: bool, cfg: Any, method: str) -> None:
         from evproc.tracking import DETECTION_COLUMNS, TRACK_COLUMNS
 
         super().__init__(log_path, out, force, {"detections.csv": DETECTION_COLUMNS, "tracks.csv": TRACK_COLUMNS},
                          dirs=("tracks",))
         self.cfg = cfg
+        self.method = method  # as asked: a log without IMU runs `none`, which its config.yaml must not pin
         self.tum = _TumWriter(self.tmp / "tracks")
         self.track_rows = 0
 
@@ -160,7 +161,8 @@ class _DetectOutput(RunOutput):
 
         def write() -> dict[str, Any]:
             self.tum.close()
-            (self.tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=pipe.cfg)))
+            compensation = dataclasses.replace(pipe.cfg, methods=(self.method,))
+            (self.tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=compensation)))
             metrics = pipe.metrics()
             if metrics is not None:
                 (self.tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -230,7 +232,7 @@ def _stage_run(log_path: Path, cfg: Any, method: str, out: Path, force: bool) ->
     from evproc.pipeline import DetectionPipeline
 
     return StageRun(cfg.io, pipeline=lambda L: DetectionPipeline(L, cfg.compensation, cfg.detection, method),
-                    output=lambda L, pipe: _DetectOutput(log_path, out, force, cfg),
+                    output=lambda L, pipe: _DetectOutput(log_path, out, force, cfg, method),
                     read_ahead=cfg.compensation.read_ahead_process)
 
 

@@ -101,6 +101,9 @@ def test_without_imu_runs_none_and_says_what_it_skipped(tmp_path):
     assert {r["method"] for r in read_csv(tmp_path / "out" / "density.csv")} == {"none"}
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert set(summary["skipped_methods"]) == {"linear", "nonlinear", "rigid"}
+    from evproc.config import load_yaml  # its config.yaml keeps the methods asked for, not `none`
+
+    assert load_yaml(tmp_path / "out" / "config.yaml").compensation.methods == ("none", "linear", "nonlinear", "rigid")
     # segments still come from the log
     assert {r["segment"] for r in read_csv(tmp_path / "out" / "density_table.csv")} == {"still", "spin", "all"}
 

@@ -104,6 +104,14 @@ def test_without_imu_says_which_method_cannot_run(tmp_path):
     assert "skipped method linear: no IMU stream" in err
     assert json.loads((out / "summary.json").read_text())["method"] == "none"
     assert len(read_csv(out / "tracks.csv")) > 0
+    # its config.yaml keeps the method asked for: rerun on a log with IMU, it runs linear, not none
+    from evproc.config import load_yaml
+
+    assert load_yaml(out / "config.yaml").compensation.methods == ("linear",)
+    again = tmp_path / "again"
+    code, _, err = run("detect", write_ball_log(tmp_path / "imu.mcap"), "--config", out / "config.yaml", "--out", again)
+    assert code == 0, err
+    assert json.loads((again / "summary.json").read_text())["method"] == "linear"
 
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "event_camera_py"

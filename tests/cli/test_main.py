@@ -146,3 +146,21 @@ def test_end_now_leaves_the_exit_to_python_while_a_child_process_runs() -> None:
     )
     got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert got.returncode == 7 and got.stdout.splitlines() == ["returned"], got
+
+
+@pytest.mark.parametrize(("args", "problem"), [
+    (["detect", "log.mcap", "--window-ms", "abc"], "Invalid value for '--window-ms': 'abc' is not a valid float"),
+    (["detect", "--bogus"], "No such option '--bogus'"),
+    (["detect"], "Missing argument 'LOG'"),
+    (["nonsense"], "No such command 'nonsense'"),
+])
+def test_usage_errors_are_one_line_naming_the_command_and_the_problem(args, problem) -> None:
+    """A bad option value, an unknown option or command, a missing argument: one line on stderr
+    (`<command>: error: <problem> (see '<command> --help')`), exit code 2, nothing on stdout."""
+    from tests.cli.run import run
+
+    code, out, err = run(*args)
+    where = "evproc" if args[0] == "nonsense" else f"evproc {args[0]}"
+    assert code == 2 and out == ""
+    [line] = err.splitlines()
+    assert line.startswith(f"{where}: error: ") and problem in line and line.endswith(f"(see '{where} --help')")
