@@ -76,8 +76,8 @@ def read_report(log: Any) -> list[str]:
         lines.append(f"{st.empty_event_messages} event messages were empty")
     for topic, n in st.undecodable_messages.items():
         lines.append(f"skipped {n} undecodable messages on {topic}")
-    if log.damage:
-        lines.append(f"damaged log: {log.damage}")
+    if log.damage:  # its text was a warning when found: not said twice
+        lines.append("damaged log: parts of it could not be read (the warning above)")
     return lines
 
 

@@ -180,6 +180,22 @@ def test_cut_mcap_warns_once_in_a_real_process(tmp_path, logs):
     assert len(warnings) == 1 and "damaged MCAP file" in warnings[0] and "could not be read" in warnings[0]
 
 
+def test_damage_is_said_once_by_a_command_in_a_real_process(tmp_path):
+    """`detect` on a log cut short: the damage's text is one warning line when it is found; the
+    summary at the end refers to it instead of repeating it (it said it twice)."""
+    from tests.test_detect_pipeline import write_ball_log
+
+    data = write_ball_log(tmp_path / "ball.mcap").read_bytes()
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: int(len(data) * 0.8)])
+    proc = subprocess.run([sys.executable, "-m", "evproc.cli.main", "detect", str(path), "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.count("could not be read") == 2, proc.stderr  # the warning, and the summary's reference
+    assert proc.stderr.count("damaged MCAP file") == 1, proc.stderr
+    assert "damaged log: parts of it could not be read (the warning above)" in proc.stderr
+
+
 SHARED = __import__("pathlib").Path(__file__).resolve().parents[2].parent / "shared" / "data" / "event_camera_py"
 
 
