@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def console_main() -> None:
-    """The console script `evproc` (and `python -m evproc.cli.main`): `main` in a process of its
+    """The console script `evproc` (through `evproc.cli.entry`) and `python -m evproc.cli.main`: `main` in a process of its
     own, so glibc keeps freed memory (`keep_freed_memory`) and the process ends right after the
     command (`end_now`) where nothing else runs in it."""
     keep_freed_memory()

@@ -51,7 +51,7 @@ def test_glibc_environment_variables_take_precedence() -> None:
     assert applied == "False"
 
 
-CONSOLE = "import sys; sys.argv[0] = 'evproc'; from evproc.cli.main import console_main; console_main()"
+CONSOLE = "import sys; sys.argv[0] = 'evproc'; from evproc.cli.entry import console_main; console_main()"
 
 
 def test_the_console_script_ends_without_teardown_with_its_output_and_code(tmp_path) -> None:
@@ -164,3 +164,29 @@ def test_usage_errors_are_one_line_naming_the_command_and_the_problem(args, prob
     assert code == 2 and out == ""
     [line] = err.splitlines()
     assert line.startswith(f"{where}: error: ") and problem in line and line.endswith(f"(see '{where} --help')")
+
+
+def test_ctrl_c_while_the_cli_is_imported_is_one_line_and_exit_130() -> None:
+    """The console script imports click and the command table inside the Ctrl-C handling
+    (`evproc.cli.entry`): an interrupt there is `evproc: interrupted`, exit 130, no traceback
+    (a traceback before). The interrupt is raised by an import hook when click is imported."""
+    probe = ("import sys\n"
+             "class Hook:\n"
+             "    def find_spec(self, name, path=None, target=None):\n"
+             "        if name == 'click':\n"
+             "            raise KeyboardInterrupt\n"
+             "sys.meta_path.insert(0, Hook())\n"
+             "sys.argv[0] = 'evproc'\n"
+             "from evproc.cli.entry import console_main\n"
+             "console_main()\n")
+    proc = subprocess.run([sys.executable, "-c", probe, "info", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 130 and proc.stderr == "evproc: interrupted\n" and proc.stdout == ""
+
+
+def test_the_console_script_is_the_entry_module() -> None:
+    """The installed `evproc` script runs `evproc.cli.entry:console_main` (pyproject)."""
+    import tomllib
+    from pathlib import Path
+
+    meta = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+    assert meta["project"]["scripts"]["evproc"] == "evproc.cli.entry:console_main"
