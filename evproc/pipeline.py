@@ -458,6 +458,10 @@ def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[s
         lines.append(f"{sy['imu_samples_not_finite']} IMU samples with a NaN or infinite rate dropped")
     if sy.get("poses_not_finite"):
         lines.append(f"{sy['poses_not_finite']} poses with a NaN or infinite position or rotation dropped")
+    if sy.get("imu_samples_out_of_order"):
+        lines.append(f"{sy['imu_samples_out_of_order']} IMU samples with a duplicate or backward stamp dropped")
+    if sy.get("poses_out_of_order"):
+        lines.append(f"{sy['poses_out_of_order']} poses with a duplicate or backward stamp dropped")
     if sy["chunks_missing_labels"]:
         lines.append(f"{sy['chunks_missing_labels']} event messages had no labels message (events unlabelled)")
     if summary["segments_from"] == "imu":

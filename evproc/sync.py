@@ -101,6 +101,14 @@ class SyncStats:
     poses_not_finite: int = 0
     """Poses with a NaN or infinite position or rotation, dropped; a non-finite velocity is
     dropped from its pose (as if not given)."""
+    imu_samples_out_of_order: int = 0
+    """IMU samples stamped at or before the last one kept (a duplicate stamp, or one going back: a
+    driver restart, header stamps from two clocks), dropped: the windows' sample searches and the
+    compensation (mean10's last samples, integrate's interpolation) need increasing stamps; a
+    window missing them is an IMU gap as for any hole."""
+    poses_out_of_order: int = 0
+    """Poses stamped at or before the last one kept, dropped (as IMU samples: the pose at a window
+    end is interpolated between the poses around it in stamp order)."""
     max_buffered_items: int = 0
     """Peak number of buffered items (event parts, IMU samples, frames, poses, pending windows)."""
 
@@ -295,9 +303,11 @@ class Synchronizer:
         self._open: _Open | None = None
         self._pending: deque[_Open] = deque()
         self._imu = _GyroBuffer()
+        self._imu_last_ns = -(2**62)  # stamp of the last IMU sample kept (they must increase)
         self._imu_frame: str | None = None
         self._depth: deque[DepthFrame] = deque()
         self._odom: deque[Odometry] = deque()
+        self._odom_last_ns = -(2**62)  # stamp of the last pose kept (they must increase)
         self._seen_odometry = False
         self._segments: deque[Segment] = deque()
         self._obstacles: deque[ObstacleSet] = deque()
@@ -349,10 +359,14 @@ class Synchronizer:
             self._now = max(self._now, int(item.t_ns))
             self._imu_frame = item.frame_id
             omega = np.asarray(item.omega_imu, dtype=np.float64).reshape(3)
-            if np.isfinite(omega).all():
-                self._imu.append(int(item.t_ns), omega)
-            else:
+            t = int(item.t_ns)
+            if not np.isfinite(omega).all():
                 self.stats.imu_samples_not_finite += 1
+            elif t <= self._imu_last_ns:
+                self.stats.imu_samples_out_of_order += 1
+            else:
+                self._imu.append(t, omega)
+                self._imu_last_ns = t
         elif kind == "imu_batch":  # at its first sample's place in the log: that is how far it has come
             self._now = max(self._now, int(item.t_ns[0]))
             self._imu_frame = item.frame_id
@@ -361,20 +375,26 @@ class Synchronizer:
             if not finite.all():
                 self.stats.imu_samples_not_finite += int(np.count_nonzero(~finite))
                 t_imu, omega = t_imu[finite], omega[finite]
+            t_imu, omega = self._ordered_imu(t_imu, omega)
             self._imu.extend(t_imu, omega)
         elif kind == "odometry_batch":
             self._now = max(self._now, int(item.t_ns[0]))
             self._seen_odometry = True
             finite = all(bool(np.isfinite(a).all()) for a in (item.p_world_m, item.R_world_body,
                                                                item.v_world_m_s, item.omega_body))
-            self._odom.extend(item.samples() if finite else self._finite_poses(item.samples()))
+            t = item.t_ns
+            if finite and t.shape[0] and int(t[0]) > self._odom_last_ns and bool((t[1:] > t[:-1]).all()):
+                self._odom.extend(item.samples())  # (the usual case: all finite, in order)
+                self._odom_last_ns = int(t[-1])
+            else:
+                self._odom.extend(self._ordered_poses(self._finite_poses(item.samples())))
         elif kind == "depth":
             self._now = max(self._now, int(item.t_ns))
             self._depth.append(item)
         elif kind == "odometry":
             self._now = max(self._now, int(item.t_ns))
             self._seen_odometry = True
-            self._odom.extend(self._finite_poses([item]))
+            self._odom.extend(self._ordered_poses(self._finite_poses([item])))
         elif kind == "segments":
             self._segments.append(item)
         elif kind == "obstacles":
@@ -627,6 +647,36 @@ class Synchronizer:
             if o.omega_body is not None and not np.isfinite(o.omega_body).all():
                 o = dataclasses.replace(o, omega_body=None)
             out.append(o)
+        return out
+
+    def _ordered_imu(self, t_ns: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """IMU samples (a batch's, in log order) without those stamped at or before the last one
+        kept before them, as one by one (`stats.imu_samples_out_of_order`)."""
+        if not t_ns.shape[0]:
+            return t_ns, omega
+        last = self._imu_last_ns
+        if int(t_ns[0]) <= last or bool((t_ns[1:] <= t_ns[:-1]).any()):
+            # kept: after every earlier one (those dropped are not after a kept one: the same)
+            before = np.maximum.accumulate(np.concatenate((np.array([last], np.int64), t_ns[:-1])))
+            keep = t_ns > before
+            self.stats.imu_samples_out_of_order += int(np.count_nonzero(~keep))
+            t_ns, omega = t_ns[keep], omega[keep]
+        if t_ns.shape[0]:
+            self._imu_last_ns = int(t_ns[-1])
+        return t_ns, omega
+
+    def _ordered_poses(self, poses: Iterable[Odometry]) -> list[Odometry]:
+        """`poses` (in log order) without those stamped at or before the last one kept
+        (`stats.poses_out_of_order`)."""
+        out = []
+        last = self._odom_last_ns
+        for o in poses:
+            if int(o.t_ns) <= last:
+                self.stats.poses_out_of_order += 1
+                continue
+            last = int(o.t_ns)
+            out.append(o)
+        self._odom_last_ns = last
         return out
 
     def _odometry_for(self, t_end: int) -> Odometry | None:

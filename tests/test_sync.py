@@ -459,3 +459,82 @@ def test_imu_samples_and_poses_that_are_not_finite_are_dropped(batched):
     assert [w.imu_gap for w in wins] == [False, False, False, True, True, False]
     assert all(w.odometry is not None and np.isfinite(w.odometry.p_world_m).all() for w in wins)
     np.testing.assert_allclose([w.odometry.v_world_m_s[0] for w in wins], 1.0)
+
+
+def _stream_with_stamps(imu_t, omega, odo_t, p, batched):
+    """Events 0..60 ms in 6 messages, IMU samples and poses (1 m/s along x) logged in the order
+    given at their log times `T0 - 5 ms + k ms` / `T0 - 10 ms + 5k ms`, stamped `imu_t` / `odo_t`
+    (which need not increase), one by one or as one batch each (at its first sample's place)."""
+    from evproc.types import ImuBatch, ImuSample, OdometryBatch
+
+    rng = np.random.default_rng(9)
+    log_imu = T0 - 5 * MS + MS * np.arange(imu_t.size, dtype=np.int64)
+    log_odo = T0 - 10 * MS + 5 * MS * np.arange(odo_t.size, dtype=np.int64)
+    R = np.tile(np.eye(3), (odo_t.size, 1, 1))
+    v, w = np.tile([1.0, 0.0, 0.0], (odo_t.size, 1)), np.zeros((odo_t.size, 3))
+    items = [(T0 + (k + 1) * 10 * MS, 0, "events", EventChunk(
+        T0 + (k + 1) * 10 * MS, "dvs", 240, 180, random_events(rng, T0 + k * 10 * MS, T0 + (k + 1) * 10 * MS, 50)))
+        for k in range(6)]
+    if batched:
+        items.append((int(log_imu[0]), 1, "imu_batch", ImuBatch(imu_t, "imu", omega, np.zeros_like(omega))))
+        items.append((int(log_odo[0]), 2, "odometry_batch", OdometryBatch(odo_t, p, R, v, w)))
+    else:
+        items += [(int(lt), 1, "imu", ImuSample(int(t), "imu", om, np.zeros(3)))
+                  for lt, t, om in zip(log_imu, imu_t, omega, strict=True)]
+        items += [(int(lt), 2, "odometry", Odometry(int(t), p[i], R[i], v[i], w[i]))
+                  for i, (lt, t) in enumerate(zip(log_odo, odo_t, strict=True))]
+    for _t, _o, kind, item in sorted(items, key=lambda i: i[:2]):
+        yield kind, item
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_imu_samples_stamped_at_or_before_the_last_one_are_dropped(batched):
+    """A gyro sample whose stamp is not after the previous one (a duplicate stamp; one going back
+    after a driver restart or from a second clock) was kept in log order: the buffer's binary
+    searches and the compensation's `np.interp` over the samples assume increasing stamps. A
+    duplicate (50 rad/s) in window 2 gave mean10 5.9 rad/s for 1 and `integrate` 8.4 times the
+    rotation (0.0835 rad for 0.0100); a sample 43 ms back in window 4 made it a spurious IMU gap
+    (not compensated; mean10 5.9 rad/s there too). Now such a sample is dropped and counted, and
+    the rotations are the true ones."""
+    from evproc.compensation import event_rotations
+
+    imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
+    omega = np.tile([0.0, 0.0, 1.0], (imu_t.size, 1))  # 1 rad/s about z
+    imu_t[30], omega[30] = T0 + 24 * MS, [0.0, 0.0, 50.0]  # logged at 25 ms, stamped as the one before
+    imu_t[50], omega[50] = T0 + 2 * MS, [0.0, 0.0, 50.0]  # logged at 45 ms, stamped 43 ms back
+    odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
+    p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)
+
+    wins, st = run(_stream_with_stamps(imu_t, omega, odo_t, p, batched), window_ns=10 * MS, imu_max_gap_ns=10 * MS)
+    assert len(wins) == 6
+    for w in wins:
+        dt_s = ((w.t_end_ns - w.events.t_ns) * 1e-9).astype(np.float32)
+        for mode in ("mean10", "integrate"):
+            rot = event_rotations(mode, w.imu_t_ns, w.omega_imu, w.events.t_ns, w.t_end_ns, dt_s)
+            np.testing.assert_allclose(rot.z, dt_s, rtol=1e-5, atol=1e-7, err_msg=f"window {w.index}, {mode}")
+            np.testing.assert_allclose(np.hypot(rot.x, rot.y), 0.0, atol=1e-7)
+        assert (np.diff(w.imu_t_ns) > 0).all(), w.index
+    assert [w.imu_gap for w in wins] == [False] * 6
+    assert st.imu_samples_out_of_order == 2 and st.imu_samples_not_finite == 0
+    assert st.poses_out_of_order == 0
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_poses_stamped_at_or_before_the_last_one_are_dropped(batched):
+    """A pose whose stamp is not after the previous one was kept in log order, and the pose at a
+    window end came from the wrong pair: one stamped 23 ms back was taken as the pose before 20 ms
+    (x 0.0282 m instead of 0.020), a duplicate stamp as the one before 40 ms (0.0425 for 0.040).
+    Now it is dropped and counted, as a gyro sample."""
+    imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
+    omega = np.tile([0.0, 0.0, 1.0], (imu_t.size, 1))
+    odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
+    p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)  # 1 m/s along x
+    odo_t[7] = T0 + 2 * MS  # the pose of 25 ms stamped 2 ms (another clock)
+    odo_t[10] = T0 + 35 * MS  # the pose of 40 ms stamped as the one before
+
+    wins, st = run(_stream_with_stamps(imu_t, omega, odo_t, p, batched), window_ns=10 * MS)
+    assert len(wins) == 6
+    got = [w.odometry.p_world_m[0] for w in wins]
+    np.testing.assert_allclose(got, [(w.t_end_ns - T0) * 1e-9 for w in wins], atol=1e-12)
+    assert st.poses_out_of_order == 2 and st.poses_not_finite == 0
+    assert st.imu_samples_out_of_order == 0

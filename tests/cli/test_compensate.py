@@ -118,6 +118,54 @@ def test_imu_gap_windows_are_reported(tmp_path):
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["pipeline"]["windows_skipped_imu_gap"] == 2
 
 
+def test_imu_samples_and_poses_out_of_stamp_order_are_dropped_and_said(tmp_path, monkeypatch):
+    """IMU messages and poses logged in their place but header-stamped at or before the one before
+    (a duplicate, one from a second clock 35 ms back) are dropped and counted, once each in the
+    summary: the densities are those of the log without them. Before, the stale zero-rate
+    duplicate was averaged into window 4's mean rate (linear density 1.107 for 1.195) and the one
+    stamped back made windows 2 and 5 IMU gaps (`skipped 2 of 7 windows`), with nothing said of
+    the stamps."""
+    import dataclasses
+
+    import numpy as np
+
+    from evproc.io import messages
+    from evproc.io.writer import LogWriter
+    from tests.test_pipeline import MS, T0
+
+    clean = write_spin_log(tmp_path / "clean.mcap", events_per_window=300)
+    imu_stamps = {T0 + 45 * MS: T0 + 44 * MS, T0 + 55 * MS: T0 + 20 * MS}  # log time -> header stamp
+    pose_stamps = {T0 + 25 * MS: T0 + 20 * MS, T0 + 45 * MS: T0 + 5 * MS}
+    write_imu, write_odometry = LogWriter.write_imu, LogWriter.write_odometry
+
+    def restamped_imu(self, topic, s):
+        if s.t_ns not in imu_stamps:
+            return write_imu(self, topic, s)
+        stale = dataclasses.replace(s, t_ns=imu_stamps[s.t_ns], omega_imu=np.zeros(3))  # and a stale rate
+        self.write_message(topic, "sensor_msgs/msg/Imu", messages.imu_to_msg(self.store, stale), s.t_ns)
+
+    def restamped_odometry(self, topic, o, frame_id="world", child_frame_id="base_link"):
+        if o.t_ns not in pose_stamps:
+            return write_odometry(self, topic, o, frame_id, child_frame_id)
+        restamped = dataclasses.replace(o, t_ns=pose_stamps[o.t_ns])
+        msg = messages.odometry_to_msg(self.store, restamped, frame_id, child_frame_id)
+        self.write_message(topic, "nav_msgs/msg/Odometry", msg, o.t_ns)
+
+    monkeypatch.setattr(LogWriter, "write_imu", restamped_imu)
+    monkeypatch.setattr(LogWriter, "write_odometry", restamped_odometry)
+    log = write_spin_log(tmp_path / "restamped.mcap", events_per_window=300)
+    monkeypatch.undo()
+    for name, path in (("clean", clean), ("restamped", log)):
+        code, _, err = run("compensate", path, "--out", tmp_path / name, "--methods", "none,linear,rigid")
+        assert code == 0, err
+    assert "IMU gap" not in err
+    assert read_csv(tmp_path / "restamped" / "density.csv") == read_csv(tmp_path / "clean" / "density.csv")
+    summary = json.loads((tmp_path / "restamped" / "summary.json").read_text())
+    assert summary["sync"]["imu_samples_out_of_order"] == 2 and summary["sync"]["poses_out_of_order"] == 2
+    assert err.count("2 IMU samples with a duplicate or backward stamp dropped") == 1
+    assert err.count("2 poses with a duplicate or backward stamp dropped") == 1
+
+
 def test_options_and_config_file_are_resolved(spin_log, tmp_path):
     conf = tmp_path / "c.yaml"
     conf.write_text("compensation:\n  window_ms: 20.0\n  eta: 0.5\n")
