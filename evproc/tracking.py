@@ -171,6 +171,12 @@ def _unit_bearings(u: np.ndarray, v: np.ndarray, K: np.ndarray) -> np.ndarray:
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 
+def _near_surface_range(cos_t: np.ndarray | float, sin2_a: float) -> np.ndarray | float:
+    """t(θ)/D = cos θ − √(sin²α − sin²θ): the range along a ray θ off a sphere's axis to its near
+    surface, per unit centre distance D (silhouette cone's half-angle α, sin α = r/D; θ ≤ α)."""
+    return cos_t - np.sqrt(np.maximum(sin2_a - (1.0 - cos_t * cos_t), 0.0))
+
+
 def _sphere_of_cut_silhouette(cut: tuple[np.ndarray, ...], K: np.ndarray) -> tuple[np.ndarray, float, float] | None:
     """(unit axis, sin α, D (m)) of the sphere whose silhouette, cut by the image's edge, is `cut`
     (`DepthMode.cut`). Its outline's bearings b̂ lie on the cone b̂·â = cos α: b̂·n = 1 with
@@ -198,7 +204,7 @@ def _sphere_of_cut_silhouette(cut: tuple[np.ndarray, ...], K: np.ndarray) -> tup
     if not ok.any():
         return None
     ranges = z[ok] / b[ok, 2]  # z-depth → range along each bearing
-    d = float(np.median(ranges / (cos_t[ok] - np.sqrt(sin2_a - sin2_t[ok]))))
+    d = float(np.median(ranges / _near_surface_range(cos_t[ok], sin2_a)))
     return (axis, float(np.sqrt(sin2_a)), d) if np.isfinite(d) and d > 0 else None
 
 
@@ -325,29 +331,55 @@ def _centre(z: float, ray: np.ndarray, radius: float, R_world_cam: np.ndarray, p
     return Located(z, float(radius), p_cam, p_world)
 
 
+def _weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """The q-quantile of `values` with `weights` (> 0), interpolated between the sorted values'
+    weight midpoints (for equal weights and q = ½: `np.median`)."""
+    order = np.argsort(values)
+    cw = np.cumsum(weights[order])
+    return float(np.interp(q * cw[-1], cw - 0.5 * weights[order], values[order]))
+
+
 def locate_points(
     points_world_m: np.ndarray,
     R_world_cam: np.ndarray,
     p_world_cam: np.ndarray,
     cfg: DepthLookupConfig,
 ) -> Located | None:
-    """The centre of an obstacle whose visible surface points are known (W, m; the depth-motion
-    cue's regions), seen from the camera at (`R_world_cam`, `p_world_cam`): as `locate`, with the
-    points instead of a depth lookup. z = median depth in C; surface point on the bearing of the
-    points' mean image position at z; radius r = √2·RMS of the points' distance from that bearing
-    (a uniformly seen disc of radius r has RMS r/√2; independent of pixel size); centre =
-    surface point + `centre_offset_factor`·r along the bearing. None when no point is in front."""
+    """The centre of a sphere whose visible surface points are known (W, m; the depth-motion
+    cue's regions, back-projected from a pixel grid), seen from the camera at (`R_world_cam`,
+    `p_world_cam`): as `locate`, with the points instead of a depth lookup. Exact up to sampling at
+    any distance, on or off the optical axis, from the geometry of `_sphere_of_cut_silhouette`:
+    silhouette cone of half-angle α about â, sin α = r/D, and a ray θ off â meets the near surface
+    at range t(θ) = D·(cos θ − √(sin²α − sin²θ)), increasing in θ.
+
+    A point's unit bearing b̂ weighs w = b̂_z³, its pixel's solid angle (the grid is uniform in the
+    image plane), so the bearings cover the cone's cap uniformly, where cos θ is uniform on
+    [cos α, 1] (Archimedes' hat-box theorem). Hence â ∥ Σw·b̂, 1 − cos α = Σw‖b̂ − â‖²/Σw (far: the
+    image's mean squared radius, tan²α/2), and the w-weighted q-quantile t_q of the ranges ‖P‖ lies
+    at cos θ_q = 1 − q(1 − cos α): D = t_q/(cos θ_q − √(cos²θ_q − cos²α)), r = D·sin α, centre D·â.
+    q = 1 − k², k = `centre_offset_factor` (the median for k = √½), keeps the far-field limit,
+    centre = t_q + k·r. `depth_m`: the points' median z-depth. One point or one bearing: radius 0;
+    None when no point is in front or cos α ≤ 0 (no sphere seen from outside). (The far-field
+    rule alone, r = √2·RMS lateral distance, made a 0.3 m ball at 1 m 0.244 m.)"""
     R = np.asarray(R_world_cam, dtype=np.float64)
     P = (np.asarray(points_world_m, dtype=np.float64) - np.asarray(p_world_cam, dtype=np.float64)) @ R
     P = P[P[:, 2] > 1e-3]
     if P.shape[0] == 0:
         return None
+    t = np.linalg.norm(P, axis=1)
+    b = P / t[:, None]
+    w = b[:, 2] ** 3
+    axis = w @ b
+    axis /= np.linalg.norm(axis)
+    chord = b - axis
+    h = float(w @ np.einsum("ij,ij->i", chord, chord) / w.sum())  # 1 − cos α
+    if not h < 1.0:
+        return None
+    q = 1.0 - cfg.centre_offset_factor ** 2
+    sin2_a = h * (2.0 - h)
+    d = _weighted_quantile(t, w, q) / float(_near_surface_range(1.0 - q * h, sin2_a))  # cos θ_q = 1 − q·h
     z = float(np.median(P[:, 2]))
-    xn, yn = float(np.mean(P[:, 0] / P[:, 2])), float(np.mean(P[:, 1] / P[:, 2]))
-    b = np.array([xn, yn, 1.0]) / np.sqrt(xn * xn + yn * yn + 1.0)
-    lateral = P - np.outer(P @ b, b)
-    radius = float(np.sqrt(2.0 * np.mean(np.einsum("ij,ij->i", lateral, lateral))))
-    return _centre(z, np.array([xn, yn, 1.0]), radius, R, p_world_cam, cfg)
+    return _centre(z, axis / axis[2], d * math.sqrt(sin2_a), R, p_world_cam, cfg, offset_m=d - z / float(axis[2]))
 
 
 # ---------------------------------------------------------------------------------------------

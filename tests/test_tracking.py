@@ -433,3 +433,79 @@ def test_locate_points_finds_a_spheres_centre_and_radius_from_its_surface():
         assert loc.radius_m == pytest.approx(radius, rel=0.1)
         np.testing.assert_allclose(loc.p_cam_m, centre_cam, atol=0.05)
     assert locate_points(np.array([[0.0, 0.0, -1.0]]), np.eye(3), np.zeros(3), DepthLookupConfig()) is None
+
+
+def _sphere_surface_points(centre_cam, radius, noise_rel=0.0, seed=0):
+    """A depth camera's view of a sphere (centre in C): the near surface's z-depth at every pixel
+    centre of a pinhole grid (the test's focal length, a sensor wide enough for the whole
+    silhouette), optionally with multiplicative noise, back-projected into C (n, 3)."""
+    from evproc.bench.detection import sphere_depth_image
+
+    Kw = np.array([[K[0, 0], 0.0, 319.5], [0.0, K[1, 1], 319.5], [0.0, 0.0, 1.0]])
+    d = sphere_depth_image(Kw, 640, 640, np.asarray(centre_cam, dtype=np.float64), radius, background_m=np.inf)
+    seen = np.isfinite(d)
+    assert not (seen[[0, -1]].any() or seen[:, [0, -1]].any())  # the whole silhouette
+    ys, xs = np.nonzero(seen)
+    z = d[ys, xs].astype(np.float64)
+    if noise_rel:
+        z = z * (1.0 + noise_rel * np.random.default_rng(seed).standard_normal(z.size))
+    return np.stack([(xs - Kw[0, 2]) / Kw[0, 0] * z, (ys - Kw[1, 2]) / Kw[1, 1] * z, z], axis=1)
+
+
+def _off_axis(distance_m, off_axis_deg, azimuth_deg):
+    th, ph = np.radians(off_axis_deg), np.radians(azimuth_deg)
+    return distance_m * np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
+
+
+@pytest.mark.parametrize("off_axis_deg, azimuth_deg", [(0.0, 0.0), (20.0, 35.0), (30.0, 200.0)])
+def test_locate_points_is_exact_for_a_sphere_near_or_far_on_or_off_the_optical_axis(off_axis_deg, azimuth_deg):
+    """A 0.3 m ball 1-10 m away, on the optical axis and 20-30° off it: radius and centre from its
+    surface points within 2 and 3 mm up to 2 m (the far-field rule: 5.5 and 9.7 cm small and off at
+    1 m, 30° off), within 1 cm at 5-10 m (pixel sampling; the far-field rule: to 1.1 and 3.0 cm)."""
+    from evproc.geometry import so3_exp
+    from evproc.tracking import locate_points
+
+    R_wc, p_wc = so3_exp(np.array([0.3, -0.5, 1.2])), np.array([4.0, -2.0, 1.0])
+    for distance, tol_r, tol_c in ((1.0, 0.002, 0.003), (2.0, 0.002, 0.003), (5.0, 0.01, 0.01), (10.0, 0.01, 0.01)):
+        centre = _off_axis(distance, off_axis_deg, azimuth_deg)
+        loc = locate_points(_sphere_surface_points(centre, 0.3) @ R_wc.T + p_wc, R_wc, p_wc, DepthLookupConfig())
+        assert loc is not None
+        assert abs(loc.radius_m - 0.3) < tol_r, distance
+        assert np.linalg.norm(loc.p_cam_m - centre) < tol_c, distance
+        assert np.linalg.norm(loc.p_world_m - (R_wc @ centre + p_wc)) < tol_c, distance
+
+
+def test_locate_points_of_a_noisy_sphere_with_a_few_background_pixels():
+    """The depth-motion cue's regions: 1 % depth noise (bearings are exact) and a few pixels of the
+    wall just outside the silhouette. A 0.3 m ball 1-5 m away, 25° off the axis: radius within
+    5 mm, centre within 1 cm up to 2 m and 2 cm at 5 m (the noise floor there: ~5 mm RMS; the
+    far-field rule: 3.4 cm small and 7.9 cm off at 1 m)."""
+    from evproc.tracking import locate_points
+
+    for distance, tol_c, seed in ((1.0, 0.01, 1), (2.0, 0.01, 2), (5.0, 0.02, 3)):
+        centre = _off_axis(distance, 25.0, 120.0)
+        pts = _sphere_surface_points(centre, 0.3, noise_rel=0.01, seed=seed)
+        axis = centre / distance
+        rim = pts[np.argsort(-np.linalg.norm(pts / np.linalg.norm(pts, axis=1, keepdims=True) - axis, axis=1))[:3]]
+        wall = (rim + 0.02 * (rim - np.outer(rim @ axis, axis))) * (15.0 / rim[:, 2:])  # 2 % further out, at 15 m
+        loc = locate_points(np.vstack([pts, wall]), np.eye(3), np.zeros(3), DepthLookupConfig())
+        assert loc is not None
+        assert abs(loc.radius_m - 0.3) < 0.005, distance
+        assert np.linalg.norm(loc.p_cam_m - centre) < tol_c, distance
+
+
+def test_locate_points_degenerate_regions():
+    """One point, or points on one bearing: radius 0, centre on that bearing (at the points for one
+    point); bearings spanning a hemisphere are no sphere seen from outside: None."""
+    from evproc.tracking import locate_points
+
+    cfg = DepthLookupConfig()
+    loc = locate_points(np.array([[0.3, -0.2, 2.0]]), np.eye(3), np.zeros(3), cfg)
+    assert loc is not None and loc.radius_m == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(loc.p_cam_m, [0.3, -0.2, 2.0])
+    loc = locate_points(np.array([[0.3, -0.2, 2.0], [0.45, -0.3, 3.0], [0.6, -0.4, 4.0]]), np.eye(3), np.zeros(3), cfg)
+    assert loc is not None and loc.radius_m == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(loc.p_cam_m / loc.p_cam_m[2], [0.15, -0.1, 1.0])
+    assert loc.p_cam_m[2] == pytest.approx(3.0, abs=0.05)
+    fan = np.array([[100.0, 0.0, 0.01], [-100.0, 0.0, 0.01], [0.0, 100.0, 0.01], [0.0, -100.0, 0.01]])
+    assert locate_points(fan, np.eye(3), np.zeros(3), cfg) is None
