@@ -176,6 +176,15 @@ class _Open:
     last_t_ns: int = 0
 
 
+RESYNC_AFTER_DROPS = 10
+"""IMU samples (or poses) in a row stamped at or before the last one kept after which the last
+kept ones are taken for the outliers (a burst stamped ahead, a clock that restarted lower): those
+buffered at or after the current stamp are removed (counted as out of order) and the stream goes
+on from it. Without it, stamps ahead would drop every later sample until the stamps pass them. A
+single sample stamped ahead by more than the stream's allowed gap is removed at once instead, when
+the next one is back in order with the one before it."""
+
+
 class _GyroBuffer:
     """Time-ordered gyro samples (ns, rad/s in the IMU frame) as two arrays, appended a sample or a
     batch at a time (single samples are gathered in lists and joined when the arrays are read)."""
@@ -204,6 +213,14 @@ class _GyroBuffer:
         """(t_ns int64 (n,), omega float64 (n, 3)); read-only use (they are the buffer's)."""
         self._join()
         return self._t, self._w
+
+    def drop_from(self, t_ns: int) -> int:
+        """Remove the samples stamped at or after `t_ns` (the buffer is in stamp order); → how many."""
+        self._join()
+        k = int(np.searchsorted(self._t, t_ns, side="left"))
+        n = self._t.shape[0] - k
+        self._t, self._w = self._t[:k], self._w[:k]
+        return n
 
     def drop_first(self, n: int) -> None:
         if n:
@@ -304,10 +321,14 @@ class Synchronizer:
         self._pending: deque[_Open] = deque()
         self._imu = _GyroBuffer()
         self._imu_last_ns = -(2**62)  # stamp of the last IMU sample kept (they must increase)
+        self._imu_before_last_ns = -(2**62)  # the one kept before it
+        self._imu_dropped_run = 0  # samples in a row dropped for it (RESYNC_AFTER_DROPS)
         self._imu_frame: str | None = None
         self._depth: deque[DepthFrame] = deque()
         self._odom: deque[Odometry] = deque()
         self._odom_last_ns = -(2**62)  # stamp of the last pose kept (they must increase)
+        self._odom_before_last_ns = -(2**62)
+        self._odom_dropped_run = 0
         self._seen_odometry = False
         self._segments: deque[Segment] = deque()
         self._obstacles: deque[ObstacleSet] = deque()
@@ -359,14 +380,10 @@ class Synchronizer:
             self._now = max(self._now, int(item.t_ns))
             self._imu_frame = item.frame_id
             omega = np.asarray(item.omega_imu, dtype=np.float64).reshape(3)
-            t = int(item.t_ns)
             if not np.isfinite(omega).all():
                 self.stats.imu_samples_not_finite += 1
-            elif t <= self._imu_last_ns:
-                self.stats.imu_samples_out_of_order += 1
             else:
-                self._imu.append(t, omega)
-                self._imu_last_ns = t
+                self._add_imu(int(item.t_ns), omega)
         elif kind == "imu_batch":  # at its first sample's place in the log: that is how far it has come
             self._now = max(self._now, int(item.t_ns[0]))
             self._imu_frame = item.frame_id
@@ -385,7 +402,9 @@ class Synchronizer:
             t = item.t_ns
             if finite and t.shape[0] and int(t[0]) > self._odom_last_ns and bool((t[1:] > t[:-1]).all()):
                 self._odom.extend(item.samples())  # (the usual case: all finite, in order)
+                self._odom_before_last_ns = int(t[-2]) if t.shape[0] > 1 else self._odom_last_ns
                 self._odom_last_ns = int(t[-1])
+                self._odom_dropped_run = 0
             else:
                 self._odom.extend(self._ordered_poses(self._finite_poses(item.samples())))
         elif kind == "depth":
@@ -649,34 +668,59 @@ class Synchronizer:
             out.append(o)
         return out
 
+    def _add_imu(self, t: int, omega: np.ndarray) -> None:
+        """One finite IMU sample: kept when stamped after the last one kept; else dropped and
+        counted (`stats.imu_samples_out_of_order`), up to `RESYNC_AFTER_DROPS` in a row."""
+        if t <= self._imu_last_ns:
+            jumped = (self._imu_dropped_run == 0 and t > self._imu_before_last_ns
+                      and self._imu_last_ns - self._imu_before_last_ns > self.p.imu_max_gap_ns)
+            self._imu_dropped_run += 1
+            if not jumped and self._imu_dropped_run < RESYNC_AFTER_DROPS:
+                self.stats.imu_samples_out_of_order += 1
+                return
+            self.stats.imu_samples_out_of_order += self._imu.drop_from(t)  # they were the outliers
+        self._imu_dropped_run = 0
+        self._imu.append(t, omega)
+        self._imu_before_last_ns, self._imu_last_ns = self._imu_last_ns, t
+
     def _ordered_imu(self, t_ns: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """IMU samples (a batch's, in log order) without those stamped at or before the last one
-        kept before them, as one by one (`stats.imu_samples_out_of_order`)."""
+        """A batch's IMU samples (in log order) to extend the buffer with: all of them when each is
+        stamped after the one before (the usual case); else they go one by one (`_add_imu`) and
+        none is left to extend with."""
         if not t_ns.shape[0]:
             return t_ns, omega
-        last = self._imu_last_ns
-        if int(t_ns[0]) <= last or bool((t_ns[1:] <= t_ns[:-1]).any()):
-            # kept: after every earlier one (those dropped are not after a kept one: the same)
-            before = np.maximum.accumulate(np.concatenate((np.array([last], np.int64), t_ns[:-1])))
-            keep = t_ns > before
-            self.stats.imu_samples_out_of_order += int(np.count_nonzero(~keep))
-            t_ns, omega = t_ns[keep], omega[keep]
-        if t_ns.shape[0]:
+        if int(t_ns[0]) > self._imu_last_ns and bool((t_ns[1:] > t_ns[:-1]).all()):
+            self._imu_before_last_ns = int(t_ns[-2]) if t_ns.shape[0] > 1 else self._imu_last_ns
             self._imu_last_ns = int(t_ns[-1])
-        return t_ns, omega
+            self._imu_dropped_run = 0
+            return t_ns, omega
+        for t, w in zip(t_ns.tolist(), omega):
+            self._add_imu(int(t), w)
+        return t_ns[:0], omega[:0]
 
     def _ordered_poses(self, poses: Iterable[Odometry]) -> list[Odometry]:
         """`poses` (in log order) without those stamped at or before the last one kept
-        (`stats.poses_out_of_order`)."""
-        out = []
-        last = self._odom_last_ns
+        (`stats.poses_out_of_order`), as IMU samples (`_add_imu`, `RESYNC_AFTER_DROPS`): the
+        poses already buffered are pruned here when the stream goes on below them."""
+        out: list[Odometry] = []
         for o in poses:
-            if int(o.t_ns) <= last:
-                self.stats.poses_out_of_order += 1
-                continue
-            last = int(o.t_ns)
+            t = int(o.t_ns)
+            if t <= self._odom_last_ns:
+                jumped = (self._odom_dropped_run == 0 and t > self._odom_before_last_ns
+                          and self._odom_last_ns - self._odom_before_last_ns > self.p.odometry_max_gap_ns)
+                self._odom_dropped_run += 1
+                if not jumped and self._odom_dropped_run < RESYNC_AFTER_DROPS:
+                    self.stats.poses_out_of_order += 1
+                    continue
+                while out and int(out[-1].t_ns) >= t:  # they were the outliers
+                    out.pop()
+                    self.stats.poses_out_of_order += 1
+                while self._odom and int(self._odom[-1].t_ns) >= t:
+                    self._odom.pop()
+                    self.stats.poses_out_of_order += 1
+            self._odom_dropped_run = 0
+            self._odom_before_last_ns, self._odom_last_ns = self._odom_last_ns, t
             out.append(o)
-        self._odom_last_ns = last
         return out
 
     def _odometry_for(self, t_end: int) -> Odometry | None:

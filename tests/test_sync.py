@@ -538,3 +538,44 @@ def test_poses_stamped_at_or_before_the_last_one_are_dropped(batched):
     np.testing.assert_allclose(got, [(w.t_end_ns - T0) * 1e-9 for w in wins], atol=1e-12)
     assert st.poses_out_of_order == 2 and st.poses_not_finite == 0
     assert st.imu_samples_out_of_order == 0
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_sample_stamped_far_ahead_costs_one_window_not_the_rest_of_the_log(batched):
+    """One gyro sample and one pose stamped 10 s ahead (a clock glitch): dropping every later one
+    until the stamps pass it made every later window an IMU gap (review). Now the sample after a
+    jump beyond the allowed gap that is back in order with the one before it removes it at once:
+    only the glitch's own window misses a sample; poses and rotations elsewhere are right."""
+    imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
+    omega = np.tile([0.0, 0.0, 1.0], (imu_t.size, 1))
+    imu_t[20] = T0 + 10_000 * MS  # logged at 15 ms
+    odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
+    p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)
+    odo_t[7] = T0 + 10_000 * MS  # the pose of 25 ms
+
+    wins, st = run(_stream_with_stamps(imu_t, omega, odo_t, p, batched), window_ns=10 * MS, imu_max_gap_ns=10 * MS)
+    assert [w.imu_gap for w in wins] == [False] * 6  # 14 → 16 ms is 2 ms: no gap
+    assert all((np.diff(w.imu_t_ns) > 0).all() and (w.imu_t_ns < T0 + 100 * MS).all() for w in wins)
+    assert st.imu_samples_out_of_order == 1 and st.poses_out_of_order == 1
+    got = [w.odometry.p_world_m[0] for w in wins]
+    np.testing.assert_allclose(got, [(w.t_end_ns - T0) * 1e-9 for w in wins], atol=1e-12)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_clock_that_restarts_lower_is_followed_after_a_few_samples(batched):
+    """From 30 ms on the IMU's stamps restart 25 ms lower (a driver restart): after
+    `RESYNC_AFTER_DROPS` samples in a row stamped at or before the last one kept, the buffered
+    samples at or after the new stamps are taken for the outliers and removed; the stream goes on
+    from the new clock instead of being dropped to the log's end."""
+    from evproc.sync import RESYNC_AFTER_DROPS
+
+    imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
+    omega = np.tile([0.0, 0.0, 1.0], (imu_t.size, 1))
+    imu_t[35:] -= 25 * MS  # logged from 30 ms, stamped from 5 ms
+    odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
+    p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)
+
+    wins, st = run(_stream_with_stamps(imu_t, omega, odo_t, p, batched), window_ns=10 * MS, imu_max_gap_ns=10 * MS)
+    kept = np.concatenate([w.imu_t_ns for w in wins])
+    assert (np.diff(np.unique(kept)) > 0).all() and kept.max() == imu_t[-1]  # the new clock is followed to its end
+    assert st.imu_samples_out_of_order >= RESYNC_AFTER_DROPS - 1
