@@ -184,6 +184,9 @@ def _main(argv: list[str] | None) -> None:
     except _Terminated:
         click.echo("evproc: terminated", err=True)
         sys.exit(143)
+    except click.exceptions.NoArgsIsHelpError as exc:  # `evproc` alone: its help, as always
+        exc.show()
+        sys.exit(exc.exit_code)
     except click.UsageError as exc:  # one line, as the other errors: the command, the problem, where help is
         where = exc.ctx.command_path if exc.ctx is not None else "evproc"
         click.echo(f"{where}: error: {exc.format_message()} (see '{where} --help')", err=True)

@@ -166,6 +166,15 @@ def test_usage_errors_are_one_line_naming_the_command_and_the_problem(args, prob
     assert line.startswith(f"{where}: error: ") and problem in line and line.endswith(f"(see '{where} --help')")
 
 
+def test_evproc_alone_shows_its_help() -> None:
+    """`evproc` without a command prints its usage and command list (not as an error line)."""
+    from tests.cli.run import run
+
+    code, out, err = run()
+    text = out + err
+    assert code in (0, 2) and "error" not in text and text.startswith("Usage: evproc") and "detect" in text
+
+
 def test_ctrl_c_while_the_cli_is_imported_is_one_line_and_exit_130() -> None:
     """The console script imports click and the command table inside the Ctrl-C handling
     (`evproc.cli.entry`): an interrupt there is `evproc: interrupted`, exit 130, no traceback
