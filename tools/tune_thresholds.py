@@ -89,21 +89,23 @@ def figures_of(ball: Sequence[Mapping[str, Any]], static: Sequence[Mapping[str, 
 def poisson_upper_rate(count: int, duration_s: float, confidence: float) -> float:
     """One-sided upper confidence bound (per second) on a Poisson rate from `count` events in
     `duration_s`: the rate λ at which P(K ≤ count) = 1 − confidence (the exact, Clopper–Pearson
-    style bound; 0 events in 10 s at 95 %: 0.300/s). Bisection on the Poisson CDF."""
+    style bound; 0 events in 10 s at 95 %: 0.300/s). Bisection on the Poisson CDF, in log space."""
     if count < 0 or not duration_s > 0 or not 0.0 < confidence < 1.0:
         raise ValueError(f"poisson_upper_rate: count {count}, duration {duration_s} s, confidence {confidence}")
 
-    def cdf(mu: float) -> float:
-        term = total = math.exp(-mu)
-        for i in range(1, count + 1):
-            term *= mu / i
-            total += term
-        return total
+    log_alpha = math.log1p(-confidence)
 
-    lo, hi = 0.0, count + 10.0 + 10.0 * math.sqrt(count + 1.0)
+    def log_cdf(mu: float) -> float:  # log P(K ≤ count; mu), summed in log space (no underflow)
+        terms = [i * math.log(mu) - mu - math.lgamma(i + 1.0) for i in range(count + 1)] if mu > 0 else [0.0]
+        top = max(terms)
+        return top + math.log(math.fsum(math.exp(x - top) for x in terms))
+
+    lo, hi = 0.0, count + 1.0
+    while log_cdf(hi) > log_alpha:  # widen until the bound is inside
+        lo, hi = hi, 2.0 * hi
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if cdf(mid) > 1.0 - confidence:
+        if log_cdf(mid) > log_alpha:
             lo = mid
         else:
             hi = mid

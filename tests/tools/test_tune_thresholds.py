@@ -75,6 +75,10 @@ def test_poisson_upper_rate(tune):
     assert got == pytest.approx([0.29957, 0.47439, 0.62958, 0.77537], abs=2e-5)
     assert tune.poisson_upper_rate(1, 20.0, 0.95) == pytest.approx(0.47439 / 2, abs=1e-5)  # per second
     assert tune.poisson_upper_rate(0, 10.0, 0.5) == pytest.approx(math.log(2) / 10)
+    # large counts and confidences near 1 (exp(-mu) underflowed past mu ≈ 745; the bracket was too small)
+    assert tune.poisson_upper_rate(1000, 1.0, 0.95) == pytest.approx(1053.60, abs=0.05)
+    assert tune.poisson_upper_rate(5000, 1.0, 0.95) == pytest.approx(5117.89, abs=0.05)
+    assert tune.poisson_upper_rate(0, 1.0, 1 - 1e-10) == pytest.approx(math.log(1e10), rel=1e-6)
     for bad in ((-1, 10.0, 0.95), (0, 0.0, 0.95), (0, 10.0, 1.0)):
         with pytest.raises(ValueError):
             tune.poisson_upper_rate(*bad)
