@@ -154,6 +154,20 @@ def approach_regions(
     return out
 
 
+def advanced_points(region: ApproachRegion, p_world_cam: np.ndarray, dt_s: float) -> np.ndarray:
+    """The region's points (W, m; at its depth frame's time) moved `dt_s` on at its approach speed
+    toward the camera at `p_world_cam`: the window they join ends up to a depth-frame period
+    after the frame (at 60 Hz, 16.7 ms: 0.17 m at 10 m/s), and the tracker takes them at its end.
+    Only the approach is known from the frame pair; the lateral motion is left to the tracker.
+    Unchanged where the speed is not finite or the points sit at the camera."""
+    pts = region.points_world_m
+    toward = np.asarray(p_world_cam, dtype=np.float64).reshape(3) - pts.mean(axis=0)
+    n = float(np.linalg.norm(toward))
+    if not (n > 0 and math.isfinite(region.speed_m_s) and math.isfinite(dt_s)):
+        return pts
+    return pts + (region.speed_m_s * dt_s / n) * toward
+
+
 def to_detection(
     region: ApproachRegion, R_world_cam: np.ndarray, p_world_cam: np.ndarray, K_event: np.ndarray,
     width: int, height: int, depth_px_area: float = 1.0,

@@ -32,7 +32,7 @@ from evproc.compensation import (
     density_rows,
 )
 from evproc.config import CompensationConfig, DetectionConfig
-from evproc.depth_cue import ApproachRegion, DepthMotionCue, DepthPose, to_detection
+from evproc.depth_cue import ApproachRegion, DepthMotionCue, DepthPose, advanced_points, to_detection
 from evproc.detection import THRESHOLD_METHODS, Detection
 from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import norm, plumb_bob, row_norms, so3_exp
@@ -664,12 +664,16 @@ class DetectionPipeline:
         self.stats.depth_cue_frames += cue.frames_compared - before
         return regions
 
-    def _cue_detections(self, regions: list[ApproachRegion], R_wc: np.ndarray, p_wc: np.ndarray
-                        ) -> list[tuple[Detection, Located | None]]:
+    def _cue_detections(self, regions: list[ApproachRegion], R_wc: np.ndarray, p_wc: np.ndarray,
+                        dt_s: float) -> list[tuple[Detection, Located | None]]:
         """The depth-motion cue's regions (`_cue_regions`) as rectangles in the event camera at
-        the window end (pose `R_wc`, `p_wc`), with their 3D from their own points."""
+        the window end (pose `R_wc`, `p_wc`), with their 3D from their own points, moved on at
+        their approach speed over the `dt_s` from their depth frame to the window end
+        (`advanced_points`)."""
         out: list[tuple[Detection, Located | None]] = []
         for r in regions:
+            if dt_s:
+                r = dataclasses.replace(r, points_world_m=advanced_points(r, p_wc, dt_s))
             d = to_detection(r, R_wc, p_wc, self.K, self.width, self.height, self._depth_px_area)
             if d is not None:
                 out.append((d, locate_points(r.points_world_m, R_wc, p_wc, self.det_cfg.depth)))
@@ -724,7 +728,8 @@ class DetectionPipeline:
                 v_norm_m_s=speed, depth_m=depth, R_world_cam=R_wc,
                 p_world_cam=p_wc if p_wc is not None else np.zeros(3), p_uav_world_m=p_uav,
                 v_uav_world_m_s=v_uav,
-                extra=self._cue_detections(regions, R_wc, p_wc) if p_wc is not None else ())
+                extra=self._cue_detections(regions, R_wc, p_wc, (w.t_end_ns - w.depth.t_ns) * 1e-9)
+                if p_wc is not None and regions and w.depth is not None else ())
             st.detections += len(wp.result.detections)
             st.detections_depth_cue += len(wp.result.detections) - wp.n_event_detections
             st.detections_3d += sum(loc is not None for loc in wp.located)

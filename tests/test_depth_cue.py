@@ -196,3 +196,31 @@ def test_a_finer_event_camera_gets_the_region_s_full_area_and_extent():
     assert fine.width_px == pytest.approx(3 * coarse.width_px, rel=0.1)
     plain = to_detection(r, R_c, p_c, K3, 3 * W, 3 * H)  # without the footprint: a third of the pixels or less
     assert plain.area_px < 0.2 * fine.area_px
+
+
+def test_region_points_are_moved_on_to_the_window_end_at_their_approach_speed():
+    """A region's 3D is at its depth frame's time; the window it joins ends up to a frame period
+    later (16.7 ms at 60 Hz: the ball, coming at 10 m/s, is 0.12 m nearer 12 ms on).
+    `advanced_points` moves the points toward the camera at the region's approach speed: the
+    located centre then matches the ball at the window end within 3 cm (0.12 m off without)."""
+    from evproc.config import DepthLookupConfig
+    from evproc.depth_cue import advanced_points
+    from evproc.tracking import locate_points
+
+    cfg = DepthCueConfig(enabled=True)
+    t, dt = 0.2, 0.012
+    cur = render(t, ball_at(t), noise_rel=0.01, seed=1)
+    prev = render(t - 0.1, ball_at(t - 0.1), noise_rel=0.01, seed=2)
+    [r] = approach_regions(cur, prev, RAYS, K, cfg)
+    R_c, p_c = pose(t + dt)
+    lookup = DepthLookupConfig()
+    before = locate_points(r.points_world_m, R_c, p_c, lookup)
+    after = locate_points(advanced_points(r, p_c, dt), R_c, p_c, lookup)
+    assert np.linalg.norm(before.p_world_m - ball_at(t + dt)) > 0.1
+    assert np.linalg.norm(after.p_world_m - ball_at(t + dt)) < 0.03
+    # a region without a finite speed, or no time to cover, stays where it is
+    assert np.array_equal(advanced_points(r, p_c, 0.0), r.points_world_m)
+    import dataclasses
+
+    nan = dataclasses.replace(r, speed_m_s=float("nan"))
+    assert np.array_equal(advanced_points(nan, p_c, dt), r.points_world_m)
