@@ -159,13 +159,15 @@ def advanced_points(region: ApproachRegion, p_world_cam: np.ndarray, dt_s: float
     toward the camera at `p_world_cam`: the window they join ends up to a depth-frame period
     after the frame (at 60 Hz, 16.7 ms: 0.17 m at 10 m/s), and the tracker takes them at its end.
     Only the approach is known from the frame pair; the lateral motion is left to the tracker.
-    Unchanged where the speed is not finite or the points sit at the camera."""
+    Unchanged where the speed is not finite or the points sit at the camera; a move toward the
+    camera stops at 90 % of the way (the ball reaching it: the points must stay in front)."""
     pts = region.points_world_m
     toward = np.asarray(p_world_cam, dtype=np.float64).reshape(3) - pts.mean(axis=0)
     n = float(np.linalg.norm(toward))
     if not (n > 0 and math.isfinite(region.speed_m_s) and math.isfinite(dt_s)):
         return pts
-    return pts + (region.speed_m_s * dt_s / n) * toward
+    step = min(region.speed_m_s * dt_s, 0.9 * n)
+    return pts + (step / n) * toward
 
 
 def to_detection(

@@ -176,13 +176,61 @@ class _Open:
     last_t_ns: int = 0
 
 
-RESYNC_AFTER_DROPS = 10
-"""IMU samples (or poses) in a row stamped at or before the last one kept after which the last
-kept ones are taken for the outliers (a burst stamped ahead, a clock that restarted lower): those
-buffered at or after the current stamp are removed (counted as out of order) and the stream goes
-on from it. Without it, stamps ahead would drop every later sample until the stamps pass them. A
-single sample stamped ahead by more than the stream's allowed gap is removed at once instead, when
-the next one is back in order with the one before it."""
+JUMP_CONFIRM_SAMPLES = 10
+"""Samples (IMU or poses) after a jump ahead beyond the stream's allowed gap that confirm it (an
+outage the stream came back from); until then a sample back in order with the one before the jump
+takes the jump for a glitch (one stamp, or a short burst, far in the future) and undoes it."""
+
+_KEEP, _DROP, _UNDO_JUMP = 0, 1, 2
+
+
+class _StampOrder:
+    """Stamps of one stream (IMU samples or poses, ns) must increase: `step(t)` says whether to
+    keep a sample (`_KEEP`), drop it (`_DROP`: at or before the last one kept), or keep it after
+    undoing an unconfirmed jump (`_UNDO_JUMP`: remove the samples stamped at or after
+    `jump_at_ns`, then keep it). `settled`: no unconfirmed jump, so the last stamp may count as
+    the log's progress (a stamp far ahead must not release windows early)."""
+
+    __slots__ = ("gap_ns", "jump_at_ns", "jump_from_ns", "last_ns", "since_jump")
+
+    def __init__(self, gap_ns: int) -> None:
+        self.gap_ns = gap_ns
+        self.last_ns: int | None = None
+        self.jump_from_ns: int | None = None  # the last stamp before an unconfirmed jump
+        self.jump_at_ns = 0  # the jump's first stamp
+        self.since_jump = 0
+
+    @property
+    def settled(self) -> bool:
+        return self.jump_from_ns is None
+
+    def in_order(self, t_ns: np.ndarray) -> bool:
+        """A batch of stamps that `step` would all keep without a jump: increasing, from after the
+        last one, each within the gap, with no jump pending."""
+        if not t_ns.shape[0] or not self.settled:
+            return False
+        steps = np.diff(t_ns)
+        if self.last_ns is not None:
+            first = int(t_ns[0]) - self.last_ns
+            if not 0 < first <= self.gap_ns:
+                return False
+        return bool((steps > 0).all() and (steps <= self.gap_ns).all())
+
+    def step(self, t: int) -> int:
+        last = self.last_ns
+        if last is not None and t <= last:
+            if self.jump_from_ns is not None and self.jump_from_ns < t < self.jump_at_ns:
+                self.jump_from_ns, self.last_ns = None, t
+                return _UNDO_JUMP
+            return _DROP
+        if self.jump_from_ns is not None:
+            self.since_jump += 1
+            if self.since_jump >= JUMP_CONFIRM_SAMPLES:
+                self.jump_from_ns = None  # the stream went on from it: an outage, not a glitch
+        elif last is not None and t - last > self.gap_ns:
+            self.jump_from_ns, self.jump_at_ns, self.since_jump = last, t, 1
+        self.last_ns = t
+        return _KEEP
 
 
 class _GyroBuffer:
@@ -320,15 +368,11 @@ class Synchronizer:
         self._open: _Open | None = None
         self._pending: deque[_Open] = deque()
         self._imu = _GyroBuffer()
-        self._imu_last_ns = -(2**62)  # stamp of the last IMU sample kept (they must increase)
-        self._imu_before_last_ns = -(2**62)  # the one kept before it
-        self._imu_dropped_run = 0  # samples in a row dropped for it (RESYNC_AFTER_DROPS)
+        self._imu_order = _StampOrder(self.p.imu_max_gap_ns)
         self._imu_frame: str | None = None
         self._depth: deque[DepthFrame] = deque()
         self._odom: deque[Odometry] = deque()
-        self._odom_last_ns = -(2**62)  # stamp of the last pose kept (they must increase)
-        self._odom_before_last_ns = -(2**62)
-        self._odom_dropped_run = 0
+        self._odom_order = _StampOrder(self.p.odometry_max_gap_ns)
         self._seen_odometry = False
         self._segments: deque[Segment] = deque()
         self._obstacles: deque[ObstacleSet] = deque()
@@ -376,16 +420,14 @@ class Synchronizer:
                 self._labels[lab.t_ns] = lab
             self._last_label_stamp = max(self._last_label_stamp, item.stamps_ns[0])
             self._flush_labels(force=False)
-        elif kind == "imu":
-            self._now = max(self._now, int(item.t_ns))
+        elif kind == "imu":  # moves `_now` where kept and settled (`_add_imu`)
             self._imu_frame = item.frame_id
             omega = np.asarray(item.omega_imu, dtype=np.float64).reshape(3)
             if not np.isfinite(omega).all():
                 self.stats.imu_samples_not_finite += 1
             else:
                 self._add_imu(int(item.t_ns), omega)
-        elif kind == "imu_batch":  # at its first sample's place in the log: that is how far it has come
-            self._now = max(self._now, int(item.t_ns[0]))
+        elif kind == "imu_batch":  # at its first sample's place in the log: `_ordered_imu` moves `_now`
             self._imu_frame = item.frame_id
             t_imu, omega = item.t_ns, np.asarray(item.omega_imu, dtype=np.float64)
             finite = np.isfinite(omega).all(axis=1)
@@ -394,26 +436,23 @@ class Synchronizer:
                 t_imu, omega = t_imu[finite], omega[finite]
             t_imu, omega = self._ordered_imu(t_imu, omega)
             self._imu.extend(t_imu, omega)
-        elif kind == "odometry_batch":
-            self._now = max(self._now, int(item.t_ns[0]))
+        elif kind == "odometry_batch":  # as the IMU batch
             self._seen_odometry = True
             finite = all(bool(np.isfinite(a).all()) for a in (item.p_world_m, item.R_world_body,
                                                                item.v_world_m_s, item.omega_body))
             t = item.t_ns
-            if finite and t.shape[0] and int(t[0]) > self._odom_last_ns and bool((t[1:] > t[:-1]).all()):
+            if finite and self._odom_order.in_order(t):
                 self._odom.extend(item.samples())  # (the usual case: all finite, in order)
-                self._odom_before_last_ns = int(t[-2]) if t.shape[0] > 1 else self._odom_last_ns
-                self._odom_last_ns = int(t[-1])
-                self._odom_dropped_run = 0
+                self._odom_order.last_ns = int(t[-1])
+                self._now = max(self._now, int(t[0]))
             else:
-                self._odom.extend(self._ordered_poses(self._finite_poses(item.samples())))
+                self._ordered_poses(self._finite_poses(item.samples()))
         elif kind == "depth":
             self._now = max(self._now, int(item.t_ns))
             self._depth.append(item)
         elif kind == "odometry":
-            self._now = max(self._now, int(item.t_ns))
             self._seen_odometry = True
-            self._odom.extend(self._ordered_poses(self._finite_poses([item])))
+            self._ordered_poses(self._finite_poses([item]))
         elif kind == "segments":
             self._segments.append(item)
         elif kind == "obstacles":
@@ -668,60 +707,61 @@ class Synchronizer:
             out.append(o)
         return out
 
-    def _add_imu(self, t: int, omega: np.ndarray) -> None:
-        """One finite IMU sample: kept when stamped after the last one kept; else dropped and
-        counted (`stats.imu_samples_out_of_order`), up to `RESYNC_AFTER_DROPS` in a row."""
-        if t <= self._imu_last_ns:
-            jumped = (self._imu_dropped_run == 0 and t > self._imu_before_last_ns
-                      and self._imu_last_ns - self._imu_before_last_ns > self.p.imu_max_gap_ns)
-            self._imu_dropped_run += 1
-            if not jumped and self._imu_dropped_run < RESYNC_AFTER_DROPS:
-                self.stats.imu_samples_out_of_order += 1
-                return
-            self.stats.imu_samples_out_of_order += self._imu.drop_from(t)  # they were the outliers
-        self._imu_dropped_run = 0
+    def _add_imu(self, t: int, omega: np.ndarray) -> int:
+        """One finite IMU sample through `_imu_order` (dropped ones counted in
+        `stats.imu_samples_out_of_order`, an undone jump's too); a kept one moves `_now` when the
+        order is settled. → `_imu_order.step`'s action."""
+        action = self._imu_order.step(t)
+        if action == _DROP:
+            self.stats.imu_samples_out_of_order += 1
+            return action
+        if action == _UNDO_JUMP:
+            self.stats.imu_samples_out_of_order += self._imu.drop_from(self._imu_order.jump_at_ns)
         self._imu.append(t, omega)
-        self._imu_before_last_ns, self._imu_last_ns = self._imu_last_ns, t
+        if self._imu_order.settled:
+            self._now = max(self._now, t)
+        return action
 
     def _ordered_imu(self, t_ns: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A batch's IMU samples (in log order) to extend the buffer with: all of them when each is
-        stamped after the one before (the usual case); else they go one by one (`_add_imu`) and
-        none is left to extend with."""
+        """A batch's IMU samples (in log order) to extend the buffer with: all of them when
+        `_imu_order.in_order` (the usual case; `_now` moves to the first); else they go one by one
+        (`_add_imu`) and none is left to extend with."""
         if not t_ns.shape[0]:
             return t_ns, omega
-        if int(t_ns[0]) > self._imu_last_ns and bool((t_ns[1:] > t_ns[:-1]).all()):
-            self._imu_before_last_ns = int(t_ns[-2]) if t_ns.shape[0] > 1 else self._imu_last_ns
-            self._imu_last_ns = int(t_ns[-1])
-            self._imu_dropped_run = 0
+        if self._imu_order.in_order(t_ns):
+            self._imu_order.last_ns = int(t_ns[-1])
+            self._now = max(self._now, int(t_ns[0]))
             return t_ns, omega
+        now, kept = self._now, []
         for t, w in zip(t_ns.tolist(), omega):
-            self._add_imu(int(t), w)
+            action = self._add_imu(int(t), w)
+            if action == _UNDO_JUMP:
+                kept = [k for k in kept if k < self._imu_order.jump_at_ns]
+            if action != _DROP:
+                kept.append(int(t))
+        self._now = now  # the batch is at its first sample's place in the log, not its last
+        if kept and self._imu_order.settled:
+            self._now = max(self._now, kept[0])
         return t_ns[:0], omega[:0]
 
-    def _ordered_poses(self, poses: Iterable[Odometry]) -> list[Odometry]:
-        """`poses` (in log order) without those stamped at or before the last one kept
-        (`stats.poses_out_of_order`), as IMU samples (`_add_imu`, `RESYNC_AFTER_DROPS`): the
-        poses already buffered are pruned here when the stream goes on below them."""
-        out: list[Odometry] = []
+    def _ordered_poses(self, poses: Iterable[Odometry]) -> None:
+        """`poses` (in log order) into the buffer through `_odom_order`, as IMU samples
+        (`_add_imu`; `stats.poses_out_of_order`); the first kept one moves `_now` when settled."""
+        first: int | None = None
         for o in poses:
             t = int(o.t_ns)
-            if t <= self._odom_last_ns:
-                jumped = (self._odom_dropped_run == 0 and t > self._odom_before_last_ns
-                          and self._odom_last_ns - self._odom_before_last_ns > self.p.odometry_max_gap_ns)
-                self._odom_dropped_run += 1
-                if not jumped and self._odom_dropped_run < RESYNC_AFTER_DROPS:
-                    self.stats.poses_out_of_order += 1
-                    continue
-                while out and int(out[-1].t_ns) >= t:  # they were the outliers
-                    out.pop()
-                    self.stats.poses_out_of_order += 1
-                while self._odom and int(self._odom[-1].t_ns) >= t:
+            action = self._odom_order.step(t)
+            if action == _DROP:
+                self.stats.poses_out_of_order += 1
+                continue
+            if action == _UNDO_JUMP:
+                while self._odom and int(self._odom[-1].t_ns) >= self._odom_order.jump_at_ns:
                     self._odom.pop()
                     self.stats.poses_out_of_order += 1
-            self._odom_dropped_run = 0
-            self._odom_before_last_ns, self._odom_last_ns = self._odom_last_ns, t
-            out.append(o)
-        return out
+            self._odom.append(o)
+            first = t if first is None else min(first, t)
+        if first is not None and self._odom_order.settled:
+            self._now = max(self._now, first)
 
     def _odometry_for(self, t_end: int) -> Odometry | None:
         prev, nxt = _around(self._odom, t_end)

@@ -224,3 +224,7 @@ def test_region_points_are_moved_on_to_the_window_end_at_their_approach_speed():
 
     nan = dataclasses.replace(r, speed_m_s=float("nan"))
     assert np.array_equal(advanced_points(nan, p_c, dt), r.points_world_m)
+    # a ball about to reach the camera stays in front of it (12 m/s over 16.7 ms from 0.15 m)
+    near = dataclasses.replace(r, points_world_m=np.array([[0.0, 0.0, 0.15]]), speed_m_s=12.0)
+    moved = advanced_points(near, np.zeros(3), 0.0167)
+    assert 0.0 < moved[0, 2] < 0.15

@@ -562,20 +562,38 @@ def test_a_sample_stamped_far_ahead_costs_one_window_not_the_rest_of_the_log(bat
 
 
 @pytest.mark.parametrize("batched", [False, True])
-def test_a_clock_that_restarts_lower_is_followed_after_a_few_samples(batched):
-    """From 30 ms on the IMU's stamps restart 25 ms lower (a driver restart): after
-    `RESYNC_AFTER_DROPS` samples in a row stamped at or before the last one kept, the buffered
-    samples at or after the new stamps are taken for the outliers and removed; the stream goes on
-    from the new clock instead of being dropped to the log's end."""
-    from evproc.sync import RESYNC_AFTER_DROPS
-
+def test_a_delayed_burst_of_old_samples_is_dropped_and_nothing_else(batched):
+    """Twelve samples stamped 100 ms back, logged at 150 ms (a delayed burst): dropped, counted,
+    and no kept sample removed (a rule that followed such a burst as a clock restart removed the
+    good samples after its stamps: review)."""
     imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
     omega = np.tile([0.0, 0.0, 1.0], (imu_t.size, 1))
-    imu_t[35:] -= 25 * MS  # logged from 30 ms, stamped from 5 ms
+    imu_t[40:52] -= 100 * MS
     odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
     p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)
-
     wins, st = run(_stream_with_stamps(imu_t, omega, odo_t, p, batched), window_ns=10 * MS, imu_max_gap_ns=10 * MS)
-    kept = np.concatenate([w.imu_t_ns for w in wins])
-    assert (np.diff(np.unique(kept)) > 0).all() and kept.max() == imu_t[-1]  # the new clock is followed to its end
-    assert st.imu_samples_out_of_order >= RESYNC_AFTER_DROPS - 1
+    assert st.imu_samples_out_of_order == 12
+    # the hole the burst leaves (35-46 ms) is an IMU gap there, nowhere else
+    assert [w.imu_gap for w in wins] == [False, False, False, True, True, False]
+
+
+def test_a_stamp_far_ahead_does_not_release_windows_early():
+    """The synchroniser's notion of how far the log has come (`_now`) must not follow a gyro
+    sample stamped 10 s ahead: it did, and every window for the next 10 s was released before
+    its depth frame, pose and labels had come (review: 12 of 30 windows took an older depth
+    frame, 200 of 300 event messages lost their labels)."""
+    imu_t = np.arange(T0 - 5 * MS, T0 + 65 * MS, MS, dtype=np.int64)
+    omega = np.tile([0.0, 0.0, 1.0], (imu_t.size, 1))
+    imu_t[20] = T0 + 10_000 * MS
+    odo_t = np.arange(T0 - 10 * MS, T0 + 70 * MS, 5 * MS, dtype=np.int64)
+    p = np.stack([(odo_t - T0) * 1e-9, np.zeros(odo_t.size), np.zeros(odo_t.size)], axis=1)
+    odo_t[7] = T0 + 10_000 * MS
+    for batched in (False, True):
+        sync = Synchronizer(SyncParams(window_ns=10 * MS, imu_max_gap_ns=10 * MS))
+
+        def checked(batched=batched, sync=sync):
+            for kind, item in _stream_with_stamps(imu_t, omega, odo_t, p, batched):
+                yield kind, item
+                assert sync._now < T0 + 1_000 * MS, (batched, kind)
+
+        assert len(list(sync.windows(checked()))) == 6

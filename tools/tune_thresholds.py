@@ -103,7 +103,7 @@ def poisson_upper_rate(count: int, duration_s: float, confidence: float) -> floa
     lo, hi = 0.0, count + 1.0
     while log_cdf(hi) > log_alpha:  # widen until the bound is inside
         lo, hi = hi, 2.0 * hi
-    for _ in range(200):
+    while hi - lo > 1e-12 * hi:
         mid = 0.5 * (lo + hi)
         if log_cdf(mid) > log_alpha:
             lo = mid

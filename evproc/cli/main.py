@@ -169,6 +169,10 @@ def end_now(code: object) -> None:
     os._exit(status)
 
 
+_NO_ARGS_IS_HELP = getattr(click.exceptions, "NoArgsIsHelpError", ())
+"""click ≥ 8.2 raises it (a `UsageError`) for a group given nothing; click 8.1 shows the help itself."""
+
+
 def _main(argv: list[str] | None) -> None:
     try:
         cli.main(args=argv, prog_name="evproc", standalone_mode=False)
@@ -184,7 +188,7 @@ def _main(argv: list[str] | None) -> None:
     except _Terminated:
         click.echo("evproc: terminated", err=True)
         sys.exit(143)
-    except click.exceptions.NoArgsIsHelpError as exc:  # `evproc` alone: its help, as always
+    except _NO_ARGS_IS_HELP as exc:  # `evproc` alone: its help, as always
         exc.show()
         sys.exit(exc.exit_code)
     except click.UsageError as exc:  # one line, as the other errors: the command, the problem, where help is
