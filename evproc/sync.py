@@ -105,7 +105,8 @@ class SyncStats:
     """IMU samples stamped at or before the last one kept (a duplicate stamp, or one going back: a
     driver restart, header stamps from two clocks), dropped: the windows' sample searches and the
     compensation (mean10's last samples, integrate's interpolation) need increasing stamps; a
-    window missing them is an IMU gap as for any hole."""
+    window missing them is an IMU gap as for any hole. Also those of a jump ahead that was undone
+    (`_StampOrder`: a glitch stamped beyond the allowed gap)."""
     poses_out_of_order: int = 0
     """Poses stamped at or before the last one kept, dropped (as IMU samples: the pose at a window
     end is interpolated between the poses around it in stamp order)."""
