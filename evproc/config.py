@@ -309,6 +309,14 @@ class DepthCueConfig:
     """Regions smaller than this (depth pixels) are dropped."""
     max_regions: int = 5
     """At most this many regions per depth frame, largest first."""
+    grow_fraction: float = 0.5
+    """A region grows into the connected pixels that come closer by at least this fraction of the
+    speed asked of its seed pixels (hysteresis) and lie within `grow_depth_m` of the seeds'
+    median depth. Beyond ~12 m the minimum filter reads a ball's approach speed ~2σ low and only a
+    patch of it passed: its sphere fit was small and near. 1 = no growth."""
+    grow_depth_m: float = 0.5
+    """Depth tolerance of the growth (m), beyond 4σ of the depth noise where that is larger: two
+    obstacles one behind the other stay apart."""
 
 
 @dataclass
@@ -580,6 +588,8 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "DepthCueConfig.baseline_ms": _POSITIVE,
     "DepthCueConfig.max_regions": _AT_LEAST_ONE,
     "DepthCueConfig.min_filter_px": ("odd (a centred square) or below 2 (none)", lambda v: v < 2 or v % 2 == 1),
+    "DepthCueConfig.grow_fraction": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "DepthCueConfig.grow_depth_m": _NON_NEGATIVE,
     "ApfConfig.d_att_m": _POSITIVE,
     "ApfConfig.v_max_m_s": _POSITIVE,
     "ApfConfig.horizon_s": _NON_NEGATIVE,

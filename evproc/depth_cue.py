@@ -16,7 +16,8 @@ depth frame k against the buffered frame j closest to `baseline_ms` earlier:
    obstacle's closing speed beyond the UAV's for an obstacle coming at it;
 4. mask `s > max(min_speed, k_sigma·√2·σ_rel·z/Δt)` (depth noise `σ_rel·z` in both frames), a 3×3
    median of the margin, no `border_px` margin at the image edges, 8-connected components of at
-   least `min_area_px` pixels.
+   least `min_area_px` pixels, each grown into the connected pixels that pass `grow_fraction` of
+   that speed and lie within `grow_depth_m` of its seeds' median depth (hysteresis).
 Each region's pixels are returned as 3D points in W; `to_detection` projects them into the event
 camera at the window's end (its own pose: under fast rotation the few ms between the depth frame
 and the window end move the image by pixels) as an oriented rectangle in undistorted pixels, so it
@@ -104,6 +105,15 @@ def approach_speed(
     return speed
 
 
+def _clear_border(mask: np.ndarray, b: int) -> None:
+    """Zero the `b` pixels along each edge of `mask` (in place)."""
+    if b > 0:
+        mask[:b, :] = 0
+        mask[-b:, :] = 0
+        mask[:, :b] = 0
+        mask[:, -b:] = 0
+
+
 def approach_regions(
     current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, cfg: DepthCueConfig,
     D_depth: np.ndarray | None = None,
@@ -120,13 +130,27 @@ def approach_regions(
     margin[np.isnan(margin)] = -1e3
     mask = (cv2.medianBlur(margin, 3) > 0).view(np.uint8)
     b = cfg.border_px
-    if b > 0:
-        mask[:b, :] = 0
-        mask[-b:, :] = 0
-        mask[:, :b] = 0
-        mask[:, -b:] = 0
+    _clear_border(mask, b)
     if not cv2.countNonZero(mask):
         return []
+    seeds = mask
+    if cfg.grow_fraction < 1.0:  # hysteresis: seeds grow into the weaker pixels connected to them
+        # only seeds that are regions already (≥ min_area_px): growth enlarges regions, adds none
+        _, seed_labels, seed_stats, _ = cv2.connectedComponentsWithStats(seeds, connectivity=8, ltype=cv2.CV_32S)
+        big = seed_stats[:, cv2.CC_STAT_AREA] >= cfg.min_area_px
+        big[0] = False
+        if not big.any():
+            return []
+        seeds = big[seed_labels].view(np.uint8)
+        weak_margin = speed - need * np.float32(cfg.grow_fraction)
+        weak_margin[np.isnan(weak_margin)] = -1e3
+        weak = (cv2.medianBlur(weak_margin, 3) > 0).view(np.uint8) | seeds
+        _clear_border(weak, b)
+        _, weak_labels = cv2.connectedComponents(weak, connectivity=8, ltype=cv2.CV_32S)
+        keep = np.zeros(int(weak_labels.max()) + 1, dtype=bool)
+        keep[np.unique(weak_labels[seeds > 0])] = True
+        keep[0] = False
+        mask = keep[weak_labels].view(np.uint8)
     # Labelling costs time per pixel (300 us on the whole image): label the box that holds the
     # mask, from even offsets (the labeller's 2x2 blocks, hence its numbering, stay the same)
     bx, by, bw_all, bh_all = cv2.boundingRect(mask)
@@ -143,6 +167,13 @@ def approach_regions(
         x0, y0 = x0 + bx, y0 + by
         box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
         member &= np.isfinite(depth[box]) & np.isfinite(speed[box])
+        if mask is not seeds:  # grown pixels within grow_depth_m of the seeds' median depth
+            seed = member & (seeds[box] > 0)
+            if not seed.any():
+                continue
+            d_seed = float(np.median(depth[box][seed]))
+            tol = max(cfg.grow_depth_m, 4.0 * cfg.noise_rel * d_seed)
+            member &= seed | (np.abs(depth[box] - np.float32(d_seed)) <= tol)
         if not member.any():
             continue
         dm = depth[box][member].astype(np.float64)

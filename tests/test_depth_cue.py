@@ -4,6 +4,8 @@ gives one region at the ball with the ball's speed, in W and in the event camera
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -220,11 +222,71 @@ def test_region_points_are_moved_on_to_the_window_end_at_their_approach_speed():
     assert np.linalg.norm(after.p_world_m - ball_at(t + dt)) < 0.03
     # a region without a finite speed, or no time to cover, stays where it is
     assert np.array_equal(advanced_points(r, p_c, 0.0), r.points_world_m)
-    import dataclasses
-
     nan = dataclasses.replace(r, speed_m_s=float("nan"))
     assert np.array_equal(advanced_points(nan, p_c, dt), r.points_world_m)
     # a ball about to reach the camera stays in front of it (12 m/s over 16.7 ms from 0.15 m)
     near = dataclasses.replace(r, points_world_m=np.array([[0.0, 0.0, 0.15]]), speed_m_s=12.0)
     moved = advanced_points(near, np.zeros(3), 0.0167)
     assert 0.0 < moved[0, 2] < 0.15
+
+
+def test_a_far_ball_s_region_grows_over_its_whole_silhouette():
+    """At 14 m the older frame's minimum filter reads the ball's approach ~2σ low and the speed
+    asked is 6 m/s: only a patch of it passed (6-45 of its pixels on `ball_s101`), and the sphere
+    fit on it was small and near. The seeds now grow into the connected pixels passing half the
+    speed within 0.5 m of their depth (hysteresis): the region covers the ball's silhouette, and
+    the static scene around it still gives nothing."""
+    from evproc.config import DepthLookupConfig
+    from evproc.tracking import locate_points
+
+    def ball_far(t_s: float) -> np.ndarray:
+        return np.array([0.3, 0.0, 17.0]) + np.array([0.0, 0.0, -10.0]) * t_s
+
+    def wall(t_s, ball, seed):  # a wall at 40 m: nothing at the ball's depth behind it
+        R, p = pose(t_s)
+        c = R.T @ (ball - p)
+        depth = sphere_depth_image(K, W, H, c, 0.3, background_m=np.inf).astype(np.float32)
+        depth *= 1.0 + np.float32(0.01) * np.random.default_rng(seed).standard_normal(depth.shape, np.float32)
+        depth[~(depth <= 18.0)] = np.nan
+        return DepthPose(int(round(t_s * 1e9)), depth, R, p)
+
+    t = 0.3  # the ball 14 m from the start, the camera 0.9 m on: ~13 m ahead
+    truth_px = int(np.isfinite(wall(t, ball_far(t), 0).depth_m).sum())
+    got = {}
+    for grow in (1.0, 0.5):
+        cfg = DepthCueConfig(enabled=True, grow_fraction=grow)
+        sizes, errs = [], []
+        for seed in range(10):
+            cur, prev = wall(t, ball_far(t), seed), wall(t - 0.1, ball_far(t - 0.1), 100 + seed)
+            regions = approach_regions(cur, prev, RAYS, K, cfg)
+            assert len(regions) <= 1
+            if regions:
+                sizes.append(regions[0].points_world_m.shape[0])
+                loc = locate_points(regions[0].points_world_m, *pose(t), DepthLookupConfig())
+                errs.append(np.linalg.norm(loc.p_world_m - ball_far(t)))
+        got[grow] = (np.median(sizes) / truth_px, np.median(errs))
+    assert got[0.5][0] > 0.9 and got[0.5][0] > got[1.0][0]  # the whole silhouette, more than the seeds
+    assert got[0.5][1] < 0.03 < got[1.0][1]  # and the fit on it is right (0.041 m on the seeds alone)
+    # the static scene of the other tests still gives no region with growth on
+    cfg = DepthCueConfig(enabled=True)
+    assert cfg.grow_fraction < 1
+    for k in range(5):
+        cur, prev = render(0.1 + 0.05 * k, noise_rel=0.01, seed=k), render(0.05 * k, noise_rel=0.01, seed=100 + k)
+        assert approach_regions(cur, prev, RAYS, K, cfg) == []
+
+
+def test_growth_adds_no_region_only_enlarges_them():
+    """Seeds smaller than `min_area_px` do not grow into regions: a speck coming closer fast (3×3,
+    5 pixels after the median) inside a patch coming closer at half that speed gives no region,
+    with growth as without (seeds that grew past the minimum added false detections on the fresh
+    `static` logs)."""
+    cfg = DepthCueConfig(enabled=True)
+    cur, prev = render(0.2), render(0.1)
+    # a 6×6 patch of the wall at 15 m coming closer at ~4 m/s (half of what is asked there), with
+    # a 3×3 speck in it at ~15 m/s (5 pixels after the 3×3 median: below min_area_px)
+    cur_d = cur.depth_m.copy()
+    cur_d[60:66, 100:106] -= 0.4
+    cur_d[61:64, 101:104] -= 1.1
+    cur = DepthPose(cur.t_ns, cur_d, cur.R_world_depth, cur.p_world_depth_m)
+    for grow in (1.0, 0.5):
+        assert approach_regions(cur, prev, RAYS, K, dataclasses.replace(cfg, grow_fraction=grow)) == []
