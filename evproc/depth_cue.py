@@ -114,6 +114,41 @@ def _clear_border(mask: np.ndarray, b: int) -> None:
         mask[:, -b:] = 0
 
 
+def _grown(mask: np.ndarray, speed: np.ndarray, need: np.ndarray, cfg: DepthCueConfig, border_px: int
+           ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(grown mask, seeds) for `approach_regions`: the seeds are the components of `mask` of at
+    least `min_area_px` (growth enlarges regions, adds none); they grow into the 8-connected
+    pixels whose speed passes `grow_fraction` of `need` (3×3 median, as the seeds), within a window
+    of the seeds' box and as much again around it (at least 8 px: labelling costs time per
+    pixel). None when no seed is large enough. The depth tolerance is applied per region."""
+    h, w = mask.shape
+    sx, sy, sw, sh = cv2.boundingRect(mask)
+    _, seed_labels, seed_stats, _ = cv2.connectedComponentsWithStats(
+        np.ascontiguousarray(mask[sy:sy + sh, sx:sx + sw]), connectivity=8, ltype=cv2.CV_32S)
+    big = seed_stats[:, cv2.CC_STAT_AREA] >= cfg.min_area_px
+    big[0] = False
+    if not big.any():
+        return None
+    seeds = np.zeros_like(mask)
+    seeds[sy:sy + sh, sx:sx + sw] = big[seed_labels]
+    gx, gy, gw, gh = cv2.boundingRect(seeds)
+    m = max(8, gw, gh)
+    x0, y0, x1, y1 = max(gx - m, 0), max(gy - m, 0), min(gx + gw + m, w), min(gy + gh + m, h)
+    weak_margin = speed[y0:y1, x0:x1] - need[y0:y1, x0:x1] * np.float32(cfg.grow_fraction)
+    weak_margin[np.isnan(weak_margin)] = -1e3
+    weak = np.zeros_like(mask)
+    weak[y0:y1, x0:x1] = (cv2.medianBlur(weak_margin, 3) > 0).view(np.uint8) | seeds[y0:y1, x0:x1]
+    _clear_border(weak, border_px)
+    _, labels = cv2.connectedComponents(np.ascontiguousarray(weak[y0:y1, x0:x1]), connectivity=8,
+                                        ltype=cv2.CV_32S)
+    keep = np.zeros(int(labels.max()) + 1, dtype=bool)
+    keep[np.unique(labels[seeds[y0:y1, x0:x1] > 0])] = True
+    keep[0] = False
+    grown = np.zeros_like(mask)
+    grown[y0:y1, x0:x1] = keep[labels]
+    return grown, seeds
+
+
 def approach_regions(
     current: DepthPose, previous: DepthPose, rays: np.ndarray, K_depth: np.ndarray, cfg: DepthCueConfig,
     D_depth: np.ndarray | None = None,
@@ -135,22 +170,10 @@ def approach_regions(
         return []
     seeds = mask
     if cfg.grow_fraction < 1.0:  # hysteresis: seeds grow into the weaker pixels connected to them
-        # only seeds that are regions already (≥ min_area_px): growth enlarges regions, adds none
-        _, seed_labels, seed_stats, _ = cv2.connectedComponentsWithStats(seeds, connectivity=8, ltype=cv2.CV_32S)
-        big = seed_stats[:, cv2.CC_STAT_AREA] >= cfg.min_area_px
-        big[0] = False
-        if not big.any():
+        grown = _grown(mask, speed, need, cfg, b)
+        if grown is None:
             return []
-        seeds = big[seed_labels].view(np.uint8)
-        weak_margin = speed - need * np.float32(cfg.grow_fraction)
-        weak_margin[np.isnan(weak_margin)] = -1e3
-        weak = (cv2.medianBlur(weak_margin, 3) > 0).view(np.uint8) | seeds
-        _clear_border(weak, b)
-        _, weak_labels = cv2.connectedComponents(weak, connectivity=8, ltype=cv2.CV_32S)
-        keep = np.zeros(int(weak_labels.max()) + 1, dtype=bool)
-        keep[np.unique(weak_labels[seeds > 0])] = True
-        keep[0] = False
-        mask = keep[weak_labels].view(np.uint8)
+        mask, seeds = grown
     # Labelling costs time per pixel (300 us on the whole image): label the box that holds the
     # mask, from even offsets (the labeller's 2x2 blocks, hence its numbering, stay the same)
     bx, by, bw_all, bh_all = cv2.boundingRect(mask)
