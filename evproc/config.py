@@ -316,7 +316,8 @@ class DepthCueConfig:
     patch of it passed: its sphere fit was small and near. 1 = no growth."""
     grow_depth_m: float = 0.5
     """Depth tolerance of the growth (m), beyond 4σ of the depth noise where that is larger: two
-    obstacles one behind the other stay apart."""
+    obstacles one behind the other stay apart, also when a slower mover joins them in the image
+    (two at the same depth joined so become one region)."""
 
 
 @dataclass

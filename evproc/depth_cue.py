@@ -114,13 +114,16 @@ def _clear_border(mask: np.ndarray, b: int) -> None:
         mask[:, -b:] = 0
 
 
-def _grown(mask: np.ndarray, speed: np.ndarray, need: np.ndarray, cfg: DepthCueConfig, border_px: int
-           ) -> tuple[np.ndarray, np.ndarray] | None:
+def _grown(mask: np.ndarray, speed: np.ndarray, need: np.ndarray, depth: np.ndarray, cfg: DepthCueConfig,
+           border_px: int) -> tuple[np.ndarray, np.ndarray] | None:
     """(grown mask, seeds) for `approach_regions`: the seeds are the components of `mask` of at
     least `min_area_px` (growth enlarges regions, adds none); they grow into the 8-connected
     pixels whose speed passes `grow_fraction` of `need` (3×3 median, as the seeds), within a window
     of the seeds' box and as much again around it (at least 8 px: labelling costs time per
-    pixel). None when no seed is large enough. The depth tolerance is applied per region."""
+    pixel). A grown component that joins seeds more than the depth tolerance apart (two obstacles
+    bridged by a slower mover) keeps those seeds alone; seeds of one obstacle at one depth (a large
+    one seen in patches) grow together. None when no seed is large enough. The depth tolerance
+    on the grown pixels is applied per region."""
     h, w = mask.shape
     sx, sy, sw, sh = cv2.boundingRect(mask)
     _, seed_labels, seed_stats, _ = cv2.connectedComponentsWithStats(
@@ -129,23 +132,37 @@ def _grown(mask: np.ndarray, speed: np.ndarray, need: np.ndarray, cfg: DepthCueC
     big[0] = False
     if not big.any():
         return None
-    seeds = np.zeros_like(mask)
-    seeds[sy:sy + sh, sx:sx + sw] = big[seed_labels]
+    seed_id = np.zeros(mask.shape, dtype=np.int32)  # each seed's own label, 0 elsewhere
+    seed_id[sy:sy + sh, sx:sx + sw] = np.where(big[seed_labels], seed_labels, 0)
+    seeds = (seed_id > 0).view(np.uint8)
     gx, gy, gw, gh = cv2.boundingRect(seeds)
     m = max(8, gw, gh)
     x0, y0, x1, y1 = max(gx - m, 0), max(gy - m, 0), min(gx + gw + m, w), min(gy + gh + m, h)
-    weak_margin = speed[y0:y1, x0:x1] - need[y0:y1, x0:x1] * np.float32(cfg.grow_fraction)
+    # the median on a crop one pixel larger where the image allows, so its edge is the image's
+    px0, py0, px1, py1 = max(x0 - 1, 0), max(y0 - 1, 0), min(x1 + 1, w), min(y1 + 1, h)
+    weak_margin = speed[py0:py1, px0:px1] - need[py0:py1, px0:px1] * np.float32(cfg.grow_fraction)
     weak_margin[np.isnan(weak_margin)] = -1e3
+    weak_med = cv2.medianBlur(weak_margin, 3)[y0 - py0:y1 - py0, x0 - px0:x1 - px0] > 0
     weak = np.zeros_like(mask)
-    weak[y0:y1, x0:x1] = (cv2.medianBlur(weak_margin, 3) > 0).view(np.uint8) | seeds[y0:y1, x0:x1]
+    weak[y0:y1, x0:x1] = weak_med.view(np.uint8) | seeds[y0:y1, x0:x1]
     _clear_border(weak, border_px)
     _, labels = cv2.connectedComponents(np.ascontiguousarray(weak[y0:y1, x0:x1]), connectivity=8,
                                         ltype=cv2.CV_32S)
+    sid = seed_id[y0:y1, x0:x1]
+    on = sid > 0
+    pairs = np.unique(np.stack([labels[on], sid[on]]), axis=1)  # (grown component, seed) pairs
     keep = np.zeros(int(labels.max()) + 1, dtype=bool)
-    keep[np.unique(labels[seeds[y0:y1, x0:x1] > 0])] = True
+    keep[pairs[0]] = True
+    several = np.flatnonzero(np.bincount(pairs[0], minlength=keep.shape[0]) > 1)
+    if several.size:
+        win_depth = depth[y0:y1, x0:x1]
+        for c in several:
+            d_seeds = [float(np.nanmedian(win_depth[sid == k])) for k in pairs[1][pairs[0] == c]]
+            tol = max(cfg.grow_depth_m, 4.0 * cfg.noise_rel * min(d_seeds))
+            keep[c] = max(d_seeds) - min(d_seeds) <= tol
     keep[0] = False
     grown = np.zeros_like(mask)
-    grown[y0:y1, x0:x1] = keep[labels]
+    grown[y0:y1, x0:x1] = (keep[labels] | on).view(np.uint8)
     return grown, seeds
 
 
@@ -170,7 +187,7 @@ def approach_regions(
         return []
     seeds = mask
     if cfg.grow_fraction < 1.0:  # hysteresis: seeds grow into the weaker pixels connected to them
-        grown = _grown(mask, speed, need, cfg, b)
+        grown = _grown(mask, speed, need, depth, cfg, b)
         if grown is None:
             return []
         mask, seeds = grown
@@ -203,8 +220,11 @@ def approach_regions(
         ray = np.asarray(rays).reshape(h, w, 3)[box][member].astype(np.float64)
         pts = (ray * dm[:, None]) @ current.R_world_depth.T + current.p_world_depth_m
         out.append(ApproachRegion(pts, float(np.median(dm)), float(np.median(speed[box][member])), dt_s))
-        if len(out) >= cfg.max_regions:
+        if mask is seeds and len(out) >= cfg.max_regions:
             break
+    if mask is not seeds:  # grown: ordered and cut by the sizes after the depth tolerance
+        out = sorted((r for r in out if r.points_world_m.shape[0] >= cfg.min_area_px),
+                     key=lambda r: -r.points_world_m.shape[0])[:cfg.max_regions]
     return out
 
 

@@ -290,3 +290,38 @@ def test_growth_adds_no_region_only_enlarges_them():
     cur = DepthPose(cur.t_ns, cur_d, cur.R_world_depth, cur.p_world_depth_m)
     for grow in (1.0, 0.5):
         assert approach_regions(cur, prev, RAYS, K, dataclasses.replace(cfg, grow_fraction=grow)) == []
+
+
+def test_growth_keeps_two_obstacles_bridged_by_a_slower_mover_apart():
+    """Two obstacles coming closer fast, 1.3 m apart in depth, joined in the image by a strip
+    coming closer at half the speed asked: growth merged them into one region between them
+    (review: n 192, median depth 12.6 m for 11.7 and 13.6). A grown component holding several
+    seeds now keeps its seeds alone: two regions, each at its own depth, as without growth."""
+    cur, prev = render(0.2), render(0.1)
+    d = cur.depth_m.copy()
+    d[55:65, 80:90] -= 2.5  # A: ~25 m/s
+    d[55:65, 130:140] -= 1.2  # B: ~12 m/s, 1.3 m behind A
+    d[58:62, 90:130] -= 0.45  # the bridge: ~4.5 m/s, above half the ~6.4 m/s asked, below all of it
+    cur = DepthPose(cur.t_ns, d, cur.R_world_depth, cur.p_world_depth_m)
+    got = {}
+    for grow in (1.0, 0.5):
+        regions = approach_regions(cur, prev, RAYS, K, DepthCueConfig(enabled=True, grow_fraction=grow))
+        got[grow] = sorted(round(r.depth_m, 1) for r in regions)
+    assert len(got[1.0]) == 2 and got[0.5] == got[1.0]
+
+
+def test_grown_regions_are_ordered_and_cut_by_their_size_after_the_depth_tolerance():
+    """A small seed touching a large slower patch 2 m behind it grows over the patch, then the
+    depth tolerance takes the patch off again: it was still ordered (and cut by `max_regions`) by
+    its grown size, before another, larger region (review: sizes [14, 36], and with one region
+    allowed the 36-pixel one was dropped)."""
+    cur, prev = render(0.2), render(0.1)
+    d = cur.depth_m.copy()
+    d[40:70, 40:75] -= 0.45  # a large patch coming closer at ~4.5 m/s: half the speed asked, not all
+    d[52:56, 75:79] -= 2.5  # a 4x4 seed (~25 m/s) touching it, 2 m nearer
+    d[100:108, 150:158] -= 1.5  # an 8x8 seed (~15 m/s) elsewhere
+    cur = DepthPose(cur.t_ns, d, cur.R_world_depth, cur.p_world_depth_m)
+    for max_regions in (5, 1):
+        cfg = DepthCueConfig(enabled=True, max_regions=max_regions)
+        sizes = [r.points_world_m.shape[0] for r in approach_regions(cur, prev, RAYS, K, cfg)]
+        assert sizes == sorted(sizes, reverse=True) and sizes[0] == 36, (max_regions, sizes)
