@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Iterable, Iterator
 import dataclasses
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -428,32 +428,30 @@ class Synchronizer:
                 self.stats.imu_samples_not_finite += 1
             else:
                 self._add_imu(int(item.t_ns), omega)
-        elif kind == "imu_batch":  # at its first sample's place in the log: `_ordered_imu` moves `_now`
+        elif kind == "imu_batch":  # at its first sample's place in the log: `_add_imu_batch` moves `_now`
             self._imu_frame = item.frame_id
             t_imu, omega = item.t_ns, np.asarray(item.omega_imu, dtype=np.float64)
             finite = np.isfinite(omega).all(axis=1)
             if not finite.all():
                 self.stats.imu_samples_not_finite += int(np.count_nonzero(~finite))
                 t_imu, omega = t_imu[finite], omega[finite]
-            t_imu, omega = self._ordered_imu(t_imu, omega)
-            self._imu.extend(t_imu, omega)
+            self._add_imu_batch(t_imu, omega)
         elif kind == "odometry_batch":  # as the IMU batch
             self._seen_odometry = True
             finite = all(bool(np.isfinite(a).all()) for a in (item.p_world_m, item.R_world_body,
                                                                item.v_world_m_s, item.omega_body))
-            t = item.t_ns
-            if finite and self._odom_order.in_order(t):
-                self._odom.extend(item.samples())  # (the usual case: all finite, in order)
-                self._odom_order.last_ns = int(t[-1])
-                self._now = max(self._now, int(t[0]))
+            if finite and self._odom_order.in_order(item.t_ns):  # the usual case: all at once
+                self._odom.extend(item.samples())
+                self._odom_order.last_ns = int(item.t_ns[-1])
+                self._now = max(self._now, int(item.t_ns[0]))
             else:
-                self._ordered_poses(self._finite_poses(item.samples()))
+                self._add_poses(self._finite_poses(item.samples()))
         elif kind == "depth":
             self._now = max(self._now, int(item.t_ns))
             self._depth.append(item)
         elif kind == "odometry":
             self._seen_odometry = True
-            self._ordered_poses(self._finite_poses([item]))
+            self._add_poses(self._finite_poses([item]))
         elif kind == "segments":
             self._segments.append(item)
         elif kind == "obstacles":
@@ -708,10 +706,10 @@ class Synchronizer:
             out.append(o)
         return out
 
-    def _add_imu(self, t: int, omega: np.ndarray) -> int:
+    def _add_imu(self, t: int, omega: np.ndarray, move_now: bool = True) -> int:
         """One finite IMU sample through `_imu_order` (dropped ones counted in
         `stats.imu_samples_out_of_order`, an undone jump's too); a kept one moves `_now` when the
-        order is settled. → `_imu_order.step`'s action."""
+        order is settled (and `move_now`). → `_imu_order.step`'s action."""
         action = self._imu_order.step(t)
         if action == _DROP:
             self.stats.imu_samples_out_of_order += 1
@@ -719,33 +717,32 @@ class Synchronizer:
         if action == _UNDO_JUMP:
             self.stats.imu_samples_out_of_order += self._imu.drop_from(self._imu_order.jump_at_ns)
         self._imu.append(t, omega)
-        if self._imu_order.settled:
+        if move_now and self._imu_order.settled:
             self._now = max(self._now, t)
         return action
 
-    def _ordered_imu(self, t_ns: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A batch's IMU samples (in log order) to extend the buffer with: all of them when
-        `_imu_order.in_order` (the usual case; `_now` moves to the first); else they go one by one
-        (`_add_imu`) and none is left to extend with."""
+    def _add_imu_batch(self, t_ns: np.ndarray, omega: np.ndarray) -> None:
+        """A batch's finite IMU samples (in log order): all at once when `_imu_order.in_order`
+        (the usual case), else one by one (`_add_imu`). `_now` moves to its first kept sample:
+        the batch is at that sample's place in the log."""
         if not t_ns.shape[0]:
-            return t_ns, omega
+            return
         if self._imu_order.in_order(t_ns):
+            self._imu.extend(t_ns, omega)
             self._imu_order.last_ns = int(t_ns[-1])
             self._now = max(self._now, int(t_ns[0]))
-            return t_ns, omega
-        now, kept = self._now, []
+            return
+        kept: list[int] = []
         for t, w in zip(t_ns.tolist(), omega):
-            action = self._add_imu(int(t), w)
+            action = self._add_imu(int(t), w, move_now=False)
             if action == _UNDO_JUMP:
                 kept = [k for k in kept if k < self._imu_order.jump_at_ns]
             if action != _DROP:
                 kept.append(int(t))
-        self._now = now  # the batch is at its first sample's place in the log, not its last
         if kept and self._imu_order.settled:
             self._now = max(self._now, kept[0])
-        return t_ns[:0], omega[:0]
 
-    def _ordered_poses(self, poses: Iterable[Odometry]) -> None:
+    def _add_poses(self, poses: Iterable[Odometry]) -> None:
         """`poses` (in log order) into the buffer through `_odom_order`, as IMU samples
         (`_add_imu`; `stats.poses_out_of_order`); the first kept one moves `_now` when settled."""
         first: int | None = None
