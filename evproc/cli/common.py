@@ -59,6 +59,17 @@ def with_io_options(cfg_io: IoConfig, given: IoConfig) -> IoConfig:
     return io
 
 
+def run_config_yaml(cfg: Any, used: Any, methods: tuple[str, ...]) -> str:
+    """A run's `config.yaml`: `cfg` with the compensation section the pipeline `used` (resolved),
+    but the `methods` asked for: a log without IMU runs `none` alone, which must not be pinned
+    for a rerun on another log."""
+    import dataclasses
+
+    from evproc.config import dump_yaml
+
+    return dump_yaml(dataclasses.replace(cfg, compensation=dataclasses.replace(used, methods=tuple(methods))))
+
+
 def read_report(log: Any) -> list[str]:
     """Lines saying what the reader dropped, repaired or could not read (empty when nothing)."""
     st = log.stats

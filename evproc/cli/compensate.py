@@ -16,7 +16,16 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text, with_io_options
+from evproc.cli.common import (
+    Outcome,
+    RunOutput,
+    io_config_from,
+    io_options,
+    run_config_yaml,
+    shared_note,
+    window_text,
+    with_io_options,
+)
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -157,11 +166,9 @@ class _CompensateOutput(RunOutput):
         """Write the tables, config and summary, move the folder into place; → the summary.
         `shared_by`: runs that shared this one's read of the log (`SharedPass`)."""
         import csv
-        import dataclasses
         import json
 
         from evproc.compensation import density_table, density_table_markdown
-        from evproc.config import dump_yaml
 
         def write() -> dict[str, Any]:
             methods, tmp = self.methods, self.tmp
@@ -178,9 +185,7 @@ class _CompensateOutput(RunOutput):
                        f"{', static-scene events only' if c.static_only else ''}; gains relative to linear.\n\n")
             self.md = density_table_markdown(table, methods) if table else "(no windows)\n"
             (tmp / "density_table.md").write_text(caption + self.md)
-            # the methods as asked (a log without IMU runs `none` alone: its config.yaml must not pin that)
-            compensation = dataclasses.replace(pipe.cfg, methods=tuple(self.cfg.compensation.methods))
-            (tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=compensation)))
+            (tmp / "config.yaml").write_text(run_config_yaml(self.cfg, pipe.cfg, self.cfg.compensation.methods))
             summary = pipe.summary()
             summary["elapsed_s"] = round(elapsed_s, 3)
             summary["events_per_s"] = round(pipe.stats.events / elapsed_s) if elapsed_s > 0 else None

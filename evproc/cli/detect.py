@@ -17,7 +17,16 @@ from typing import Any
 
 import click
 
-from evproc.cli.common import Outcome, RunOutput, io_config_from, io_options, shared_note, window_text, with_io_options
+from evproc.cli.common import (
+    Outcome,
+    RunOutput,
+    io_config_from,
+    io_options,
+    run_config_yaml,
+    shared_note,
+    window_text,
+    with_io_options,
+)
 from evproc.errors import UsageError
 
 METHOD_NAMES = ("none", "linear", "nonlinear", "rigid")
@@ -133,7 +142,7 @@ class _DetectOutput(RunOutput):
         super().__init__(log_path, out, force, {"detections.csv": DETECTION_COLUMNS, "tracks.csv": TRACK_COLUMNS},
                          dirs=("tracks",))
         self.cfg = cfg
-        self.method = method  # as asked: a log without IMU runs `none`, which its config.yaml must not pin
+        self.method = method  # as asked (`run_config_yaml`)
         self.tum = _TumWriter(self.tmp / "tracks")
         self.track_rows = 0
 
@@ -154,15 +163,11 @@ class _DetectOutput(RunOutput):
     def finish(self, L: Any, pipe: Any, elapsed_s: float, shared_by: int = 1) -> dict[str, Any]:
         """Write config, metrics and summary, move the folder into place; → the summary (with
         `metrics`). `shared_by`: runs that shared this one's read of the log (`SharedPass`)."""
-        import dataclasses
         import json
-
-        from evproc.config import dump_yaml
 
         def write() -> dict[str, Any]:
             self.tum.close()
-            compensation = dataclasses.replace(pipe.cfg, methods=(self.method,))
-            (self.tmp / "config.yaml").write_text(dump_yaml(dataclasses.replace(self.cfg, compensation=compensation)))
+            (self.tmp / "config.yaml").write_text(run_config_yaml(self.cfg, pipe.cfg, (self.method,)))
             metrics = pipe.metrics()
             if metrics is not None:
                 (self.tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
