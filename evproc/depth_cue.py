@@ -76,32 +76,41 @@ def approach_speed(
         raise UsageError(f"depth cue: the older frame ({previous.t_ns} ns) must precede the current one "
                          f"({current.t_ns} ns)")
     h, w = current.depth_m.shape
-    d = current.depth_m.astype(np.float32, copy=True)
-    d[~(d > 0)] = np.nan
+    d = current.depth_m.astype(np.float32, copy=False)
     R = previous.R_world_depth.T @ current.R_world_depth
     t = previous.R_world_depth.T @ (current.p_world_depth_m - previous.p_world_depth_m)
-    # P_j = d·(R ray) + t, per axis on H×W images (one cv2.transform for R ray)
-    Rray = cv2.transform(np.asarray(rays, dtype=np.float32).reshape(h, w, 3), R.astype(np.float32))
-    X = Rray[..., 0] * d + np.float32(t[0])
-    Y = Rray[..., 1] * d + np.float32(t[1])
-    Z = Rray[..., 2] * d + np.float32(t[2])
+    distorted = D_depth is not None and bool(np.any(np.asarray(D_depth) != 0))
+    K = np.asarray(K_depth, dtype=np.float64)
+    # P_j = d·(R ray) + t, projected: (u·z, v·z, z) = d·(M ray) + c with M = K R, c = K t (rectified;
+    # distorted: M = R, c = t, normalised coordinates). One cv2.transform, then contiguous planes
+    # (strided (H, W, 3) arithmetic cost four times the rest)
+    M, c = (R, t) if distorted else (K @ R, K @ t)
+    u, v, Z = cv2.split(cv2.transform(np.asarray(rays, dtype=np.float32).reshape(h, w, 3), M.astype(np.float32)))
+    for plane, offset in ((u, c[0]), (v, c[1]), (Z, c[2])):
+        plane *= d
+        plane += np.float32(offset)
     with np.errstate(invalid="ignore", divide="ignore"):
-        inv_z = np.float32(1.0) / Z
-        xn, yn = X * inv_z, Y * inv_z
-    if D_depth is not None and np.any(np.asarray(D_depth) != 0):  # raw pixels of a distorted image
-        xn, yn = distort_normalized(xn, yn, D_depth)
-    u = (xn * np.float32(K_depth[0, 0]) + np.float32(K_depth[0, 2])).astype(np.float32, copy=False)
-    v = (yn * np.float32(K_depth[1, 1]) + np.float32(K_depth[1, 2])).astype(np.float32, copy=False)
+        inv_z = np.reciprocal(Z)
+    u *= inv_z
+    v *= inv_z
+    if distorted:  # raw pixels of a distorted image
+        xn, yn = distort_normalized(u, v, D_depth)
+        u = (xn * np.float32(K[0, 0]) + np.float32(K[0, 2])).astype(np.float32, copy=False)
+        v = (yn * np.float32(K[1, 1]) + np.float32(K[1, 2])).astype(np.float32, copy=False)
     prev = previous.depth_m.astype(np.float32, copy=True)
     prev[~(prev > 0)] = np.inf  # invalid: no prediction there (NaN after the subtraction)
     if min_filter_px >= 2:
         prev = cv2.erode(prev, np.ones((min_filter_px, min_filter_px), np.uint8))
-    u[~np.isfinite(u)] = -1.0  # NaN depth: off the image (points behind the camera: masked below)
-    v[~np.isfinite(v)] = -1.0
-    sampled = cv2.remap(prev, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                        borderValue=float("nan"))
-    speed = (sampled - Z) * np.float32(1.0 / dt_s)
-    speed[~np.isfinite(speed) | ~(Z > 0)] = np.nan  # inf (no depth there), NaN depth
+    # non-finite coordinates (NaN depth, z = 0) sample the border: NaN (tests.test_depth_cue)
+    speed = cv2.remap(prev, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                      borderValue=float("nan"))
+    speed -= Z
+    speed *= np.float32(1.0 / dt_s)
+    with np.errstate(invalid="ignore"):
+        bad = ~(d > 0)  # invalid depth (≤ 0, NaN)
+        bad |= ~(Z > 0)  # behind the camera
+        bad |= np.isinf(speed)  # no depth there in the older frame
+    speed[bad] = np.nan
     return speed
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -325,3 +326,14 @@ def test_grown_regions_are_ordered_and_cut_by_their_size_after_the_depth_toleran
         cfg = DepthCueConfig(enabled=True, max_regions=max_regions)
         sizes = [r.points_world_m.shape[0] for r in approach_regions(cur, prev, RAYS, K, cfg)]
         assert sizes == sorted(sizes, reverse=True) and sizes[0] == 36, (max_regions, sizes)
+
+
+def test_remap_samples_the_border_at_non_finite_and_huge_coordinates():
+    """`approach_speed` passes NaN/inf map coordinates (NaN depth, z = 0) to `cv2.remap` as they
+    are: OpenCV must sample the border (NaN) there, never a pixel of the image."""
+    src = np.arange(20, dtype=np.float32).reshape(4, 5)
+    u = np.array([[np.nan, np.inf, -np.inf, 1e30, -1e30, 2.0, 2.0]], dtype=np.float32)
+    v = np.array([[1.0, 1.0, 1.0, 1.0, 1.0, np.nan, 1.0]], dtype=np.float32)
+    out = cv2.remap(src, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    assert np.isnan(out[0, :6]).all()
+    assert out[0, 6] == src[1, 2]
