@@ -462,6 +462,8 @@ def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[s
         lines.append(f"{sy['imu_samples_out_of_order']} IMU samples with a duplicate or backward stamp dropped")
     if sy.get("poses_out_of_order"):
         lines.append(f"{sy['poses_out_of_order']} poses with a duplicate or backward stamp dropped")
+    if sy.get("depth_frames_out_of_order"):
+        lines.append(f"{sy['depth_frames_out_of_order']} depth frames with a duplicate or backward stamp dropped")
     if sy["chunks_missing_labels"]:
         lines.append(f"{sy['chunks_missing_labels']} event messages had no labels message (events unlabelled)")
     if summary["segments_from"] == "imu":

@@ -110,6 +110,10 @@ class SyncStats:
     poses_out_of_order: int = 0
     """Poses stamped at or before the last one kept, dropped (as IMU samples: the pose at a window
     end is interpolated between the poses around it in stamp order)."""
+    depth_frames_out_of_order: int = 0
+    """Depth frames stamped at or before the last one kept, dropped (as IMU samples; the allowed
+    gap is `lookahead_ns`): a frame stamped far ahead released windows early, and one far back
+    at the buffer's front kept the frames after it from being pruned."""
     max_buffered_items: int = 0
     """Peak number of buffered items (event parts, IMU samples, frames, poses, pending windows)."""
 
@@ -186,7 +190,7 @@ _KEEP, _DROP, _UNDO_JUMP = 0, 1, 2
 
 
 class _StampOrder:
-    """Stamps of one stream (IMU samples or poses, ns) must increase: `step(t)` says whether to
+    """Stamps of one stream (IMU samples, poses or depth frames, ns) must increase: `step(t)` says whether to
     keep a sample (`_KEEP`), drop it (`_DROP`: at or before the last one kept), or keep it after
     undoing an unconfirmed jump (`_UNDO_JUMP`: remove the samples stamped at or after
     `jump_at_ns`, then keep it). `settled`: no unconfirmed jump, so the last stamp may count as
@@ -372,6 +376,7 @@ class Synchronizer:
         self._imu_order = _StampOrder(self.p.imu_max_gap_ns)
         self._imu_frame: str | None = None
         self._depth: deque[DepthFrame] = deque()
+        self._depth_order = _StampOrder(self.p.lookahead_ns)
         self._odom: deque[Odometry] = deque()
         self._odom_order = _StampOrder(self.p.odometry_max_gap_ns)
         self._seen_odometry = False
@@ -447,8 +452,7 @@ class Synchronizer:
             else:
                 self._add_poses(self._finite_poses(item.samples()))
         elif kind == "depth":
-            self._now = max(self._now, int(item.t_ns))
-            self._depth.append(item)
+            self._add_depth(item)
         elif kind == "odometry":
             self._seen_odometry = True
             self._add_poses(self._finite_poses([item]))
@@ -741,6 +745,22 @@ class Synchronizer:
                 kept.append(int(t))
         if kept and self._imu_order.settled:
             self._now = max(self._now, kept[0])
+
+    def _add_depth(self, frame: DepthFrame) -> None:
+        """A depth frame through `_depth_order`, as an IMU sample (`_add_imu`;
+        `stats.depth_frames_out_of_order`); a kept one moves `_now` when settled."""
+        t = int(frame.t_ns)
+        action = self._depth_order.step(t)
+        if action == _DROP:
+            self.stats.depth_frames_out_of_order += 1
+            return
+        if action == _UNDO_JUMP:
+            while self._depth and int(self._depth[-1].t_ns) >= self._depth_order.jump_at_ns:
+                self._depth.pop()
+                self.stats.depth_frames_out_of_order += 1
+        self._depth.append(frame)
+        if self._depth_order.settled:
+            self._now = max(self._now, t)
 
     def _add_poses(self, poses: Iterable[Odometry]) -> None:
         """`poses` (in log order) into the buffer through `_odom_order`, as IMU samples

@@ -597,3 +597,38 @@ def test_a_stamp_far_ahead_does_not_release_windows_early():
                 assert sync._now < T0 + 1_000 * MS, (batched, kind)
 
         assert len(list(sync.windows(checked()))) == 6
+
+
+def test_depth_frames_out_of_order_or_stamped_far_ahead_are_dropped():
+    """Depth frames moved `_now` with their own stamps and were kept in log order: one stamped
+    10 s ahead released every pending window at once (before its own depth frame had come) and,
+    stuck at the buffer's front, kept every later frame from being pruned; a duplicate or
+    backward stamp was a candidate for the nearest frame. Now depth frames go through the same
+    stamp rule as IMU samples and poses: dropped, counted, and the windows take the nearest good
+    frame."""
+    glitch = {8: T0 + 10_000 * MS, 15: T0 + 14 * 10 * MS + 5 * MS, 20: T0 + 16 * 10 * MS + 5 * MS}
+
+    def stream(glitched, sync):
+        rng = np.random.default_rng(12)
+        for k in range(30):  # events 0..300 ms, a depth frame 5 ms into each 10 ms
+            yield "events", EventChunk(T0 + (k + 1) * 10 * MS, "dvs", 240, 180,
+                                       random_events(rng, T0 + k * 10 * MS, T0 + (k + 1) * 10 * MS, 50))
+            t = glitch.get(k, T0 + k * 10 * MS + 5 * MS) if glitched else T0 + k * 10 * MS + 5 * MS
+            yield "depth", DepthFrame(t, "d", np.full((2, 2), float(k), np.float32))
+            assert sync._now < T0 + 1_000 * MS
+
+    clean = Synchronizer(SyncParams(window_ns=10 * MS))
+    ref = list(clean.windows(stream(False, clean)))
+    sync = Synchronizer(SyncParams(window_ns=10 * MS))
+    wins = list(sync.windows(stream(True, sync)))
+    assert len(wins) == len(ref) == 30
+    good = [T0 + k * 10 * MS + 5 * MS for k in range(30) if k not in glitch]
+    for w in wins:
+        near = [t for t in good if abs(t - w.t_end_ns) <= 25 * MS]
+        want = min(near, key=lambda t: (abs(t - w.t_end_ns), t)) if near else None
+        got = None if w.depth is None else w.depth.t_ns
+        assert got == want, w.index
+        assert w.depth is None or float(w.depth.depth_m[0, 0]) == (w.depth.t_ns - T0 - 5 * MS) // (10 * MS)
+    assert sync.stats.depth_frames_out_of_order == 3
+    assert clean.stats.depth_frames_out_of_order == 0
+    assert sync.stats.max_buffered_items <= clean.stats.max_buffered_items + 2
