@@ -107,6 +107,7 @@ def run_one(args: tuple[str, str, str, list[str]]) -> dict[str, Any]:
         "first_range": m.get("first_detection_range_m"),
         "warning_s": max(warn) if warn else None,
         "tracks": pipe.stats.tracks_born, "cpu_s": cpu, "wall_s": wall, "duration_s": duration_s,
+        "scored_s": m.get("duration_s"),
     }
 
 

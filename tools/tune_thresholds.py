@@ -73,13 +73,14 @@ def figures_of(ball: Sequence[Mapping[str, Any]], static: Sequence[Mapping[str, 
     `ball_matched` (sum over the ball logs), `ball_false_per_s` (mean over them),
     `static_false_per_s` (the largest over the static logs) and `static_false_bound_per_s` (the
     largest over them of `poisson_upper_rate` at `confidence`, from each log's false detections,
-    detections − matched, and its duration). ValueError naming the log when a run has no false
-    detection rate (a log without ground truth)."""
+    detections − matched, and the duration of its scored windows, `scored_s`, the one
+    `false_per_s` divides by). ValueError naming the log when a run has no false detection rate
+    (a log without ground truth)."""
     for r in [*ball, *static]:
         if r["object"].get("false_per_s") is None:
             raise ValueError(f"{r['log']}: no false detection rate (a log without ground truth labels?)")
     bounds = [poisson_upper_rate(int(r["object"]["detections"]) - int(r["object"]["matched"]),
-                                 float(r["duration_s"]), confidence) for r in static]
+                                 float(r["scored_s"]), confidence) for r in static]
     return {"ball_matched": float(sum(r["object"].get("matched", 0) for r in ball)),
             "ball_false_per_s": sum(r["object"]["false_per_s"] for r in ball) / len(ball),
             "static_false_per_s": max(r["object"]["false_per_s"] for r in static),

@@ -88,7 +88,7 @@ def test_the_static_bound_decides_feasibility(tune):
     """A 10 s static log with 1 false detection passes at 0.5/s (bound 0.47), with 2 not (0.63),
     though 0.2/s is under 0.5: the count of one short log is a noisy measure of the rate."""
     def run(log, detections, matched, duration_s=10.0):
-        return {"log": log, "duration_s": duration_s,
+        return {"log": log, "duration_s": duration_s, "scored_s": duration_s,
                 "object": {"detections": detections, "matched": matched, "false_per_s": (detections - matched) / duration_s}}
 
     one, two = (("b", 0.0),), (("b", 1.0),)
@@ -102,13 +102,18 @@ def test_the_static_bound_decides_feasibility(tune):
 
 def test_figures_of(tune):
     def run(log, matched, fps, detections=None):
-        return {"log": log, "duration_s": 10.0,
+        return {"log": log, "duration_s": 10.0, "scored_s": 10.0,
                 "object": {"matched": matched, "false_per_s": fps,
                            "detections": matched + round(fps * 10) if detections is None else detections}}
 
     f = tune.figures_of([run("b1", 10, 0.2), run("b2", 4, 0.6)], [run("s1", 0, 0.3), run("s2", 0, 0.7)])
     assert f == pytest.approx({"ball_matched": 14, "ball_false_per_s": 0.4, "static_false_per_s": 0.7,
                                "static_false_bound_per_s": tune.poisson_upper_rate(7, 10.0, 0.95)})
+    # the bound divides by the scored windows' duration, as `false_per_s` does, not by the log's span
+    s = {"log": "s4", "duration_s": 12.0, "scored_s": 8.0, "object": {"matched": 0, "detections": 4,
+                                                                       "false_per_s": 0.5}}
+    assert tune.figures_of([run("b1", 1, 0.0)], [s])["static_false_bound_per_s"] == pytest.approx(
+        tune.poisson_upper_rate(4, 8.0, 0.95))
     with pytest.raises(ValueError, match="s3: no false detection rate"):
         tune.figures_of([run("b1", 1, 0.0)], [{"log": "s3", "object": {}}])
 
