@@ -499,6 +499,9 @@ class DetectionStats:
     """Windows that went through detection (compensated ones)."""
     windows_without_pose: int = 0
     """Windows without an interpolated pose: no 3D, the tracks coast."""
+    windows_without_uav_velocity: int = 0
+    """Windows with a pose but no UAV velocity (one pose without a twist, extrapolated; a
+    non-finite twist): no collision test there (a hovering UAV was assumed before)."""
     windows_without_depth: int = 0
     """Windows without a registered depth frame: no 3D, the tracks coast."""
     windows_scored: int = 0
@@ -713,7 +716,8 @@ class DetectionPipeline:
             if odo is not None:
                 R_wc, p_wc = self._camera_pose(odo)
                 p_uav = odo.p_world_m
-                v_uav = odo.v_world_m_s if odo.v_world_m_s is not None else np.zeros(3)
+                v_uav = odo.v_world_m_s  # None: no collision test (not a hovering UAV)
+                st.windows_without_uav_velocity += v_uav is None
             else:  # no pose: no 3D, the tracks coast, no collision test
                 R_wc, p_wc, p_uav, v_uav = np.eye(3), None, None, None
                 st.windows_without_pose += self.has_pose

@@ -437,7 +437,8 @@ class Tracker:
 
     Each `update` predicts every track to the window time, associates detections by gated global
     nearest neighbour (Mahalanobis gate `gate_chi2` and distance gate `gate_max_m`, confirmed tracks
-    first, then smallest distance), updates, starts a tentative track per unused detection,
+    first, then the smallest d² + ln|S|, the negative log-likelihood of the pair up to a constant:
+    by d² alone an uncertain track, a coasting or new one, took a nearby track's detection), updates, starts a tentative track per unused detection,
     confirms after `birth_hits` hits (ids 1, 2, … in confirmation order) and drops tentative
     tracks after `tentative_max_misses` and confirmed ones after `death_misses` consecutive misses.
     """
@@ -491,13 +492,15 @@ class Tracker:
         pairs = []
         S_invs = []
         for i, tr in enumerate(self._tracks):
-            S_inv = np.linalg.inv(tr.P[:3, :3] + self._R)  # H P Hᵀ + R
+            S = tr.P[:3, :3] + self._R  # H P Hᵀ + R
+            S_inv = np.linalg.inv(S)
             S_invs.append(S_inv)
+            log_det_S = float(np.linalg.slogdet(S)[1])
             for j, (z, _) in enumerate(meas):
                 y = z - tr.x[:3]
                 d2 = float(y @ S_inv @ y)
                 if d2 <= cfg.gate_chi2 and float(np.linalg.norm(y)) <= cfg.gate_max_m:
-                    pairs.append((tr.track_id is None, d2, i, j))
+                    pairs.append((tr.track_id is None, d2 + log_det_S, i, j))
         pairs.sort()
         track_det: dict[int, int] = {}
         used: set[int] = set()
@@ -688,7 +691,7 @@ class Perception:
         the undistorted grid, or a function returning it (called only when there are detections:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
-        in W for the collision test (None: no pose in this window, so no test: t* and the miss
+        in W for the collision test (None: no pose, or no velocity, in this window, so no test: t* and the miss
         distance NaN, no flag; the origin of W stood in for the UAV before). `extra`: detections
         found elsewhere (the depth-motion cue's) with their 3D (`locate_points`), appended to the
         event detections for merging and tracking.

@@ -205,6 +205,40 @@ def test_windows_without_a_pose_have_no_collision_test(ball_log):
     assert pipe.stats.windows_without_pose == 3
 
 
+def test_windows_with_a_pose_but_no_uav_velocity_have_no_collision_test(ball_log):
+    """A pose without a velocity (one PoseStamped sample extrapolated, a non-finite twist dropped)
+    was tested as a hovering UAV (velocity 0): a UAV flying at 5 m/s at a slow ball 4 m ahead got
+    t* 3.00 s, miss 2.50 m, no flag, for 0.73 s, 0 m, a flag (review). Now there is no test there
+    (t* and the miss NaN, no flag) and it is counted; the tracks and their 3D are kept."""
+    import math
+
+    with open_log(ball_log) as L:
+        pipe = DetectionPipeline(L, CompensationConfig(read_ahead_process=False), DetectionConfig(), "nonlinear")
+        inner = pipe.compensation
+
+        class NoVelocity:  # the last three windows' poses lose their velocity
+            def __getattr__(self, name):
+                return getattr(inner, name)
+
+            def __iter__(self):
+                for res in inner:
+                    w = res.window
+                    if w.index >= N_WIN - 3:
+                        w = dataclasses.replace(w, odometry=dataclasses.replace(w.odometry, v_world_m_s=None))
+                        res = dataclasses.replace(res, window=w)
+                    yield res
+
+        pipe.compensation = NoVelocity()
+        results = list(pipe)
+    before, late = results[N_WIN - 4].perception, [r.perception for r in results[N_WIN - 3:]]
+    assert before.tracks and all(math.isfinite(c.t_closest_s) for c in before.collisions)
+    for o in late:
+        assert o.tracks and any(loc is not None for loc in o.located)
+        assert all(math.isnan(c.t_closest_s) and math.isnan(c.miss_distance_m) and not c.collision
+                   for c in o.collisions)
+    assert pipe.stats.windows_without_uav_velocity == 3 and pipe.stats.windows_without_pose == 0
+
+
 def test_depth_is_registered_only_for_detection_when_the_method_does_not_use_it(ball_log):
     with open_log(ball_log) as L:
         s = build_setup(L, CompensationConfig(methods=("nonlinear",)), with_depth=True, odometry=True,

@@ -321,6 +321,24 @@ def test_gating_and_two_targets():
         tr.update(50 * MS, [])
 
 
+def test_an_uncertain_track_does_not_take_a_well_tracked_ones_detection():
+    """Two static obstacles 0.6 m apart: A tracked for 20 windows, B confirmed two windows before
+    and missed once. The one detection of the next window lies 0.25 m from A and 0.35 m from B.
+    Ranked by d² alone, B (its larger S makes every detection near in σ: d² 1.44 against A's 2.31)
+    took it and jumped to x = 0.34 while A missed (review); by d² + ln|S| A takes it."""
+    tr = Tracker(TrackerConfig())
+    A, B = np.array([0.0, 5.0, 1.0]), np.array([0.6, 5.0, 1.0])
+    for k in range(20):
+        states = tr.update(k * 10 * MS, [(A, 0.2)] + ([(B, 0.2)] if k >= 18 else []))
+    ids = {round(float(s.position_m[0]), 1): s.track_id for s in states}
+    tr.update(20 * 10 * MS, [(A, 0.2)])
+    states = {s.track_id: s for s in tr.update(21 * 10 * MS, [(A + np.array([0.25, 0.0, 0.0]), 0.2)])}
+    a, b = states[ids[0.0]], states[ids[0.6]]
+    assert a.misses == 0 and a.detection_index == 0
+    assert b.misses == 2 and b.detection_index is None
+    assert b.position_m[0] == pytest.approx(0.6, abs=0.05)
+
+
 def test_collision_prediction_analytic():
     cfg = CollisionConfig(uav_radius_m=0.3, margin_m=0.3, horizon_s=3.0)
     # UAV along +y at 3 m/s, ball 20 m ahead at 0.5 m lateral offset coming at 10 m/s

@@ -207,6 +207,8 @@ def _report_lines(log_path: Path, cfg: Any, pipe: Any, summary: dict[str, Any], 
                      "(no 3D there, tracks coasted)")
     if st.windows_without_pose:
         lines.append(f"{st.windows_without_pose} windows had no pose (no 3D there)")
+    if st.windows_without_uav_velocity:
+        lines.append(f"{st.windows_without_uav_velocity} windows had no UAV velocity (no collision test there)")
     if st.events_unlabelled:
         lines.append(f"{st.events_unlabelled} events had no label message (not scored)")
     lines += reader_lines
