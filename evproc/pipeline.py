@@ -38,7 +38,7 @@ from evproc.errors import InputError, StreamMissingError, UsageError
 from evproc.geometry import norm, plumb_bob, row_norms, so3_exp
 from evproc.metrics import GroundTruthScorer, WindowScore
 from evproc.reader_process import EarlyReader, can_fork, read_ahead
-from evproc.sync import Synchronizer, SyncParams, Window
+from evproc.sync import DEPTH_MAX_AHEAD_NS, Synchronizer, SyncParams, Window
 from evproc.tracking import (
     Located,
     Perception,
@@ -462,8 +462,11 @@ def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[s
         lines.append(f"{sy['imu_samples_out_of_order']} IMU samples with a duplicate or backward stamp dropped")
     if sy.get("poses_out_of_order"):
         lines.append(f"{sy['poses_out_of_order']} poses with a duplicate or backward stamp dropped")
-    if sy.get("depth_frames_out_of_order"):
-        lines.append(f"{sy['depth_frames_out_of_order']} depth frames with a duplicate or backward stamp dropped")
+    if sy.get("depth_frames_duplicate"):
+        lines.append(f"{sy['depth_frames_duplicate']} depth frames with a duplicate stamp dropped")
+    if sy.get("depth_frames_far_ahead"):
+        lines.append(f"{sy['depth_frames_far_ahead']} depth frames stamped over "
+                     f"{DEPTH_MAX_AHEAD_NS * 1e-9:g} s ahead of the events, IMU and poses dropped (another clock?)")
     if sy["chunks_missing_labels"]:
         lines.append(f"{sy['chunks_missing_labels']} event messages had no labels message (events unlabelled)")
     if summary["segments_from"] == "imu":

@@ -17,9 +17,10 @@ message boundaries. The reference time of a window is `t_end_ns` (SPEC §4).
 
 from __future__ import annotations
 
+import bisect
+import dataclasses
 import logging
 from collections import deque
-import dataclasses
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -110,10 +111,13 @@ class SyncStats:
     poses_out_of_order: int = 0
     """Poses stamped at or before the last one kept, dropped (as IMU samples: the pose at a window
     end is interpolated between the poses around it in stamp order)."""
-    depth_frames_out_of_order: int = 0
-    """Depth frames stamped at or before the last one kept, dropped (as IMU samples; the allowed
-    gap is `lookahead_ns`): a frame stamped far ahead released windows early, and one far back
-    at the buffer's front kept the frames after it from being pruned."""
+    depth_frames_duplicate: int = 0
+    """Depth frames with the stamp of one already buffered, dropped. A frame logged late is kept,
+    in its place by stamp."""
+    depth_frames_far_ahead: int = 0
+    """Depth frames stamped more than `DEPTH_MAX_AHEAD_NS` beyond the log's progress (events, IMU,
+    poses), dropped: a glitch, or another clock than theirs (such frames match no window, and
+    they stayed in the buffer, which then grew with the log)."""
     max_buffered_items: int = 0
     """Peak number of buffered items (event parts, IMU samples, frames, poses, pending windows)."""
 
@@ -188,9 +192,17 @@ takes the jump for a glitch (one stamp, or a short burst, far in the future) and
 
 _KEEP, _DROP, _UNDO_JUMP = 0, 1, 2
 
+_NEVER = -(2**62)
+"""`Synchronizer._now` before any stamp has moved it."""
+
+DEPTH_MAX_AHEAD_NS = 1_000_000_000
+"""A depth frame stamped more than this beyond the log's progress is dropped (`SyncStats.
+depth_frames_far_ahead`); depth frames logged up to this much before the events of their time
+(a driver's latency) are kept."""
+
 
 class _StampOrder:
-    """Stamps of one stream (IMU samples, poses or depth frames, ns) must increase: `step(t)` says whether to
+    """Stamps of one stream (IMU samples or poses, ns) must increase: `step(t)` says whether to
     keep a sample (`_KEEP`), drop it (`_DROP`: at or before the last one kept), or keep it after
     undoing an unconfirmed jump (`_UNDO_JUMP`: remove the samples stamped at or after
     `jump_at_ns`, then keep it). `settled`: no unconfirmed jump, so the last stamp may count as
@@ -367,7 +379,7 @@ class Synchronizer:
 
     def _reset(self) -> None:
         self.stats = SyncStats()
-        self._now = -(2**62)
+        self._now = _NEVER
         self._t0: int | None = None
         self._next_index = 0
         self._open: _Open | None = None
@@ -376,7 +388,6 @@ class Synchronizer:
         self._imu_order = _StampOrder(self.p.imu_max_gap_ns)
         self._imu_frame: str | None = None
         self._depth: deque[DepthFrame] = deque()
-        self._depth_order = _StampOrder(self.p.lookahead_ns)
         self._odom: deque[Odometry] = deque()
         self._odom_order = _StampOrder(self.p.odometry_max_gap_ns)
         self._seen_odometry = False
@@ -747,20 +758,36 @@ class Synchronizer:
             self._now = max(self._now, kept[0])
 
     def _add_depth(self, frame: DepthFrame) -> None:
-        """A depth frame through `_depth_order`, as an IMU sample (`_add_imu`;
-        `stats.depth_frames_out_of_order`); a kept one moves `_now` when settled."""
+        """A depth frame into the buffer, kept in stamp order (`stats.depth_frames_duplicate`,
+        `depth_frames_far_ahead`). Depth stamps do not move `_now`: one stamped far ahead released
+        every pending window at once, and a camera's frame period (up to 170 ms at 6 Hz) is no
+        allowed gap to judge its jumps by."""
         t = int(frame.t_ns)
-        action = self._depth_order.step(t)
-        if action == _DROP:
-            self.stats.depth_frames_out_of_order += 1
+        self._drop_depth_far_ahead()
+        if self._now != _NEVER and t > self._now + DEPTH_MAX_AHEAD_NS:
+            self.stats.depth_frames_far_ahead += 1
             return
-        if action == _UNDO_JUMP:
-            while self._depth and int(self._depth[-1].t_ns) >= self._depth_order.jump_at_ns:
-                self._depth.pop()
-                self.stats.depth_frames_out_of_order += 1
-        self._depth.append(frame)
-        if self._depth_order.settled:
-            self._now = max(self._now, t)
+        buf = self._depth
+        if buf and t <= int(buf[-1].t_ns):  # logged late: into its place; a duplicate stamp: dropped
+            stamps = [int(d.t_ns) for d in buf]
+            k = bisect.bisect_left(stamps, t)
+            if k < len(stamps) and stamps[k] == t:
+                self.stats.depth_frames_duplicate += 1
+                return
+            buf.insert(k, frame)
+            return
+        buf.append(frame)
+
+    def _drop_depth_far_ahead(self) -> None:
+        """Drop the buffered depth frames (the latest ones: the buffer is in stamp order) stamped
+        more than `DEPTH_MAX_AHEAD_NS` beyond `_now`: those that came before the log's progress
+        was known (a first frame stamped far ahead)."""
+        if self._now == _NEVER:
+            return
+        limit = self._now + DEPTH_MAX_AHEAD_NS
+        while self._depth and int(self._depth[-1].t_ns) > limit:
+            self._depth.pop()
+            self.stats.depth_frames_far_ahead += 1
 
     def _add_poses(self, poses: Iterable[Odometry]) -> None:
         """`poses` (in log order) into the buffer through `_odom_order`, as IMU samples
@@ -822,6 +849,7 @@ class Synchronizer:
         t_imu, _ = self._imu.arrays()
         later = t_imu[h:] >= start  # drop from the front while the sample h on is before `start`
         self._imu.drop_first(int(later.argmax()) if later.any() else later.shape[0])
+        self._drop_depth_far_ahead()
         while self._depth and self._depth[0].t_ns < end - self.p.depth_max_dt_ns:
             self._depth.popleft()
         # odometry: with `depth_pose` also back to the oldest depth frame a window may take

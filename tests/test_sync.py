@@ -599,36 +599,83 @@ def test_a_stamp_far_ahead_does_not_release_windows_early():
         assert len(list(sync.windows(checked()))) == 6
 
 
-def test_depth_frames_out_of_order_or_stamped_far_ahead_are_dropped():
-    """Depth frames moved `_now` with their own stamps and were kept in log order: one stamped
-    10 s ahead released every pending window at once (before its own depth frame had come) and,
-    stuck at the buffer's front, kept every later frame from being pruned; a duplicate or
-    backward stamp was a candidate for the nearest frame. Now depth frames go through the same
-    stamp rule as IMU samples and poses: dropped, counted, and the windows take the nearest good
-    frame."""
-    glitch = {8: T0 + 10_000 * MS, 15: T0 + 14 * 10 * MS + 5 * MS, 20: T0 + 16 * 10 * MS + 5 * MS}
+def _depth_stream(sync, stamps, *, n_win=30, order=None, depth_first=False):
+    """Events 0..`n_win`·10 ms in 10 ms messages; depth frame k (value k) stamped `stamps[k]`,
+    logged after the events message covering its true time `T0 + 5 ms + k·period` (`order`: log
+    order of the frames; `depth_first`: frame 0 before any event). Checks that `_now` never
+    runs 1 s ahead of the events."""
+    rng = np.random.default_rng(12)
+    frames = list(range(len(stamps))) if order is None else order
+    true_t = {k: T0 + 5 * MS + k * ((n_win * 10 * MS) // len(stamps)) for k in frames}
+    if depth_first:
+        yield "depth", DepthFrame(stamps[frames[0]], "d", np.full((2, 2), float(frames[0]), np.float32))
+        frames = frames[1:]
+    for w in range(n_win):
+        yield "events", EventChunk(T0 + (w + 1) * 10 * MS, "dvs", 240, 180,
+                                   random_events(rng, T0 + w * 10 * MS, T0 + (w + 1) * 10 * MS, 50))
+        for k in [k for k in frames if T0 + w * 10 * MS <= true_t[k] < T0 + (w + 1) * 10 * MS]:
+            yield "depth", DepthFrame(stamps[k], "d", np.full((2, 2), float(k), np.float32))
+        assert sync._now < T0 + 1_000 * MS
 
-    def stream(glitched, sync):
-        rng = np.random.default_rng(12)
-        for k in range(30):  # events 0..300 ms, a depth frame 5 ms into each 10 ms
-            yield "events", EventChunk(T0 + (k + 1) * 10 * MS, "dvs", 240, 180,
-                                       random_events(rng, T0 + k * 10 * MS, T0 + (k + 1) * 10 * MS, 50))
-            t = glitch.get(k, T0 + k * 10 * MS + 5 * MS) if glitched else T0 + k * 10 * MS + 5 * MS
-            yield "depth", DepthFrame(t, "d", np.full((2, 2), float(k), np.float32))
-            assert sync._now < T0 + 1_000 * MS
 
-    clean = Synchronizer(SyncParams(window_ns=10 * MS))
-    ref = list(clean.windows(stream(False, clean)))
-    sync = Synchronizer(SyncParams(window_ns=10 * MS))
-    wins = list(sync.windows(stream(True, sync)))
-    assert len(wins) == len(ref) == 30
-    good = [T0 + k * 10 * MS + 5 * MS for k in range(30) if k not in glitch]
+def _check_nearest(wins, good):
+    """Each window took the nearest of the `good` stamps within 25 ms (ties: the earlier)."""
     for w in wins:
         near = [t for t in good if abs(t - w.t_end_ns) <= 25 * MS]
         want = min(near, key=lambda t: (abs(t - w.t_end_ns), t)) if near else None
-        got = None if w.depth is None else w.depth.t_ns
-        assert got == want, w.index
-        assert w.depth is None or float(w.depth.depth_m[0, 0]) == (w.depth.t_ns - T0 - 5 * MS) // (10 * MS)
-    assert sync.stats.depth_frames_out_of_order == 3
-    assert clean.stats.depth_frames_out_of_order == 0
+        assert (None if w.depth is None else w.depth.t_ns) == want, w.index
+
+
+def test_depth_frames_stamped_far_ahead_or_twice_are_dropped_late_ones_kept():
+    """Depth frames moved `_now` with their own stamps: one stamped 10 s ahead released every
+    pending window at once (before its own depth frame had come) and, stuck at the buffer's front,
+    kept every later frame from being pruned. Now depth stamps do not move `_now`; a frame stamped
+    over 1 s ahead of the log is dropped, one with a buffered frame's stamp too, and one logged
+    late (three frames after its time) is kept in its place."""
+    true = [T0 + 5 * MS + k * 10 * MS for k in range(30)]
+    stamps = list(true)
+    stamps[8] = T0 + 10_000 * MS  # far ahead
+    stamps[15] = true[14]  # a duplicate
+    order = [k for k in range(30) if k != 20]
+    order.insert(order.index(23) + 1, 20)  # frame 20 logged after frame 23
+    clean = Synchronizer(SyncParams(window_ns=10 * MS))
+    ref = list(clean.windows(_depth_stream(clean, true)))
+    sync = Synchronizer(SyncParams(window_ns=10 * MS))
+    wins = list(sync.windows(_depth_stream(sync, stamps, order=order)))
+    assert len(wins) == len(ref) == 30
+    _check_nearest(wins, [t for k, t in enumerate(true) if k not in (8, 15)])
+    assert all(w.depth is None or float(w.depth.depth_m[0, 0]) == (w.depth.t_ns - T0 - 5 * MS) // (10 * MS)
+               for w in wins)
+    assert (sync.stats.depth_frames_far_ahead, sync.stats.depth_frames_duplicate) == (1, 1)
+    assert (clean.stats.depth_frames_far_ahead, clean.stats.depth_frames_duplicate) == (0, 0)
     assert sync.stats.max_buffered_items <= clean.stats.max_buffered_items + 2
+
+
+@pytest.mark.parametrize("period_ms", [1000 / 15, 1000 / 6])
+def test_a_bad_first_depth_frame_or_one_of_a_slow_camera_costs_no_good_frame(period_ms):
+    """A first frame stamped 10 s ahead (logged before any event, so before the log's progress
+    is known), and one in the middle of a 15 or 6 Hz stream: a rule judging jumps by a fixed gap
+    (50 ms, under these frame periods) kept the glitch and dropped every good frame after it
+    (review: 59 of 60 at 30 Hz). Now only the two glitches go."""
+    n = int(600 / period_ms)  # 60 windows: 9 or 3 frames
+    true = [T0 + 5 * MS + k * ((600 * MS) // n) for k in range(n)]
+    stamps = list(true)
+    stamps[0] = stamps[n // 2] = T0 + 10_000 * MS
+    sync = Synchronizer(SyncParams(window_ns=10 * MS))
+    wins = list(sync.windows(_depth_stream(sync, stamps, n_win=60, depth_first=True)))
+    assert len(wins) == 60
+    _check_nearest(wins, [t for k, t in enumerate(true) if k not in (0, n // 2)])
+    assert sync.stats.depth_frames_far_ahead == 2 and sync.stats.depth_frames_duplicate == 0
+
+
+def test_depth_on_a_clock_far_ahead_is_dropped_not_buffered():
+    """Depth stamped on another clock, 100 s ahead of the events: the first frame released every
+    window at once (99 of 100 event messages lost their labels, review) and no frame was ever
+    pruned (the buffer grew with the log). Now each is dropped and counted, and the buffer stays
+    small; the windows have no depth, as they must."""
+    true = [T0 + 5 * MS + k * 10 * MS for k in range(30)]
+    sync = Synchronizer(SyncParams(window_ns=10 * MS))
+    wins = list(sync.windows(_depth_stream(sync, [t + 100_000 * MS for t in true])))
+    assert len(wins) == 30 and all(w.depth is None for w in wins)
+    assert sync.stats.depth_frames_far_ahead == 30
+    assert sync.stats.max_buffered_items < 15
