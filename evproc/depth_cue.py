@@ -89,10 +89,10 @@ def approach_speed(
     for plane, offset in ((u, c[0]), (v, c[1]), (Z, c[2])):
         plane *= d
         plane += np.float32(offset)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # z = 0: inf, then 0·inf: NaN (off the image)
         inv_z = np.reciprocal(Z)
-    u *= inv_z
-    v *= inv_z
+        u *= inv_z
+        v *= inv_z
     if distorted:  # raw pixels of a distorted image
         xn, yn = distort_normalized(u, v, D_depth)
         u = (xn * np.float32(K[0, 0]) + np.float32(K[0, 2])).astype(np.float32, copy=False)

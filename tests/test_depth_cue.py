@@ -337,3 +337,19 @@ def test_remap_samples_the_border_at_non_finite_and_huge_coordinates():
     out = cv2.remap(src, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
     assert np.isnan(out[0, :6]).all()
     assert out[0, 6] == src[1, 2]
+
+
+def test_approach_speed_warns_of_nothing_at_zero_depth_with_the_camera_still():
+    """Zero depth (the usual invalid code) with two identical poses gives z = 0 exactly, hence
+    0·inf in the projection: NaN there, silently (a RuntimeWarning reached the user: review)."""
+    import warnings
+
+    cur = render(0.2)
+    zero = cur.depth_m.copy()
+    zero[10:20, 10:20] = 0.0
+    a = DepthPose(cur.t_ns - 100_000_000, zero, cur.R_world_depth, cur.p_world_depth_m)
+    b = DepthPose(cur.t_ns, zero, cur.R_world_depth, cur.p_world_depth_m)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = approach_speed(b, a, RAYS.astype(np.float32), K, 5)
+    assert np.isnan(s[10:20, 10:20]).all()
