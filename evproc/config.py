@@ -63,6 +63,10 @@ class SimConfig:
     """Depth frame rate (Hz)."""
     depth_noise_rel: float = 0.01
     """Depth noise std relative to the depth (0.01 = 1 %)."""
+    depth_noise_quad_per_m: float = 0.0
+    """Plus this times the depth in the relative std (1/m): σ = rel·z + quad·z², as a stereo
+    camera's, whose error grows with z² (RealSense D435, 848×480: subpixel 0.08 px / (f 424 px ·
+    B 0.05 m) ≈ 0.0038 /m). 0: SPEC §7's ±1 % alone."""
     depth_min_m: float = 0.5
     """Depth below this is invalid (NaN), m."""
     depth_max_m: float = 18.0
@@ -299,6 +303,9 @@ class DepthCueConfig:
     """... and by at least k_sigma standard deviations of the two frames' depth noise."""
     noise_rel: float = 0.01
     """Depth noise standard deviation relative to the depth (0.01 = 1 %)."""
+    noise_quad_per_m: float = 0.0
+    """Plus this times the depth (1/m): σ(z) = noise_rel·z + noise_quad_per_m·z², a stereo
+    camera's z² growth (`SimConfig.depth_noise_quad_per_m`). 0: relative noise alone."""
     min_filter_px: int = 5
     """Side of the minimum filter on the older frame (px): tolerates this much mapping error at
     depth edges (3 px: 6.9 false detections/s on the training log static seed 13, from the edges
@@ -549,6 +556,7 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "SimConfig.events_period_s": _POSITIVE,
     "SimConfig.imu_rate_hz": _POSITIVE,
     "SimConfig.depth_rate_hz": _POSITIVE,
+    "SimConfig.depth_noise_quad_per_m": _NON_NEGATIVE,
     "CompensationConfig.window_ms": _POSITIVE,
     "CompensationConfig.depth_max_dt_ms": _NON_NEGATIVE,
     "CompensationConfig.imu_max_gap_ms": _POSITIVE,
@@ -591,6 +599,8 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "DepthCueConfig.min_filter_px": ("odd (a centred square) or below 2 (none)", lambda v: v < 2 or v % 2 == 1),
     "DepthCueConfig.grow_fraction": ("in (0, 1]", lambda v: 0 < v <= 1),
     "DepthCueConfig.grow_depth_m": _NON_NEGATIVE,
+    "DepthCueConfig.noise_rel": _NON_NEGATIVE,
+    "DepthCueConfig.noise_quad_per_m": _NON_NEGATIVE,
     "ApfConfig.d_att_m": _POSITIVE,
     "ApfConfig.v_max_m_s": _POSITIVE,
     "ApfConfig.horizon_s": _NON_NEGATIVE,

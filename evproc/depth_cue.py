@@ -14,7 +14,8 @@ depth frame k against the buffered frame j closest to `baseline_ms` earlier:
    disoccluded background then reads nearer, never farther);
 3. approach speed `s = (D_j^min(u_j) − z(P_j)) / Δt` (m/s): ≈ 0 (or < 0) for the static scene, the
    obstacle's closing speed beyond the UAV's for an obstacle coming at it;
-4. mask `s > max(min_speed, k_sigma·√2·σ_rel·z/Δt)` (depth noise `σ_rel·z` in both frames), a 3×3
+4. mask `s > max(min_speed, k_sigma·√2·σ(z)/Δt)` (depth noise `σ(z) = σ_rel·z + q·z²` in both
+   frames, q = `noise_quad_per_m`, 0 by default; a stereo camera's grows with z²), a 3×3
    median of the margin, no `border_px` margin at the image edges, 8-connected components of at
    least `min_area_px` pixels, each grown into the connected pixels that pass `grow_fraction` of
    that speed and lie within `grow_depth_m` of its seeds' median depth (hysteresis).
@@ -31,6 +32,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -114,6 +116,14 @@ def approach_speed(
     return speed
 
 
+def depth_sigma_m(cfg: DepthCueConfig, depth_m: Any) -> Any:
+    """The depth noise's standard deviation (m) at `depth_m` (m; a float or a float32 array):
+    `noise_rel·z + noise_quad_per_m·z²`."""
+    if cfg.noise_quad_per_m > 0:
+        return depth_m * (np.float32(cfg.noise_rel) + np.float32(cfg.noise_quad_per_m) * depth_m)
+    return cfg.noise_rel * depth_m
+
+
 def _clear_border(mask: np.ndarray, b: int) -> None:
     """Zero the `b` pixels along each edge of `mask` (in place)."""
     if b > 0:
@@ -167,7 +177,7 @@ def _grown(mask: np.ndarray, speed: np.ndarray, need: np.ndarray, depth: np.ndar
         win_depth = depth[y0:y1, x0:x1]
         for c in several:
             d_seeds = [float(np.nanmedian(win_depth[sid == k])) for k in pairs[1][pairs[0] == c]]
-            tol = max(cfg.grow_depth_m, 4.0 * cfg.noise_rel * min(d_seeds))
+            tol = max(cfg.grow_depth_m, 4.0 * depth_sigma_m(cfg, min(d_seeds)))
             keep[c] = max(d_seeds) - min(d_seeds) <= tol
     keep[0] = False
     grown = np.zeros_like(mask)
@@ -185,7 +195,11 @@ def approach_regions(
     speed = approach_speed(current, previous, rays, K_depth, cfg.min_filter_px, D_depth)
     dt_s = (current.t_ns - previous.t_ns) * 1e-9
     depth = current.depth_m
-    need = depth * np.float32(cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel / dt_s)
+    scale = np.float32(cfg.k_sigma * np.sqrt(2.0) / dt_s)
+    if cfg.noise_quad_per_m > 0:
+        need = depth_sigma_m(cfg, depth) * scale
+    else:
+        need = depth * np.float32(cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel / dt_s)
     np.maximum(need, np.float32(cfg.min_speed_m_s), out=need)
     margin = speed - need
     margin[np.isnan(margin)] = -1e3
@@ -221,7 +235,7 @@ def approach_regions(
             if not seed.any():
                 continue
             d_seed = float(np.median(depth[box][seed]))
-            tol = max(cfg.grow_depth_m, 4.0 * cfg.noise_rel * d_seed)
+            tol = max(cfg.grow_depth_m, 4.0 * depth_sigma_m(cfg, d_seed))
             member &= seed | (np.abs(depth[box] - np.float32(d_seed)) <= tol)
         if not member.any():
             continue

@@ -29,8 +29,9 @@ def pose(t_s: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def render(t_s: float, ball_world: np.ndarray | None = None, radius: float = 0.3,
-           noise_rel: float = 0.0, seed: int = 0) -> DepthPose:
-    """z-depth of a wall at z = 15 m and a floor at y = 1.2 m (W), optionally a ball, with noise."""
+           noise_rel: float = 0.0, seed: int = 0, noise_quad: float = 0.0) -> DepthPose:
+    """z-depth of a wall at z = 15 m and a floor at y = 1.2 m (W), optionally a ball, with noise
+    (std `noise_rel·z + noise_quad·z²`)."""
     R, p = pose(t_s)
     dirs = RAYS @ R.T  # ray directions in W; the ray parameter is the camera z-depth
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -43,8 +44,9 @@ def render(t_s: float, ball_world: np.ndarray | None = None, radius: float = 0.3
         ball = sphere_depth_image(K, W, H, c, radius, background_m=np.inf)
         depth = np.minimum(depth, ball)
     depth = depth.astype(np.float32)
-    if noise_rel:
-        depth *= 1.0 + np.float32(noise_rel) * np.random.default_rng(seed).standard_normal(depth.shape, np.float32)
+    if noise_rel or noise_quad:
+        rel = np.float32(noise_rel) + np.float32(noise_quad) * np.where(np.isfinite(depth), depth, 0)
+        depth *= 1.0 + rel * np.random.default_rng(seed).standard_normal(depth.shape, np.float32)
     depth[~(depth <= 18.0)] = np.nan
     return DepthPose(int(round(t_s * 1e9)), depth, R, p)
 
@@ -353,3 +355,22 @@ def test_approach_speed_warns_of_nothing_at_zero_depth_with_the_camera_still():
         warnings.simplefilter("error")
         s = approach_speed(b, a, RAYS.astype(np.float32), K, 5)
     assert np.isnan(s[10:20, 10:20]).all()
+
+
+def test_stereo_depth_noise_needs_its_z2_model():
+    """A stereo camera's depth error grows with z² (D435-like: 0.2 % + 0.0038 /m·z, 5.9 % at the
+    15 m wall). Without the minimum filter (whose bias hides noise, and slows the ball: 7.7 m/s
+    read for 13), the relative model alone (1 %) takes the wall's noise for approach; with
+    `noise_quad_per_m` set to the camera's, only the ball (about 5 m, closing at 13 m/s) passes."""
+    from evproc.depth_cue import depth_sigma_m
+
+    noisy = dict(noise_rel=0.002, noise_quad=0.0038)
+    cur = render(0.3, ball_at(0.3), seed=1, **noisy)
+    prev = render(0.2, ball_at(0.2), seed=2, **noisy)
+    rel_only = approach_regions(cur, prev, RAYS, K, DepthCueConfig(enabled=True, min_filter_px=1))
+    assert sum(r.depth_m > 12.0 for r in rel_only) >= 2  # the wall's noise
+    cfg = DepthCueConfig(enabled=True, min_filter_px=1, noise_rel=0.002, noise_quad_per_m=0.0038)
+    assert depth_sigma_m(cfg, 10.0) == pytest.approx(0.002 * 10 + 0.0038 * 100)
+    found = approach_regions(cur, prev, RAYS, K, cfg)
+    assert len(found) == 1 and 4.5 < found[0].depth_m < 5.5
+    assert found[0].speed_m_s == pytest.approx(13.0, abs=2.0)

@@ -167,7 +167,13 @@ class _Streams:
         p, R = self.traj.pose(np.array([t_ns * 1e-9]))
         R_wc, p_wc = _camera_pose(R[0], p[0], DEPTH_CAM_T_BASE_M)
         depth = self.depth_renderer.render(t_ns * 1e-9, R_wc, p_wc, intensity=False).depth_m.astype(np.float32)
-        depth = depth * (1.0 + np.float32(cfg.depth_noise_rel) * self.depth_rng.standard_normal(depth.shape, np.float32))
+        noise = self.depth_rng.standard_normal(depth.shape, np.float32)
+        if cfg.depth_noise_quad_per_m > 0:  # σ = rel·z + quad·z² (a stereo camera's)
+            with np.errstate(invalid="ignore"):  # (no surface: inf)
+                rel = np.float32(cfg.depth_noise_rel) + np.float32(cfg.depth_noise_quad_per_m) * depth
+            depth = depth * (1.0 + rel * noise)
+        else:
+            depth = depth * (1.0 + np.float32(cfg.depth_noise_rel) * noise)
         depth[~((depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m))] = np.nan
         return DepthFrame(int(self.t_base_ns + t_ns), cam.frame_id, depth.reshape(cam.height, cam.width))
 

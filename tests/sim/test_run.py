@@ -266,3 +266,30 @@ def test_band_processes_start_with_sigterm_and_sigint_blocked(monkeypatch) -> No
     n_bands = run.N_BANDS
     assert got.count(b"<IT>") == n_bands and got.count(b"[]") == n_bands + 1  # (+1: the run here)
     assert signal.pthread_sigmask(signal.SIG_BLOCK, []) == before
+
+
+def test_depth_noise_grows_with_z_squared_when_asked() -> None:
+    """`depth_noise_quad_per_m` q: relative std rel + q·z (a stereo camera's z² error); q = 0 leaves
+    the noise of SPEC §7 (rel alone) as it was, draw for draw."""
+    from types import SimpleNamespace
+
+    from evproc.sim.run import SimSummary, _Streams
+    from evproc.types import CameraModel
+
+    cam = CameraModel(200, 100, np.array([[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]]), np.zeros(5), "plumb_bob", "d")
+
+    def frames(z_m: float, q: float, seed: int = 0) -> np.ndarray:
+        cfg = SimConfig(depth_noise_rel=0.002, depth_noise_quad_per_m=q, depth_max_m=40.0)
+        render = SimpleNamespace(render=lambda *a, **k: SimpleNamespace(depth_m=np.full(cam.width * cam.height, z_m)))
+        traj = SimpleNamespace(pose=lambda t: (np.zeros((1, 3)), np.eye(3)[None]))
+        s = _Streams(cfg, traj, None, render, cam, cam, None, np.random.default_rng(seed), 0, 10**9,
+                     SimSummary("static", 0, 1.0))
+        return s._depth_frame(0).depth_m
+
+    for z in (4.0, 16.0):
+        rel_std = float(np.std(frames(z, 0.004) / z - 1.0))
+        assert rel_std == pytest.approx(0.002 + 0.004 * z, rel=0.03)
+    plain = frames(8.0, 0.0, seed=5)
+    expected = (np.float32(8.0) * (1.0 + np.float32(0.002) * np.random.default_rng(5).standard_normal(
+        plain.size, np.float32))).reshape(plain.shape)
+    np.testing.assert_array_equal(plain, expected)
