@@ -64,8 +64,8 @@ class Detection:
 class DetectionResult:
     """Everything one window's detection produced. Images are H×W.
 
-    `rho`: normalised mean timestamp (float32, 0 where no event); `counts`: events per pixel;
-    `mask`: ρ > τ after morphology; `labels`: int32, component label of the kept components
+    `rho`: the normalised mean timestamp after the smoothing (float32; without smoothing 0 where no
+    event); `counts`: events per pixel; `mask`: ρ > τ at pixels with events, after morphology; `labels`: int32, component label of the kept components
     (0 elsewhere) — the pixels the detector calls dynamic; `threshold`: τ used.
     """
 
@@ -97,7 +97,7 @@ def pixel_index(
     x: np.ndarray, y: np.ndarray, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Round (x, y) to the nearest pixel; return (linear index y·W + x, in-image mask)."""
-    if np.issubdtype(np.asarray(x).dtype, np.integer):
+    if np.asarray(x).dtype.kind in "iu" and np.asarray(y).dtype.kind in "iu":
         xi = np.asarray(x, dtype=np.int64)
         yi = np.asarray(y, dtype=np.int64)
     else:
@@ -114,7 +114,7 @@ def _binned_index(
     outside it: they go to a bin that is dropped, which costs less than selecting the others.
     → (index, in-image mask; None when every event is inside)."""
     n_pix = width * height
-    if np.asarray(x).dtype.kind in "iu":
+    if np.asarray(x).dtype.kind in "iu" and np.asarray(y).dtype.kind in "iu":
         idx, inside = pixel_index(x, y, width, height)
         if inside.all():
             return idx, None
@@ -321,15 +321,29 @@ def _kernel(side_px: int) -> np.ndarray | None:
     return np.ones((side_px, side_px), dtype=np.uint8)
 
 
+def _open_close(mask: np.ndarray, k: np.ndarray, op: int) -> np.ndarray:
+    """`cv2.morphologyEx(mask, op, k)` (MORPH_OPEN or MORPH_CLOSE), also for an even side: OpenCV
+    anchors both steps at the same pixel without mirroring the element, which for an even side
+    moved the result by one pixel in x and y (review: a 2×2 opening of a 2×2 block gave the block
+    one pixel down and right). There the second step is anchored at the mirrored pixel."""
+    side = k.shape[0]
+    if side % 2:
+        return cv2.morphologyEx(mask, op, k)
+    a, b = side // 2, side - 1 - side // 2
+    first, second = (cv2.erode, cv2.dilate) if op == cv2.MORPH_OPEN else (cv2.dilate, cv2.erode)
+    return second(first(mask, k, anchor=(a, a)), k, anchor=(b, b))
+
+
 def morphology(mask: np.ndarray, open_px: int, close_px: int) -> np.ndarray:
-    """Opening then closing of a uint8 0/1 mask with square structuring elements (SPEC §5.4)."""
+    """Opening then closing of a uint8 0/1 mask with square structuring elements of side
+    `open_px`, `close_px` (below 2: none) (SPEC §5.4); neither moves a shape, even sides too."""
     out = mask
     k = _kernel(open_px)
     if k is not None:
-        out = cv2.morphologyEx(out, cv2.MORPH_OPEN, k)
+        out = _open_close(out, k, cv2.MORPH_OPEN)
     k = _kernel(close_px)
     if k is not None:
-        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, k)
+        out = _open_close(out, k, cv2.MORPH_CLOSE)
     return out
 
 

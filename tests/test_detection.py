@@ -160,6 +160,28 @@ def test_morphology_opening_removes_specks_and_closing_fills_holes():
     assert morphology(m, 0, 0) is m
 
 
+@pytest.mark.parametrize("side", [2, 3, 4, 5, 6])
+def test_opening_and_closing_move_no_shape_whatever_the_side(side):
+    """With an even side OpenCV's opening and closing moved the mask one pixel down and right (the
+    same anchor for both steps, the element not mirrored): a 2×2 opening of a 2×2 block gave rows
+    and columns 5–6 for 4–5, and a 9×9 block's rectangle centre moved from 24 to 25 (review).
+    Now a block the element fits in stays where it is, and a speck smaller than it goes."""
+    m = np.zeros((50, 50), np.uint8)
+    m[20:29, 20:29] = 1  # 9×9, centre (24, 24)
+    m[5:5 + side - 1, 5:5 + side - 1] = 1  # a speck one pixel smaller than the element
+    opened = morphology(m, open_px=side, close_px=0)
+    assert opened[5:5 + side, 5:5 + side].sum() == 0
+    np.testing.assert_array_equal(opened[10:], m[10:])
+    closed = morphology(m, open_px=0, close_px=side)
+    np.testing.assert_array_equal(closed, m)
+    # a gap narrower than the element is closed symmetrically: the shape stays in place
+    g = np.zeros((50, 50), np.uint8)
+    g[20:29, 20:24] = g[20:29, 24 + side - 1:28 + side] = 1
+    closed = morphology(g, open_px=0, close_px=side)
+    assert closed[20:29, 20:28 + side].all() and not closed[:20].any() and not closed[29:].any()
+    assert not closed[:, :20].any() and not closed[:, 28 + side:].any()
+
+
 def test_components_min_area_and_max_count():
     m = np.zeros((60, 60), np.uint8)
     m[2:4, 2:4] = 1  # 4 px
@@ -342,3 +364,16 @@ def test_highest_rho_is_over_the_pixels_with_events_only():
     rho_ev[2] = np.float32(-0.4)  # every pixel with events at -0.4 = τ: only the outside 9s are above it
     tau, above = _threshold_at_events(rho_ev, ev, 0.0, 0.0, cfg)
     assert tau == pytest.approx(-0.4) and not above
+
+
+def test_integer_x_with_float_y_rounds_y_too():
+    """Only x's type chose the integer path, which truncated a float y (1.7 went to row 1: review);
+    both must be integers for it, else both are rounded to the nearest pixel (SPEC §4)."""
+    from evproc.detection import pixel_index
+
+    x = np.array([3, 4], dtype=np.uint16)
+    y = np.array([1.7, 2.2])
+    idx, inside = pixel_index(x, y, 10, 10)
+    assert idx.tolist() == [2 * 10 + 3, 2 * 10 + 4] and inside.all()
+    rho, counts = mean_timestamp_image(x, y, np.array([0, 5]), 0, 10, 10, 10)
+    assert counts[2, 3] == 1 and counts[2, 4] == 1 and counts.sum() == 2
