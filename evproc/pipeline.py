@@ -40,6 +40,7 @@ from evproc.metrics import GroundTruthScorer, WindowScore
 from evproc.reader_process import EarlyReader, can_fork, read_ahead
 from evproc.sync import DEPTH_MAX_AHEAD_NS, Synchronizer, SyncParams, Window
 from evproc.tracking import (
+    NO_COLLISION_TEST,
     Located,
     Perception,
     TrackState,
@@ -709,8 +710,9 @@ class DetectionPipeline:
             regions = self._cue_regions(w) if self._feeds_cue(w) else []
             if comp is None:  # not compensated (IMU gap): no detection, but the cue keeps its history
                 # and the tracks miss the window (they would outlive any gap otherwise)
-                self._count_tracks(self.perception.tracker.update(w.t_end_ns, []))
-                yield DetectionWindowResult(res, None, None, None, None, None)
+                tracks = self.perception.tracker.update(w.t_end_ns, [])
+                self._count_tracks(tracks)
+                yield DetectionWindowResult(res, None, None, None, None, self._score_undetected(w, tracks))
                 continue
             warped = comp.results[self.method][0]
             x, y = warped.x, warped.y
@@ -757,6 +759,25 @@ class DetectionPipeline:
                     tracker_inputs=wp.tracker_inputs, collisions=wp.collisions)
                 st.windows_scored += 1
             yield DetectionWindowResult(res, wp, x, y, p_wc, score)
+
+    def _score_undetected(self, w: Window, tracks: Sequence[TrackState]) -> Any:
+        """Score a window the pipeline did not detect in (not compensated: an IMU gap) as what it
+        output there: no detection, its events on no dynamic pixel, the tracks coasting, no
+        collision test. An obstacle present (and near) there is missed: such windows were left out
+        of the scoring, so a log with gaps had a higher recall than without them (review: every
+        4th window a gap, recall 0.985 for 0.742). None without ground truth or labels."""
+        if self.scorer is None or w.labels is None:
+            return None
+        labels = w.labels
+        self.stats.events_unlabelled += int(np.count_nonzero(labels == LABEL_MISSING))
+        p_wc = self._camera_pose(w.odometry)[1] if w.odometry is not None else None
+        score = self.scorer.add_window(
+            t_end_ns=w.t_end_ns, duration_ns=w.t_end_ns - w.t_start_ns, x=w.events.x, y=w.events.y,
+            labels=labels, dynamic=np.zeros((self.height, self.width), dtype=bool), detections=[],
+            obstacles=w.obstacles.obstacles if w.obstacles is not None else (), p_world_cam=p_wc,
+            located=[], tracks=tracks, tracker_inputs=[], collisions=[NO_COLLISION_TEST] * len(tracks))
+        self.stats.windows_scored += 1
+        return score
 
     def _count_tracks(self, tracks: Sequence[TrackState]) -> None:
         """Tracks born and died since the window before (`stats`), from the confirmed ones now."""

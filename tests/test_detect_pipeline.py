@@ -239,6 +239,40 @@ def test_windows_with_a_pose_but_no_uav_velocity_have_no_collision_test(ball_log
     assert pipe.stats.windows_without_uav_velocity == 3 and pipe.stats.windows_without_pose == 0
 
 
+def test_windows_not_compensated_are_scored_as_missed(ball_log):
+    """Windows with an IMU gap (not compensated, so not detected in) were left out of the scoring:
+    the ball present there was not missed, and a log with gaps scored a higher recall than one
+    without (review: 0.985 for 0.742). Now they count: the ball is present in as many windows as
+    without the gaps, and missed in those."""
+    def metrics(gap_every):
+        with open_log(ball_log) as L:
+            pipe = DetectionPipeline(L, CompensationConfig(read_ahead_process=False), DetectionConfig(), "nonlinear")
+            inner = pipe.compensation
+
+            class Gaps:
+                def __getattr__(self, name):
+                    return getattr(inner, name)
+
+                def __iter__(self):
+                    for res in inner:
+                        if gap_every and res.window.index % gap_every == gap_every - 1:
+                            res = dataclasses.replace(res, compensation=None)
+                        yield res
+
+            pipe.compensation = Gaps()
+            results = list(pipe)
+            return pipe.metrics(), pipe.stats, results
+
+    whole, _, _ = metrics(0)
+    gaps, st, results = metrics(4)
+    n_gaps = N_WIN // 4
+    assert st.windows_scored == N_WIN and st.windows_detected == N_WIN - n_gaps
+    assert gaps["windows"] == whole["windows"] == N_WIN
+    assert gaps["object"]["present"] == whole["object"]["present"] > 0
+    assert whole["object"]["detected"] - gaps["object"]["detected"] >= n_gaps - 1
+    assert all(r.score is not None and r.perception is None for r in results if r.compensation.window.index % 4 == 3)
+
+
 def test_depth_is_registered_only_for_detection_when_the_method_does_not_use_it(ball_log):
     with open_log(ball_log) as L:
         s = build_setup(L, CompensationConfig(methods=("nonlinear",)), with_depth=True, odometry=True,
