@@ -325,8 +325,10 @@ class GroundTruthScorer:
                 if h.velocity is not None:
                     self._speed_err.append(abs(norm(tr.velocity_m_s) - norm(h.velocity)))
                     self._vel_err.append(norm(tr.velocity_m_s - h.velocity))
-                t_first, range_first, t_warned = runs.get(k) or (
-                    int(t_end_ns), ranges.get(k), int(t_end_ns) if flagged else None)
+                run = runs.get(k)
+                if run is None:  # the track is over backdate_within_m from its obstacle now: its
+                    continue  # flag there is of something else (it was credited to k: review)
+                t_first, range_first, t_warned = run
                 if h.first_track_t_ns is None or t_first < h.first_track_t_ns:
                     h.first_track_t_ns, h.first_track_range_m = t_first, range_first
                 if t_warned is not None and (h.first_warning_t_ns is None or t_warned < h.first_warning_t_ns):

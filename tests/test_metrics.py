@@ -271,3 +271,29 @@ def test_a_track_that_followed_clutter_first_counts_from_when_it_followed_the_ob
     ob = sc.result()["per_obstacle"]["1"]
     assert sc.result()["first_detection_range_m"] == pytest.approx(19.0)  # window 10, when it came
     assert ob["collision_warning_time_before_closest_approach_s"] is None
+
+
+def test_a_flag_of_a_track_gone_from_its_obstacle_is_no_warning_of_it():
+    """Track 1 matched the ball, then jumped to clutter 3 m off it and flagged there: that flag
+    was credited to the ball (warning 1.70 s before the closest approach, for the 1.40 s of the
+    ball's own track 2; review). A track credits first detection and warning only while within
+    `backdate_within_m` of the obstacle."""
+    sc = GroundTruthScorer(ScoringConfig())
+    x, y, lab = np.full(30, 50.0), np.full(30, 50.0), np.ones(30, np.uint16)
+
+    def win(t_ms, tracks, flags, on_ball):
+        c = np.array([0.0, 20.0 - 10.0 * t_ms / 1000, 0.0])
+        sc.add_window(t_end_ns=t_ms * MS, duration_ns=10 * MS, x=x, y=y, labels=lab,
+                      dynamic=np.zeros((100, 100), bool), detections=[_det(50, 50, 10, 10)] if on_ball else [],
+                      obstacles=[Obstacle(1, c, 0.2)], p_world_cam=np.zeros(3),
+                      located=[Located(c[1], 0.2, np.zeros(3), c)] if on_ball else [],
+                      tracks=tracks, tracker_inputs=[0] if on_ball else [],
+                      collisions=[CollisionPrediction(1.0, 0.1, f) for f in flags])
+
+    win(100, [_track(1, [0.0, 19.0, 0.0], [0.0, -10.0, 0.0], 0)], [False], True)
+    win(200, [_track(1, [3.0, 18.0, 0.0], [0.0, -10.0, 0.0], None)], [True], False)  # on clutter
+    win(500, [_track(2, [0.0, 15.0, 0.0], [0.0, -10.0, 0.0], 0)], [True], True)
+    win(1900, [], [], False)  # the closest approach, 1 m
+    ob = sc.result()["per_obstacle"]["1"]
+    assert ob["collision_warning_time_before_closest_approach_s"] == pytest.approx(1.40)
+    assert ob["first_detection_time_before_closest_approach_s"] == pytest.approx(1.80)
