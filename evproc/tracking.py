@@ -438,8 +438,8 @@ class Tracker:
     Each `update` predicts every track to the window time, associates detections by gated global
     nearest neighbour (Mahalanobis gate `gate_chi2` and distance gate `gate_max_m`, confirmed tracks
     first, then the smallest d² + ln|S|, the negative log-likelihood of the pair up to a constant:
-    by d² alone an uncertain track, a coasting or new one, took a nearby track's detection), updates, starts a tentative track per unused detection,
-    confirms after `birth_hits` hits (ids 1, 2, … in confirmation order) and drops tentative
+    by d² alone an uncertain track, a coasting or new one, took a nearby track's detection),
+    updates, starts a tentative track per unused detection, confirms after `birth_hits` hits (ids 1, 2, … in confirmation order) and drops tentative
     tracks after `tentative_max_misses` and confirmed ones after `death_misses` consecutive misses.
     """
 
@@ -691,8 +691,8 @@ class Perception:
         the undistorted grid, or a function returning it (called only when there are detections:
         registering a depth frame costs more than detecting); None: no depth for this window, so
         no 3D and the tracks coast. Pose of C in W at the window end; UAV position and velocity
-        in W for the collision test (None: no pose, or no velocity, in this window, so no test: t* and the miss
-        distance NaN, no flag; the origin of W stood in for the UAV before). `extra`: detections
+        in W for the collision test (None: no pose, or no velocity, in this window, so no test:
+        t* and the miss distance NaN, no flag; the origin of W stood in for the UAV before). `extra`: detections
         found elsewhere (the depth-motion cue's) with their 3D (`locate_points`), appended to the
         event detections for merging and tracking.
         """
