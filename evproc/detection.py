@@ -65,8 +65,9 @@ class DetectionResult:
     """Everything one window's detection produced. Images are H×W.
 
     `rho`: the normalised mean timestamp after the smoothing (float32; without smoothing 0 where no
-    event); `counts`: events per pixel; `mask`: ρ > τ at pixels with events, after morphology; `labels`: int32, component label of the kept components
-    (0 elsewhere) — the pixels the detector calls dynamic; `threshold`: τ used.
+    event); `counts`: events per pixel; `mask`: ρ > τ at pixels with events, after morphology;
+    `labels`: int32, component label of the kept components (0 elsewhere) — the pixels the
+    detector calls dynamic; `threshold`: τ used.
     """
 
     rho: np.ndarray
