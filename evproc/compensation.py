@@ -642,7 +642,8 @@ class WindowCompensation:
     t_end_ns: int
     segment: str | None
     omega_cam: np.ndarray | None
-    """Mean camera rate over the window (mean10 rate, rad/s in C), None without IMU."""
+    """Camera rate at the window end (rad/s in C): the mean of the last `imu_mean_samples` gyro
+    samples at or before it (mean10's rate; not the mean over a long window), None without IMU."""
     v_cam_m_s: np.ndarray | None
     """Camera velocity in C at the window end (m/s), None without a pose stream."""
     depth_used: bool
