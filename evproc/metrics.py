@@ -129,6 +129,7 @@ def match_detections(
 class _ObjectCounts:
     detections: int = 0
     matched: int = 0
+    matched_once: int = 0
     present: int = 0
     detected: int = 0
     windows: int = 0
@@ -138,6 +139,7 @@ class _ObjectCounts:
         dur_s = self.duration_ns * 1e-9
         return {
             "precision": _ratio(self.matched, self.detections),
+            "precision_one_per_obstacle": _ratio(self.matched_once, self.detections),
             "recall": _ratio(self.detected, self.present),
             "false_per_s": _ratio(self.detections - self.matched, dur_s),
             "detections": self.detections,
@@ -273,6 +275,7 @@ class GroundTruthScorer:
             g.duration_ns += int(duration_ns)
             g.detections += n_scored
             g.matched += n_matched
+            g.matched_once += len(detected)
         self._all.present += len(present)
         self._all.detected += len(detected & set(present))
         if near_ids and scored_window:

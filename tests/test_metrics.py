@@ -297,3 +297,19 @@ def test_a_flag_of_a_track_gone_from_its_obstacle_is_no_warning_of_it():
     ob = sc.result()["per_obstacle"]["1"]
     assert ob["collision_warning_time_before_closest_approach_s"] == pytest.approx(1.40)
     assert ob["first_detection_time_before_closest_approach_s"] == pytest.approx(1.80)
+
+
+def test_precision_one_per_obstacle_counts_a_second_detection_of_it_as_false():
+    """SPEC's precision counts every detection whose events are mostly the obstacle's; beside it,
+    `precision_one_per_obstacle` counts one per obstacle and window (a second fragment of the same
+    ball is then false): two detections on the ball and one on nothing give 2/3 and 1/3."""
+    sc = GroundTruthScorer(ScoringConfig())
+    x, y, lab = _window_events(30, (30, 20))
+    dets = [_det(30, 20, 5, 5), _det(30, 20, 4, 4), _det(50, 70, 6, 6)]
+    sc.add_window(t_end_ns=10 * MS, duration_ns=10 * MS, x=x, y=y, labels=lab,
+                  dynamic=np.zeros((100, 120), bool), detections=dets,
+                  obstacles=[Obstacle(1, np.array([0.0, 5.0, 0.0]), 0.2)], p_world_cam=np.zeros(3))
+    r = sc.result()
+    for key in ("object", "object_within_range"):
+        assert r[key]["precision"] == pytest.approx(2 / 3)
+        assert r[key]["precision_one_per_obstacle"] == pytest.approx(1 / 3)
