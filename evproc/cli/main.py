@@ -125,13 +125,21 @@ def main(argv: list[str] | None = None) -> None:
 def console_main() -> None:
     """The console script `evproc` (through `evproc.cli.entry`) and `python -m evproc.cli.main`: `main` in a process of its
     own, so glibc keeps freed memory (`keep_freed_memory`) and the process ends right after the
-    command (`end_now`) where nothing else runs in it."""
-    keep_freed_memory()
+    command (`end_now`) where nothing else runs in it. Ctrl-C before `main` handles it (its first
+    lines) ends as a later one does: `evproc: interrupted`, exit 130, no traceback."""
     try:
+        keep_freed_memory()
         main()
     except SystemExit as exc:
         end_now(exc.code)
         raise
+    except KeyboardInterrupt:
+        try:
+            sys.stderr.write("evproc: interrupted\n")
+        except (OSError, ValueError):
+            pass
+        end_now(130)
+        raise SystemExit(130) from None
 
 
 def end_now(code: object) -> None:

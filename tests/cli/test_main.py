@@ -192,6 +192,25 @@ def test_ctrl_c_while_the_cli_is_imported_is_one_line_and_exit_130() -> None:
     assert proc.returncode == 130 and proc.stderr == "evproc: interrupted\n" and proc.stdout == ""
 
 
+@pytest.mark.parametrize("module", ["ctypes", "signal"])
+def test_ctrl_c_before_the_cli_handles_it_is_one_line_and_exit_130(module: str) -> None:
+    """An interrupt after the CLI is imported but before `main` handles it (keep_freed_memory's
+    `import ctypes`, main's `import signal`) gave a traceback (black-box test: 2 of 45 Ctrl-C at
+    0.07-0.1 s). The interrupt is raised by an import hook when that module is imported."""
+    probe = ("import sys\n"
+             f"sys.modules.pop({module!r}, None)\n"
+             "class Hook:\n"
+             "    def find_spec(self, name, path=None, target=None):\n"
+             f"        if name == {module!r}:\n"
+             "            raise KeyboardInterrupt\n"
+             "sys.argv[0] = 'evproc'\n"
+             "from evproc.cli.entry import console_main\n"
+             "sys.meta_path.insert(0, Hook())\n"
+             "console_main()\n")
+    proc = subprocess.run([sys.executable, "-c", probe, "info", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 130 and proc.stderr == "evproc: interrupted\n" and proc.stdout == ""
+
+
 def test_the_console_script_is_the_entry_module() -> None:
     """The installed `evproc` script runs `evproc.cli.entry:console_main` (pyproject)."""
     import tomllib
