@@ -55,7 +55,14 @@ def with_io_options(cfg_io: IoConfig, given: IoConfig) -> IoConfig:
     over = {k: v for k, v in vars(given).items() if v is not None and v is not False}
     io = dataclasses.replace(cfg_io, **over)
     if io.camera_file:
-        io = dataclasses.replace(io, camera_file=str(Path(io.camera_file).expanduser().resolve()))
+        try:
+            camera = Path(io.camera_file).expanduser().resolve()
+        except RuntimeError:  # a loop of symbolic links
+            from evproc.errors import InputError
+
+            raise InputError("is a symbolic link that cannot be followed (a loop of links)",
+                             io.camera_file) from None
+        io = dataclasses.replace(io, camera_file=str(camera))
     return io
 
 

@@ -53,11 +53,24 @@ def _check_replaceable(final: Path) -> None:
     raise OutputError("is not a regular file or folder (a device, pipe or socket): not overwritten", final)
 
 
+def _resolved(path: Path) -> Path | None:
+    """`path.resolve()`, None where it cannot be (a loop of symbolic links: a RuntimeError)."""
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError):
+        return None
+
+
 def _check_not_input(final: Path, inputs: Iterable[str | Path]) -> None:
-    """Raise `OutputError` if `final` is one of `inputs` or a folder holding one."""
-    out = final.resolve()
+    """Raise `OutputError` if `final` is one of `inputs` or a folder holding one, or is a loop of
+    symbolic links (an input that is one is left to its reader, which says so)."""
+    out = _resolved(final)
+    if out is None:
+        raise OutputError("is a symbolic link that cannot be followed (a loop of links)", final)
     for item in inputs:
-        src = Path(item).resolve()
+        src = _resolved(Path(item))
+        if src is None:
+            continue
         if out == src or out in src.parents:
             raise OutputError(f"is {'the' if out == src else 'a folder holding the'} input {item}: not overwritten",
                               final)

@@ -13,6 +13,7 @@ import bisect
 import copy
 import heapq
 import logging
+import os
 import sqlite3
 import struct
 from collections.abc import Iterable, Iterator
@@ -952,6 +953,11 @@ def is_mcap_file(path: Path) -> bool:
 def open_backend(path: Path) -> Backend:
     """Open the container at `path` by its kind: bag folder, `.bag`, `.mcap` (or by magic bytes)."""
     if not path.exists():
+        if path.is_symlink():  # a link to nothing, or a loop of links
+            try:
+                os.stat(path)
+            except OSError as exc:
+                raise LogFormatError(f"is a symbolic link that cannot be followed: {exc.strerror}", path) from None
         raise LogFormatError("no such file or folder", path)
     if path.is_dir():
         if not (path / "metadata.yaml").exists():

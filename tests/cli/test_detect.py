@@ -330,3 +330,20 @@ def test_the_console_script_with_the_depth_cue_equals_one_process(ball_log, tmp_
     assert 0 < in_reader < s_one["detection"]["depth_cue_frames"]  # the cue's work split over both processes
     assert s_two["detection"] == s_one["detection"] and s_one["detection"]["depth_cue_frames"] > 0
     assert s_one["detection"]["detections_depth_cue"] > 0
+
+
+def test_a_loop_of_symbolic_links_is_one_line_exit_3(ball_log, tmp_path):
+    """A loop of symbolic links as the log, the output or the camera file was an internal error
+    (pathlib's RuntimeError from resolve(), exit 1), and `info` called it "no such file"
+    (black-box test). Each is now one line naming the link, exit 3, and nothing is written."""
+    loop = tmp_path / "loop1"
+    loop.symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(loop)
+    out = tmp_path / "out"
+    for args in (("detect", loop, "--out", out), ("compensate", loop, "--out", out), ("info", loop),
+                 ("detect", ball_log, "--out", loop), ("detect", ball_log, "--out", loop, "--force"),
+                 ("detect", ball_log, "--camera", loop, "--out", out)):
+        code, _, err = run(*args)
+        assert code == 3, (args, err)
+        assert err.count("\n") == 1 and "loop1: is a symbolic link that cannot be followed" in err, (args, err)
+        assert "internal error" not in err and not out.exists()
