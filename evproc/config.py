@@ -552,7 +552,20 @@ _POSITIVE: tuple[str, Any] = ("> 0", lambda v: v > 0)
 _NON_NEGATIVE: tuple[str, Any] = (">= 0", lambda v: v >= 0)
 _AT_LEAST_ONE: tuple[str, Any] = (">= 1", lambda v: v >= 1)
 
+def _is_imu_to_camera(text: str) -> bool:
+    """`identity`, `flu` or `rx,ry,rz` (three finite numbers), as `pipeline.parse_imu_to_camera` reads it."""
+    key = text.strip().lower()
+    if key in ("identity", "flu"):
+        return True
+    try:
+        parts = [float(v) for v in key.split(",")]
+    except ValueError:
+        return False
+    return len(parts) == 3 and all(math.isfinite(v) for v in parts)
+
+
 _RANGES: dict[str, tuple[str, Any]] = {
+    "CompensationConfig.imu_to_camera": ("identity, flu or rx,ry,rz (rad)", _is_imu_to_camera),
     "SimConfig.events_period_s": _POSITIVE,
     "SimConfig.imu_rate_hz": _POSITIVE,
     "SimConfig.depth_rate_hz": _POSITIVE,
@@ -693,6 +706,10 @@ def read_yaml(path: str | Path, what: str) -> Any:
     except UnicodeDecodeError:
         raise InputError(f"{what} is not a text file (YAML expected)", path) from None
     except yaml.YAMLError as exc:
+        mark, problem = getattr(exc, "problem_mark", None), getattr(exc, "problem", None)
+        if mark is not None and problem:  # where and what (the first line alone said "while parsing ...")
+            raise InputError(f"{what} is not valid YAML at line {mark.line + 1}, column {mark.column + 1}: "
+                             f"{problem}", path) from None
         raise InputError(f"{what} is not valid YAML: {str(exc).splitlines()[0]}", path) from None
 
 

@@ -129,3 +129,22 @@ def test_a_key_given_twice_is_refused(tmp_path):
         load_yaml(path)
     path.write_text("compensation: {window_ms: 20}\ndetection: {smoothing_sigma_px: 1}\n")  # same key in two maps: fine
     assert load_yaml(path).compensation.window_ms == 20
+
+
+def test_a_bad_imu_to_camera_or_broken_yaml_in_a_config_names_the_file_key_and_place(tmp_path):
+    """`compensation.imu_to_camera: garbage` in a config file was refused only later, without the
+    file or the key and as a usage error (exit 2); broken YAML said "while parsing a flow node"
+    and not where (black-box test)."""
+    from evproc.config import load_yaml
+    from evproc.errors import InputError
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("compensation: {imu_to_camera: garbage}\n")
+    with pytest.raises(InputError, match=r"bad.yaml: config.compensation.imu_to_camera: must be identity, flu"):
+        load_yaml(bad)
+    for ok in ("flu", "Identity", "0.1, -0.2, 3"):
+        bad.write_text(f"compensation: {{imu_to_camera: '{ok}'}}\n")
+        assert load_yaml(bad).compensation.imu_to_camera == ok
+    bad.write_text("compensation:\n  window_ms: [1\n")
+    with pytest.raises(InputError, match=r"bad.yaml: configuration is not valid YAML at line 3, column 1: expected"):
+        load_yaml(bad)
