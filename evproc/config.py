@@ -551,6 +551,12 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
 _POSITIVE: tuple[str, Any] = ("> 0", lambda v: v > 0)
 _NON_NEGATIVE: tuple[str, Any] = (">= 0", lambda v: v >= 0)
 _AT_LEAST_ONE: tuple[str, Any] = (">= 1", lambda v: v >= 1)
+WINDOW_MS_RANGE = (0.1, 2000.0)
+"""Window lengths accepted (ms): below, a 10 s log is 100 000+ windows of a few events (hours);
+above, a window's events fill memory (a 9 s window: 520 MB)."""
+BATCH_EVENTS_RANGE = (100, 2_000_000)
+"""Event-count windows accepted (the paper's: 15 000): below, hours per log; above, as a window
+over ~2 s."""
 
 def _is_imu_to_camera(text: str) -> bool:
     """`identity`, `flu` or `rx,ry,rz` (three finite numbers), as `pipeline.parse_imu_to_camera` reads it."""
@@ -570,11 +576,13 @@ _RANGES: dict[str, tuple[str, Any]] = {
     "SimConfig.imu_rate_hz": _POSITIVE,
     "SimConfig.depth_rate_hz": _POSITIVE,
     "SimConfig.depth_noise_quad_per_m": _NON_NEGATIVE,
-    "CompensationConfig.window_ms": _POSITIVE,
+    "CompensationConfig.window_ms": (f"in [{WINDOW_MS_RANGE[0]:g}, {WINDOW_MS_RANGE[1]:g}] ms",
+                                     lambda v: WINDOW_MS_RANGE[0] <= v <= WINDOW_MS_RANGE[1]),
     "CompensationConfig.depth_max_dt_ms": _NON_NEGATIVE,
     "CompensationConfig.imu_max_gap_ms": _POSITIVE,
     "CompensationConfig.imu_mean_samples": _AT_LEAST_ONE,
-    "CompensationConfig.batch_events": _AT_LEAST_ONE,
+    "CompensationConfig.batch_events": (f"in [{BATCH_EVENTS_RANGE[0]}, {BATCH_EVENTS_RANGE[1]}] events",
+                                        lambda v: BATCH_EVENTS_RANGE[0] <= v <= BATCH_EVENTS_RANGE[1]),
     "CompensationConfig.eta": _POSITIVE,
     "CompensationConfig.depth_min_m": _POSITIVE,
     "CompensationConfig.odometry_max_gap_ms": _POSITIVE,

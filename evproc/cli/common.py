@@ -66,6 +66,29 @@ def with_io_options(cfg_io: IoConfig, given: IoConfig) -> IoConfig:
     return io
 
 
+def window_options(window_ms: float | None, batch_events: int | None) -> dict[str, Any]:
+    """`--window-ms` / `--batch-events` → the compensation keys they set (`UsageError` outside
+    `config.WINDOW_MS_RANGE` / `BATCH_EVENTS_RANGE`, or both given)."""
+    import math
+
+    from evproc.config import BATCH_EVENTS_RANGE, WINDOW_MS_RANGE
+    from evproc.errors import UsageError
+
+    if window_ms is not None and batch_events is not None:
+        raise UsageError("give --window-ms or --batch-events, not both")
+    if window_ms is not None:
+        lo, hi = WINDOW_MS_RANGE
+        if not (math.isfinite(window_ms) and lo <= window_ms <= hi):
+            raise UsageError(f"--window-ms must be in [{lo:g}, {hi:g}], got {window_ms}")
+        return {"window_ms": window_ms, "batch_events": None}
+    if batch_events is not None:
+        lo, hi = BATCH_EVENTS_RANGE
+        if not lo <= batch_events <= hi:
+            raise UsageError(f"--batch-events must be in [{lo}, {hi}], got {batch_events}")
+        return {"batch_events": batch_events}
+    return {}
+
+
 def run_config_yaml(cfg: Any, used: Any, methods: tuple[str, ...]) -> str:
     """A run's `config.yaml`: `cfg` with the compensation section the pipeline `used` (resolved),
     but the `methods` asked for: a log without IMU runs `none` alone, which must not be pinned

@@ -23,6 +23,7 @@ from evproc.cli.common import (
     io_options,
     run_config_yaml,
     shared_note,
+    window_options,
     window_text,
     with_io_options,
 )
@@ -100,17 +101,7 @@ def compensate_settings(log: Path, methods: str | None, window_ms: float | None,
 
     cfg = load_yaml(config_path) if config_path is not None else Config()
     cfg.io = with_io_options(cfg.io, io_config_from(io_kwargs))
-    over: dict[str, Any] = {}
-    if window_ms is not None and batch_events is not None:
-        raise UsageError("give --window-ms or --batch-events, not both")
-    if window_ms is not None:
-        if not (math.isfinite(window_ms) and window_ms > 0):
-            raise UsageError(f"--window-ms must be > 0, got {window_ms}")
-        over.update(window_ms=window_ms, batch_events=None)
-    if batch_events is not None:
-        if batch_events <= 0:
-            raise UsageError(f"--batch-events must be > 0, got {batch_events}")
-        over["batch_events"] = batch_events
+    over: dict[str, Any] = window_options(window_ms, batch_events)
     if methods is not None:
         over["methods"] = parse_methods(methods)
     if imu_mode is not None:

@@ -24,6 +24,7 @@ from evproc.cli.common import (
     io_options,
     run_config_yaml,
     shared_note,
+    window_options,
     window_text,
     with_io_options,
 )
@@ -107,17 +108,7 @@ def detect_settings(log: Path, method: str | None, threshold: str | None, window
     if method is None:  # a config with one method (a detect run's config.yaml) names it
         methods = cfg.compensation.methods
         method = methods[0] if len(methods) == 1 else DEFAULT_METHOD
-    over: dict[str, Any] = {}
-    if window_ms is not None and batch_events is not None:
-        raise UsageError("give --window-ms or --batch-events, not both")
-    if window_ms is not None:
-        if not (math.isfinite(window_ms) and window_ms > 0):
-            raise UsageError(f"--window-ms must be > 0, got {window_ms}")
-        over.update(window_ms=window_ms, batch_events=None)
-    if batch_events is not None:
-        if batch_events <= 0:
-            raise UsageError(f"--batch-events must be > 0, got {batch_events}")
-        over["batch_events"] = batch_events
+    over: dict[str, Any] = window_options(window_ms, batch_events)
     if imu_to_camera is not None:
         from evproc.pipeline import parse_imu_to_camera
 

@@ -188,7 +188,9 @@ def test_options_and_config_file_are_resolved(spin_log, tmp_path):
     [
         (["--methods", "none,magic"], 2, "unknown method"),
         (["--window-ms", "5", "--batch-events", "100"], 2, "not both"),
-        (["--window-ms", "0"], 2, "must be > 0"),
+        (["--window-ms", "0"], 2, "--window-ms must be in [0.1, 2000]"),
+        (["--window-ms", "9000"], 2, "--window-ms must be in [0.1, 2000]"),
+        (["--batch-events", "1"], 2, "--batch-events must be in [100, 2000000]"),
         (["--gamma", "-1"], 2, "--gamma"),
         (["--imu-to-camera", "sideways"], 2, "imu-to-camera"),
         (["--config", "/nonexistent/c.yaml"], 3, "cannot read configuration"),

@@ -173,7 +173,9 @@ def test_existing_output_needs_force(ball_log, tmp_path):
         (["--method", "magic"], 2, "magic"),
         (["--threshold", "otsu"], 2, "otsu"),
         (["--window-ms", "5", "--batch-events", "100"], 2, "not both"),
-        (["--batch-events", "0"], 2, "must be > 0"),
+        (["--batch-events", "0"], 2, "--batch-events must be in [100, 2000000]"),
+        (["--batch-events", "100000000"], 2, "--batch-events must be in [100, 2000000]"),
+        (["--window-ms", "0.0001"], 2, "--window-ms must be in [0.1, 2000]"),
         (["--config", "/nonexistent/c.yaml"], 3, "cannot read configuration"),
     ],
 )
