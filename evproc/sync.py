@@ -614,16 +614,19 @@ class Synchronizer:
 
     def _release(self, final: bool) -> Iterator[Window]:
         while self._pending and (final or self._due()):
-            yield self._build(self._pending.popleft())
+            yield self._build(self._pending.popleft(), final)
 
-    def _build(self, w: _Open) -> Window:
+    def _build(self, w: _Open, final: bool = False) -> Window:
         assert w.t_end_ns is not None
         t_end = w.t_end_ns
         events = Events.concat(w.parts) if w.parts else Events.empty()
         labels = None
         if self.p.with_labels:
             labels = np.concatenate(w.label_parts) if w.label_parts else np.empty(0, np.uint16)
-        imu_t, omega, gap = self._imu_for(w.t_start_ns, t_end)
+        # the log's last window may end after its data: the IMU must cover it up to its last event
+        # (up to its end, the whole window was an IMU gap, and its events were dropped)
+        cover_end = min(t_end, int(events.t_ns[-1])) if final and len(events) else t_end
+        imu_t, omega, gap = self._imu_for(w.t_start_ns, t_end, cover_end)
         depth = self._depth_for(t_end)
         odom = self._odometry_for(t_end)
         depth_odom = None
@@ -675,24 +678,27 @@ class Synchronizer:
             out.append(Obstacle(o.id, c0 + a * (c1 - c0), o.radius_m, (c1 - c0) * (1e9 / dt_ns)))
         return ObstacleSet(t_ns=t, obstacles=tuple(out))
 
-    def _imu_for(self, t_start: int, t_end: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    def _imu_for(self, t_start: int, t_end: int, cover_end: int | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The window's gyro samples (with `imu_history` before it) and whether they leave a gap:
+        they must cover it from `t_start` to `cover_end` (default `t_end`)."""
         if not len(self._imu):
             return np.empty(0, np.int64), np.empty((0, 3)), True
+        cover_end = t_end if cover_end is None else cover_end
         t, omega_all = self._imu.arrays()
-        lo, last = t.searchsorted((t_start, t_end), side="left").tolist()
+        lo, last = t.searchsorted((t_start, cover_end), side="left").tolist()
         first, hi = t.searchsorted((t_start, t_end), side="right").tolist()
         first -= 1
         a = max(0, lo - self.p.imu_history)
         b = min(t.shape[0], hi + 1)
         omega = omega_all[a:b].copy()
-        # covered: samples from the last one <= t_start (first) to the first one >= t_end (last),
-        # spaced <= the gap limit, with the first/last within the gap limit of t_start/t_end
+        # covered: samples from the last one <= t_start (first) to the first one >= cover_end
+        # (last), spaced <= the gap limit, with the first/last within the gap limit of the ends
         gap_ns = self.p.imu_max_gap_ns
         seg = t[max(first, 0) : min(last, t.shape[0] - 1) + 1]
         gap = (
             seg.shape[0] == 0
             or abs(int(seg[0]) - t_start) > gap_ns
-            or abs(t_end - int(seg[-1])) > gap_ns
+            or abs(cover_end - int(seg[-1])) > gap_ns
             or (seg.shape[0] > 1 and int(np.diff(seg).max()) > gap_ns)
         )
         return t[a:b].copy(), omega, bool(gap)

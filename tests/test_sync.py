@@ -679,3 +679,18 @@ def test_depth_on_a_clock_far_ahead_is_dropped_not_buffered():
     assert len(wins) == 30 and all(w.depth is None for w in wins)
     assert sync.stats.depth_frames_far_ahead == 30
     assert sync.stats.max_buffered_items < 15
+
+
+def test_the_logs_last_window_is_covered_up_to_its_last_event():
+    """The last window of a log ends after its data (here 300 ms windows on 1 s): its IMU coverage
+    was judged up to its end, so it was an IMU gap and its events (here 10 % of the log) were
+    dropped as such (black-box test). It is judged up to its last event; an IMU that stops before
+    the events do still leaves a gap there."""
+    rng = np.random.default_rng(8)
+    wins, st = run(sensor_stream(1000 * MS, rng), window_ns=300 * MS)
+    assert len(wins) == 4 and wins[-1].t_end_ns > wins[-1].events.t_ns[-1] + 150 * MS
+    assert not any(w.imu_gap for w in wins) and st.windows_with_imu_gap == 0
+    assert all((np.diff(w.imu_t_ns) > 0).all() for w in wins)
+    wins, st = run(sensor_stream(1000 * MS, np.random.default_rng(8), imu_gap=(950 * MS, 2000 * MS)),
+                   window_ns=300 * MS)
+    assert [w.imu_gap for w in wins] == [False, False, False, True]
