@@ -476,7 +476,13 @@ def read_mcap_summary(handle: Any) -> McapSummary | None:
 
 class DamageAtEnd(ValueError):
     """Damage a backend found and read past (`Log._raw_messages` says so without "the rest is not
-    read"): raised once its readable messages have all been given."""
+    read"): raised once its readable messages have all been given. `parts`: its sentences, each
+    said once per log (another pass over other topics finds the same chunks); `lost`: messages
+    per topic the summary lists that were not found."""
+
+    def __init__(self, parts: list[str], lost: dict[str, int] | None = None) -> None:
+        super().__init__("; ".join(parts))
+        self.parts, self.lost = parts, dict(lost or {})
 
 
 class _IndexedMcap:
@@ -581,10 +587,10 @@ class _IndexedMcap:
         if skipped or lost:
             parts = [f"skipped {len(skipped)} damaged chunk(s), the others read: {', '.join(skipped[:3])}"
                      + ("; ..." if len(skipped) > 3 else "")] if skipped else []
-            if lost:
+            if lost and not skipped:  # (a skipped chunk's messages are lost: said by it, and in `lost`)
                 parts.append("messages listed in the summary are missing from their chunks: "
                              + ", ".join(f"{n} on {t}" for t, n in sorted(lost.items())))
-            raise DamageAtEnd("; ".join(parts))
+            raise DamageAtEnd(parts, lost)
 
     def _library_messages(self, topics: list[str]) -> Iterator[RawMessage]:
         for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):
@@ -724,16 +730,19 @@ class McapBackend(Backend):
             yield from self._sources[0].messages(wanted)
             return
         damage: list[str] = []  # a file's damage read past must not end the other files' streams
+        lost: dict[str, int] = {}
 
         def until_damage(source: Any) -> Iterator[RawMessage]:
             try:
                 yield from source.messages(wanted)
             except DamageAtEnd as exc:
-                damage.append(f"{source.path.name}: {exc}")
+                damage.extend(f"{source.path.name}: {part}" for part in exc.parts)
+                for topic, n in exc.lost.items():
+                    lost[topic] = lost.get(topic, 0) + n
 
         yield from heapq.merge(*(until_damage(s) for s in self._sources), key=lambda m: m[1])
         if damage:
-            raise DamageAtEnd("; ".join(damage))
+            raise DamageAtEnd(damage, lost)
 
     def close(self) -> None:
         for handle in self._files:

@@ -138,6 +138,8 @@ class Log:
         self.start_ns: int = backend.start_ns
         self.end_ns: int = backend.end_ns
         self.damage: str | None = backend.damage
+        self.lost_messages: dict[str, int] = {}
+        """Topic → messages the container's index lists that damage made unreadable (read so far)."""
         """What of a damaged container could not be read (also logged as a warning), or None."""
         self.stats = ReadStats()
         """What the last pass of `iter_streams` dropped or repaired."""
@@ -813,7 +815,10 @@ class Log:
             except InputError:
                 raise
             except DamageAtEnd as exc:  # read past: every readable message was given
-                self._add_damage(f"damaged data: {exc}")
+                for part in exc.parts:  # each once per log (a pass over other topics finds the same)
+                    self._add_damage(f"damaged data: {part}")
+                for topic, n in exc.lost.items():
+                    self.lost_messages[topic] = max(self.lost_messages.get(topic, 0), n)
                 return
             except Exception as exc:  # container libraries raise many classes on damaged data
                 # where: the log time of the last message read (a count would depend on the topics read)
@@ -835,8 +840,11 @@ class Log:
         for kind in kinds:
             if kind == "camera_info":
                 if self.camera is None:
+                    lost = sorted(t for t in self.lost_messages if "camera_info" in t)
+                    why = f", its message on {lost[0]} was in a damaged part of the log" if lost else ""
                     raise StreamMissingError(
-                        "no CameraInfo for the event camera (give one with --camera FILE or --camera-info-topic)",
+                        f"no CameraInfo for the event camera{why} (give one with --camera FILE or "
+                        "--camera-info-topic)",
                         self.path,
                     )
                 continue

@@ -349,3 +349,21 @@ def test_a_loop_of_symbolic_links_is_one_line_exit_3(ball_log, tmp_path):
         assert code == 3, (args, err)
         assert err.count("\n") == 1 and "loop1: is a symbolic link that cannot be followed" in err, (args, err)
         assert "internal error" not in err and not out.exists()
+
+
+def test_a_damaged_first_chunk_is_said_once_and_the_error_says_why(ball_log, tmp_path, caplog):
+    """50 bytes flipped in the first MCAP chunk (it holds the CameraInfo): each pass over other
+    topics (calibration, transforms, events) said the same damage again, and the run then failed
+    on "no CameraInfo" without the cause (black-box test). Now: one warning, and the error says
+    the CameraInfo was in the damaged part."""
+    data = bytearray(ball_log.read_bytes())
+    for i in range(200, 250):
+        data[i] ^= 0xFF
+    bad = tmp_path / "cs.mcap"
+    bad.write_bytes(bytes(data))
+    code, _, err = run("detect", bad, "--out", tmp_path / "o")
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert code == 3 and not (tmp_path / "o").exists()
+    assert len(warnings) == 1 and "damaged chunk" in warnings[0], warnings
+    assert err.count("\n") == 1 and "no CameraInfo for the event camera, its message on" in err
+    assert "damaged part" in err

@@ -127,7 +127,8 @@ def test_a_chunk_that_parses_as_fewer_messages_is_damage(tmp_path: Path, crc: bo
     """Uncompressed chunk whose first message record's opcode is zeroed: it parses as an unknown
     record. With its CRC the chunk is found damaged and skipped whole (its 5 messages), the others
     read; without one (a CRC of 0: not computed) it silently lacks a message, which the summary's
-    counts show. Either is said once every readable message was given."""
+    counts show. Either is said once every readable message was given; the skipped chunk's lost
+    messages are in `lost`, not said again (a pass over each topic said them once more)."""
     path = _write(tmp_path / "z.mcap", _monotonic(400, 9), CompressionType.NONE)
     with path.open("rb") as fh:
         chunks = make_reader(fh).get_summary().chunk_indexes  # type: ignore[union-attr]
@@ -141,11 +142,13 @@ def test_a_chunk_that_parses_as_fewer_messages_is_damage(tmp_path: Path, crc: bo
         data[head + 24: head + 28] = bytes(4)
     path.write_bytes(bytes(data))
     got: list[tuple[str, int, bytes]] = []
-    with path.open("rb") as fh, pytest.raises(DamageAtEnd, match="missing from their chunks") as err:
+    with path.open("rb") as fh, pytest.raises(DamageAtEnd) as err:
         for message in _IndexedMcap(path, fh).messages(TOPICS):
             got.append(message)
     assert len(got) == (395 if crc else 399)  # all the others
     assert ("CRC mismatch" in str(err.value)) == crc and ("skipped 1 damaged chunk" in str(err.value)) == crc
+    assert ("missing from their chunks" in str(err.value)) == (not crc)
+    assert sum(err.value.lost.values()) == (5 if crc else 1)
 
 
 def test_truncated_chunk_raises(tmp_path: Path) -> None:
