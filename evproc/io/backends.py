@@ -123,6 +123,15 @@ class Rosbag1Backend(Backend):
             self._reader.close()
 
 
+def _size_text(n_bytes: int) -> str:
+    """A byte count for a message: bytes, KiB or MiB ("0.00 MiB" said nothing of a small file)."""
+    if n_bytes < 1024:
+        return f"{n_bytes} bytes"
+    if n_bytes < 2**20:
+        return f"{n_bytes / 1024:.1f} KiB"
+    return f"{n_bytes / 2**20:.2f} MiB"
+
+
 class _Ros1Scan:
     """Sequential reader of a ROS 1 bag's records (format 2.0) for bags without a usable index.
 
@@ -150,10 +159,11 @@ class _Ros1Scan:
         size = path.stat().st_size
         lost = max(size - good, 0)
         self.damage = (
-            f"{reason}; read {count} messages from the intact first {good / 2**20:.2f} MiB, "
-            f"{lost / 2**20:.2f} MiB ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
+            f"{reason}; read {count} messages from the intact first {_size_text(good)}, "
+            f"{_size_text(lost)} ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
         )
-        logger.warning("%s: %s", path, self.damage)
+        if self.topics:  # (none: the bag is refused, in one line)
+            logger.warning("%s: %s", path, self.damage)
 
     @staticmethod
     def _fields(header: bytes) -> dict[str, bytes]:
@@ -626,8 +636,8 @@ class _ScannedMcap:
         self.intact_bytes, self.size = good, size
         """Bytes read before the first damaged record (0: not even one), and the file's size."""
         self.damage = (
-            f"{reason}; read {sum(counts.values())} messages from the intact first {good / 2**20:.2f} MiB, "
-            f"{lost / 2**20:.2f} MiB ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
+            f"{reason}; read {sum(counts.values())} messages from the intact first {_size_text(good)}, "
+            f"{_size_text(lost)} ({100 * lost / max(size, 1):.1f} %) at the end could not be read"
         )
 
     def _records(self) -> Iterator[tuple[Any, int]]:

@@ -155,3 +155,19 @@ def test_damage_found_again_is_said_once(tmp_path, content):
             for _item in log.iter_streams(["events"]):
                 pass
         assert log.damage and log.damage.count("skipped 1 damaged chunk") == 1
+
+
+@pytest.mark.parametrize("kind", ["rosbag1", "rosbag1-rosbags"])
+def test_a_ros1_bag_with_nothing_readable_is_one_error_no_warning(tmp_path, content, kind, caplog):
+    """A ROS 1 bag cut to 100 bytes: a warning ("read 0 messages from the intact first 0.00 MiB,
+    0.00 MiB (87.0 %) ...") came before the error that refuses it (black-box test). Now the error
+    alone; sizes under a MiB are said in bytes or KiB."""
+    from evproc.io.backends import _size_text
+    from evproc.io.errors import LogFormatError
+
+    path, _ = _write(kind, tmp_path, content)
+    path.write_bytes(path.read_bytes()[:100])
+    with caplog.at_level("WARNING"), pytest.raises(LogFormatError, match="not a readable ROS 1 bag"):
+        open_log(path)
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+    assert (_size_text(87), _size_text(5000), _size_text(3 * 2**20)) == ("87 bytes", "4.9 KiB", "3.00 MiB")
