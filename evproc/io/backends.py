@@ -667,6 +667,13 @@ def _unreadable(source: _ScannedMcap) -> str:
     record, or no channel before the damage. (The library's exception says little here: it reads
     a footer from whatever bytes end the file.)"""
     magic = len(_MCAP_MAGIC)
+    try:
+        with source.path.open("rb") as fh:
+            head = fh.read(magic)
+    except OSError:
+        head = _MCAP_MAGIC
+    if head != _MCAP_MAGIC[: len(head)] or len(head) < magic:  # (a bag's data file of zeros, say)
+        return "it does not start with the MCAP magic bytes (not an MCAP file, or overwritten)"
     if source.size <= magic:
         return "nothing after the magic bytes (a recording cut off at its start)"
     if source.intact_bytes <= magic:

@@ -171,3 +171,14 @@ def test_a_ros1_bag_with_nothing_readable_is_one_error_no_warning(tmp_path, cont
         open_log(path)
     assert not [r for r in caplog.records if r.levelname == "WARNING"]
     assert (_size_text(87), _size_text(5000), _size_text(3 * 2**20)) == ("87 bytes", "4.9 KiB", "3.00 MiB")
+
+
+def test_a_ros2_bags_data_file_of_zeros_is_said_to_lack_the_magic(tmp_path, content):
+    """A ROS 2 bag whose MCAP data file is zeros was "no readable record after the magic bytes"
+    (it has none: black-box test); now it says so."""
+    from evproc.io.errors import LogFormatError
+
+    bag, storage = _write("rosbag2-mcap", tmp_path, content)
+    storage.write_bytes(bytes(1000))
+    with pytest.raises(LogFormatError, match="does not start with the MCAP magic bytes"):
+        open_log(bag)
