@@ -558,8 +558,8 @@ BATCH_EVENTS_RANGE = (100, 2_000_000)
 """Event-count windows accepted (the paper's: 15 000): below, hours per log; above, as a window
 over ~2 s."""
 
-def _is_imu_to_camera(text: str) -> bool:
-    """`identity`, `flu` or `rx,ry,rz` (three finite numbers), as `pipeline.parse_imu_to_camera` reads it."""
+def is_imu_to_camera(text: str) -> bool:
+    """`identity`, `flu` or `rx,ry,rz` (three finite numbers): what `pipeline.parse_imu_to_camera` reads."""
     key = text.strip().lower()
     if key in ("identity", "flu"):
         return True
@@ -571,7 +571,7 @@ def _is_imu_to_camera(text: str) -> bool:
 
 
 _RANGES: dict[str, tuple[str, Any]] = {
-    "CompensationConfig.imu_to_camera": ("identity, flu or rx,ry,rz (rad)", _is_imu_to_camera),
+    "CompensationConfig.imu_to_camera": ("identity, flu or rx,ry,rz (rad)", is_imu_to_camera),
     "SimConfig.events_period_s": _POSITIVE,
     "SimConfig.imu_rate_hz": _POSITIVE,
     "SimConfig.depth_rate_hz": _POSITIVE,

@@ -64,16 +64,14 @@ IMU_TO_CAMERA_PRESETS = {"identity": np.eye(3), "flu": R_CAM_FLU}
 
 def parse_imu_to_camera(text: str) -> np.ndarray:
     """`identity`, `flu` or `rx,ry,rz` (rotation vector of `R_CI`, rad) → `R_CI` (3×3)."""
+    from evproc.config import is_imu_to_camera
+
+    if not is_imu_to_camera(text):
+        raise UsageError(f"imu-to-camera must be {', '.join(IMU_TO_CAMERA_PRESETS)} or rx,ry,rz (rad), got {text!r}")
     key = text.strip().lower()
     if key in IMU_TO_CAMERA_PRESETS:
         return IMU_TO_CAMERA_PRESETS[key].copy()
-    try:
-        parts = [float(v) for v in key.split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
-        raise UsageError(f"imu-to-camera must be {', '.join(IMU_TO_CAMERA_PRESETS)} or rx,ry,rz (rad), got {text!r}")
-    return so3_exp(np.array(parts))
+    return so3_exp(np.array([float(v) for v in key.split(",")]))
 
 
 def classify_motion(omega_norm_rad_s: float, speed_m_s: float, cfg: CompensationConfig) -> str:

@@ -143,6 +143,10 @@ def test_a_bad_imu_to_camera_or_broken_yaml_in_a_config_names_the_file_key_and_p
     bad.write_text("compensation: {imu_to_camera: garbage}\n")
     with pytest.raises(InputError, match=r"bad.yaml: config.compensation.imu_to_camera: must be identity, flu"):
         load_yaml(bad)
+    from evproc.config import is_imu_to_camera
+    from evproc.pipeline import IMU_TO_CAMERA_PRESETS
+
+    assert all(is_imu_to_camera(name) for name in IMU_TO_CAMERA_PRESETS)  # the two lists agree
     for ok in ("flu", "Identity", "0.1, -0.2, 3"):
         bad.write_text(f"compensation: {{imu_to_camera: '{ok}'}}\n")
         assert load_yaml(bad).compensation.imu_to_camera == ok
