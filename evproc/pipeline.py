@@ -425,6 +425,18 @@ def _speed(w: Window) -> float:
     return norm(o.v_world_m_s)
 
 
+_SYNC_DROPS = (
+    ("imu_samples_not_finite", "IMU samples with a NaN or infinite rate dropped"),
+    ("poses_not_finite", "poses with a NaN or infinite position or rotation dropped"),
+    ("imu_samples_out_of_order", "IMU samples with a duplicate or backward stamp dropped"),
+    ("poses_out_of_order", "poses with a duplicate or backward stamp dropped"),
+    ("depth_frames_duplicate", "depth frames with a duplicate stamp dropped"),
+    ("depth_frames_far_ahead", f"depth frames stamped over {DEPTH_MAX_AHEAD_NS * 1e-9:g} s ahead of the events, "
+                               "IMU and poses dropped (another clock?)"),
+)
+"""`SyncStats` counters of dropped input and their summary line (after the count)."""
+
+
 def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[str]:
     """Human-readable lines of `CompensationPipeline.summary()`: what was skipped and why."""
     p = summary["pipeline"]
@@ -453,19 +465,9 @@ def summary_lines(summary: dict[str, object], cfg: CompensationConfig) -> list[s
         lines.append(f"static-only: dropped {p['events_dropped_not_static']} events not labelled static scene")
     if sy["late_events"]:
         lines.append(f"{sy['late_events']} events arrived after their window had started (kept)")
-    if sy.get("imu_samples_not_finite"):
-        lines.append(f"{sy['imu_samples_not_finite']} IMU samples with a NaN or infinite rate dropped")
-    if sy.get("poses_not_finite"):
-        lines.append(f"{sy['poses_not_finite']} poses with a NaN or infinite position or rotation dropped")
-    if sy.get("imu_samples_out_of_order"):
-        lines.append(f"{sy['imu_samples_out_of_order']} IMU samples with a duplicate or backward stamp dropped")
-    if sy.get("poses_out_of_order"):
-        lines.append(f"{sy['poses_out_of_order']} poses with a duplicate or backward stamp dropped")
-    if sy.get("depth_frames_duplicate"):
-        lines.append(f"{sy['depth_frames_duplicate']} depth frames with a duplicate stamp dropped")
-    if sy.get("depth_frames_far_ahead"):
-        lines.append(f"{sy['depth_frames_far_ahead']} depth frames stamped over "
-                     f"{DEPTH_MAX_AHEAD_NS * 1e-9:g} s ahead of the events, IMU and poses dropped (another clock?)")
+    for key, what in _SYNC_DROPS:  # (`get`: a summary written before the counter existed)
+        if sy.get(key):
+            lines.append(f"{sy[key]} {what}")
     if sy["chunks_missing_labels"]:
         lines.append(f"{sy['chunks_missing_labels']} event messages had no labels message (events unlabelled)")
     if summary["segments_from"] == "imu":

@@ -175,20 +175,30 @@ def test_evproc_alone_shows_its_help() -> None:
     assert code in (0, 2) and "error" not in text and text.startswith("Usage: evproc") and "detect" in text
 
 
+def _interrupted_at_import(module: str, hook_after_cli: bool) -> subprocess.CompletedProcess:
+    """`evproc info --help` through the console script, with Ctrl-C raised when `module` is
+    imported (an import hook): installed before the CLI is imported, or after it (then `module`
+    is forgotten first, so that it is imported again)."""
+    hook = "sys.meta_path.insert(0, Hook())\n"
+    probe = ("import sys\n"
+             + (f"sys.modules.pop({module!r}, None)\n" if hook_after_cli else "")
+             + "class Hook:\n"
+             "    def find_spec(self, name, path=None, target=None):\n"
+             f"        if name == {module!r}:\n"
+             "            raise KeyboardInterrupt\n"
+             + ("" if hook_after_cli else hook)
+             + "sys.argv[0] = 'evproc'\n"
+             "from evproc.cli.entry import console_main\n"
+             + (hook if hook_after_cli else "")
+             + "console_main()\n")
+    return subprocess.run([sys.executable, "-c", probe, "info", "--help"], capture_output=True, text=True)
+
+
 def test_ctrl_c_while_the_cli_is_imported_is_one_line_and_exit_130() -> None:
     """The console script imports click and the command table inside the Ctrl-C handling
     (`evproc.cli.entry`): an interrupt there is `evproc: interrupted`, exit 130, no traceback
     (a traceback before). The interrupt is raised by an import hook when click is imported."""
-    probe = ("import sys\n"
-             "class Hook:\n"
-             "    def find_spec(self, name, path=None, target=None):\n"
-             "        if name == 'click':\n"
-             "            raise KeyboardInterrupt\n"
-             "sys.meta_path.insert(0, Hook())\n"
-             "sys.argv[0] = 'evproc'\n"
-             "from evproc.cli.entry import console_main\n"
-             "console_main()\n")
-    proc = subprocess.run([sys.executable, "-c", probe, "info", "--help"], capture_output=True, text=True)
+    proc = _interrupted_at_import("click", hook_after_cli=False)
     assert proc.returncode == 130 and proc.stderr == "evproc: interrupted\n" and proc.stdout == ""
 
 
@@ -197,17 +207,7 @@ def test_ctrl_c_before_the_cli_handles_it_is_one_line_and_exit_130(module: str) 
     """An interrupt after the CLI is imported but before `main` handles it (keep_freed_memory's
     `import ctypes`, main's `import signal`) gave a traceback (black-box test: 2 of 45 Ctrl-C at
     0.07-0.1 s). The interrupt is raised by an import hook when that module is imported."""
-    probe = ("import sys\n"
-             f"sys.modules.pop({module!r}, None)\n"
-             "class Hook:\n"
-             "    def find_spec(self, name, path=None, target=None):\n"
-             f"        if name == {module!r}:\n"
-             "            raise KeyboardInterrupt\n"
-             "sys.argv[0] = 'evproc'\n"
-             "from evproc.cli.entry import console_main\n"
-             "sys.meta_path.insert(0, Hook())\n"
-             "console_main()\n")
-    proc = subprocess.run([sys.executable, "-c", probe, "info", "--help"], capture_output=True, text=True)
+    proc = _interrupted_at_import(module, hook_after_cli=True)
     assert proc.returncode == 130 and proc.stderr == "evproc: interrupted\n" and proc.stdout == ""
 
 
