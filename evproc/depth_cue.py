@@ -195,10 +195,7 @@ def approach_regions(
     speed = approach_speed(current, previous, rays, K_depth, cfg.min_filter_px, D_depth)
     dt_s = (current.t_ns - previous.t_ns) * 1e-9
     depth = current.depth_m
-    if cfg.noise_quad_per_m > 0:
-        need = depth_sigma_m(cfg, depth) * np.float32(cfg.k_sigma * np.sqrt(2.0) / dt_s)
-    else:  # (the same, as it was computed before the z² term)
-        need = depth * np.float32(cfg.k_sigma * np.sqrt(2.0) * cfg.noise_rel / dt_s)
+    need = np.asarray(depth_sigma_m(cfg, depth), dtype=np.float32) * np.float32(cfg.k_sigma * np.sqrt(2.0) / dt_s)
     np.maximum(need, np.float32(cfg.min_speed_m_s), out=need)
     margin = speed - need
     margin[np.isnan(margin)] = -1e3
