@@ -747,37 +747,35 @@ class DetectionPipeline:
             st.detections_merged += len(wp.duplicate_of)
             self._count_tracks(wp.tracks)
             st.collision_windows += any(c.collision for c in wp.collisions)
-            score = None
-            if self.scorer is not None and w.labels is not None:
-                labels = w.labels  # LABEL_MISSING (a lost labels message): not scored
-                st.events_unlabelled += int(np.count_nonzero(labels == LABEL_MISSING))
-                obstacles = w.obstacles.obstacles if w.obstacles is not None else ()
-                score = self.scorer.add_window(
-                    t_end_ns=w.t_end_ns, duration_ns=w.t_end_ns - w.t_start_ns, x=x, y=y,
-                    labels=labels, dynamic=wp.result.dynamic, detections=wp.result.detections,
-                    obstacles=obstacles, p_world_cam=p_wc, located=wp.located, tracks=wp.tracks,
-                    tracker_inputs=wp.tracker_inputs, collisions=wp.collisions)
-                st.windows_scored += 1
-            yield DetectionWindowResult(res, wp, x, y, p_wc, score)
+            yield DetectionWindowResult(res, wp, x, y, p_wc, self._score(
+                w, x, y, p_wc, wp.result.dynamic, wp.result.detections, wp.located, wp.tracks,
+                wp.tracker_inputs, wp.collisions))
 
-    def _score_undetected(self, w: Window, tracks: Sequence[TrackState]) -> Any:
+    def _score(self, w: Window, x: np.ndarray, y: np.ndarray, p_wc: np.ndarray | None, dynamic: np.ndarray,
+               detections: Sequence[Detection], located: Sequence[Located | None], tracks: Sequence[TrackState],
+               tracker_inputs: Sequence[int], collisions: Sequence[Any]) -> WindowScore | None:
+        """The window's ground-truth score (`GroundTruthScorer.add_window`, counted in `stats`);
+        None without ground truth or labels. Events of a lost labels message (LABEL_MISSING) are
+        not scored."""
+        if self.scorer is None or w.labels is None:
+            return None
+        self.stats.events_unlabelled += int(np.count_nonzero(w.labels == LABEL_MISSING))
+        score = self.scorer.add_window(
+            t_end_ns=w.t_end_ns, duration_ns=w.t_end_ns - w.t_start_ns, x=x, y=y, labels=w.labels,
+            dynamic=dynamic, detections=detections, obstacles=w.obstacles.obstacles if w.obstacles is not None else (),
+            p_world_cam=p_wc, located=located, tracks=tracks, tracker_inputs=tracker_inputs, collisions=collisions)
+        self.stats.windows_scored += 1
+        return score
+
+    def _score_undetected(self, w: Window, tracks: Sequence[TrackState]) -> WindowScore | None:
         """Score a window the pipeline did not detect in (not compensated: an IMU gap) as what it
         output there: no detection, its events on no dynamic pixel, the tracks coasting, no
         collision test. An obstacle present (and near) there is missed: such windows were left out
         of the scoring, so a log with gaps had a higher recall than without them (review: every
-        4th window a gap, recall 0.985 for 0.742). None without ground truth or labels."""
-        if self.scorer is None or w.labels is None:
-            return None
-        labels = w.labels
-        self.stats.events_unlabelled += int(np.count_nonzero(labels == LABEL_MISSING))
+        4th window a gap, recall 0.985 for 0.742)."""
         p_wc = self._camera_pose(w.odometry)[1] if w.odometry is not None else None
-        score = self.scorer.add_window(
-            t_end_ns=w.t_end_ns, duration_ns=w.t_end_ns - w.t_start_ns, x=w.events.x, y=w.events.y,
-            labels=labels, dynamic=np.zeros((self.height, self.width), dtype=bool), detections=[],
-            obstacles=w.obstacles.obstacles if w.obstacles is not None else (), p_world_cam=p_wc,
-            located=[], tracks=tracks, tracker_inputs=[], collisions=[NO_COLLISION_TEST] * len(tracks))
-        self.stats.windows_scored += 1
-        return score
+        return self._score(w, w.events.x, w.events.y, p_wc, np.zeros((self.height, self.width), dtype=bool),
+                           [], [], tracks, [], [NO_COLLISION_TEST] * len(tracks))
 
     def _count_tracks(self, tracks: Sequence[TrackState]) -> None:
         """Tracks born and died since the window before (`stats`), from the confirmed ones now."""

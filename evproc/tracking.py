@@ -439,8 +439,9 @@ class Tracker:
     nearest neighbour (Mahalanobis gate `gate_chi2` and distance gate `gate_max_m`, confirmed tracks
     first, then the smallest d² + ln|S|, the negative log-likelihood of the pair up to a constant:
     by d² alone an uncertain track, a coasting or new one, took a nearby track's detection),
-    updates, starts a tentative track per unused detection, confirms after `birth_hits` hits (ids 1, 2, … in confirmation order) and drops tentative
-    tracks after `tentative_max_misses` and confirmed ones after `death_misses` consecutive misses.
+    updates, starts a tentative track per unused detection, confirms after `birth_hits` hits
+    (ids 1, 2, … in confirmation order) and drops tentative tracks after `tentative_max_misses`
+    and confirmed ones after `death_misses` consecutive misses.
     """
 
     def __init__(self, cfg: TrackerConfig) -> None:

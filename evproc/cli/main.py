@@ -123,10 +123,11 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def console_main() -> None:
-    """The console script `evproc` (through `evproc.cli.entry`) and `python -m evproc.cli.main`: `main` in a process of its
-    own, so glibc keeps freed memory (`keep_freed_memory`) and the process ends right after the
-    command (`end_now`) where nothing else runs in it. Ctrl-C before `main` handles it (its first
-    lines) ends as a later one does: `evproc: interrupted`, exit 130, no traceback."""
+    """The console script `evproc` (through `evproc.cli.entry`) and `python -m evproc.cli.main`:
+    `main` in a process of its own, so glibc keeps freed memory (`keep_freed_memory`) and the
+    process ends right after the command (`end_now`) where nothing else runs in it. Ctrl-C before
+    `main` handles it (its first lines) ends as a later one does: `evproc: interrupted`, exit 130,
+    no traceback."""
     try:
         keep_freed_memory()
         main()
